@@ -1,0 +1,34 @@
+# The two commands of the README: `make run` and `make test`. Both set up .venv first.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+SAMPLE := sample_data/sample
+SAMPLE_PROJECT := $(SAMPLE)/project.toml
+
+.PHONY: setup run test bench sample clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+$(SAMPLE_PROJECT): $(STAMP) sample_data/sample.toml
+	$(PY) -m sample_data.generate --config sample_data/sample.toml --out $(SAMPLE)
+
+sample: $(SAMPLE_PROJECT)
+
+run: $(SAMPLE_PROJECT)
+	$(PY) -m pipeline run $(SAMPLE_PROJECT)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) -m benchmarks
+
+clean:
+	rm -rf work $(SAMPLE)
