@@ -1,0 +1,120 @@
+"""Command line: `python -m pipeline run|status|clean PROJECT` (also installed as `filmtri`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from .errors import InputError, PipelineError
+from .project import load_project
+from .runner import SUMMARY, Runner
+from .stages import registered, stage_configs
+
+
+def _runner(path: str, quiet: bool) -> Runner:
+    project = load_project(path, stage_configs())
+    return Runner(project, registered(), quiet=quiet)
+
+
+def _headline(stage: str, summary: dict) -> str:
+    keys = [k for k in ("n_images", "n_scans", "n_pos", "n_control", "n_check", "n_film_observations",
+                        "sigma0_um", "check_rmse_xy_m", "check_rmse_z_m", "n_ok", "n_failed", "rms_um")
+            if k in summary and not isinstance(summary[k], (dict, list))]
+    return ", ".join(f"{k}={summary[k]:.4g}" if isinstance(summary[k], float) else f"{k}={summary[k]}"
+                     for k in keys)
+
+
+def cmd_run(args) -> int:
+    runner = _runner(args.project, args.quiet)
+    records = runner.run(from_stage=args.from_stage, only=args.only, force=args.force)
+    p = runner.project
+    if args.json:
+        out = []
+        for r in records:
+            s = p.stage_dir(r["stage"]) / SUMMARY
+            out.append({**r, "summary": json.loads(s.read_text()) if s.is_file() else None})
+        print(json.dumps({"work_dir": str(p.work_dir), "stages": out}, indent=2))
+        return 0
+    if not args.quiet:
+        print(f"\nproject {p.name}: results in {p.work_dir}")
+        for r in records:
+            s = p.stage_dir(r["stage"]) / SUMMARY
+            summary = json.loads(s.read_text()) if s.is_file() else {}
+            what = f"ran in {r['seconds']:.1f} s" if r["ran"] else "reused"
+            print(f"  {r['stage']:<18} {what:<16} {_headline(r['stage'], summary)}")
+            print(f"  {'':<18} {p.stage_dir(r['stage'])}")
+    return 0
+
+
+def cmd_status(args) -> int:
+    runner = _runner(args.project, True)
+    states = runner.status()
+    if args.json:
+        print(json.dumps([{"stage": s.name, "state": s.state, "reasons": s.reasons, "key": s.key}
+                          for s in states], indent=2))
+        return 0
+    for s in states:
+        why = "" if s.state == "fresh" else "  (" + "; ".join(s.reasons) + ")"
+        print(f"{s.name:<18} {s.state}{why}")
+    return 0
+
+
+def cmd_clean(args) -> int:
+    runner = _runner(args.project, True)
+    removed = runner.clean(args.stage)
+    if not args.quiet:
+        for p in removed:
+            print(f"removed {p}")
+        if not removed:
+            print("nothing to remove")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the CLI."""
+    names = [s.name for s in registered()]
+    ap = argparse.ArgumentParser(prog="filmtri", description="Aerial triangulation of scanned film photographs")
+    ap.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    ap.add_argument("--json", action="store_true", help="machine-readable output")
+    sub = ap.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run the stages whose inputs or options changed")
+    r.add_argument("project", help="path of the project.toml")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--from", dest="from_stage", choices=names, help="rerun this stage and every later one")
+    g.add_argument("--only", choices=names, help="run only this stage (its upstream must be fresh)")
+    r.add_argument("--force", action="store_true", help="rerun the selected stages even when fresh")
+    r.set_defaults(func=cmd_run)
+    s = sub.add_parser("status", help="each stage: fresh / stale / missing, and why")
+    s.add_argument("project")
+    s.set_defaults(func=cmd_status)
+    c = sub.add_parser("clean", help="delete a stage's outputs, or the whole work folder")
+    c.add_argument("project")
+    c.add_argument("stage", nargs="?", choices=names)
+    c.set_defaults(func=cmd_clean)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; exit code 2 for bad input (one-line message naming file and line), 1 for other failures."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet or args.json else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%Y-%m-%d %H:%M:%S",
+                        stream=sys.stderr)
+    try:
+        return args.func(args)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except PipelineError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted; completed stages are kept, the running one left nothing behind", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,146 @@
+"""Typed, frozen configuration dataclasses parsed from TOML tables.
+
+Every option is a dataclass field with a default and a comment (its `help` metadata) that gives the unit.
+Values are parsed, never evaluated: ints become floats where a float is expected, lists become tuples,
+strings are checked against enumerations. Unknown keys are an error that lists the known ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import re
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+
+def option(default: Any, help: str, **kw):
+    """A config field with its default and a one-line description (unit included)."""
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("use a tuple for sequence defaults so the config stays frozen and hashable")
+    return dataclasses.field(default=default, metadata={"help": help, **kw})
+
+
+def line_of_key(text: str, table: str | None, key: str | None) -> int | None:
+    """1-based line of `key` inside `[table]` of a TOML text (or of the table header), for messages."""
+    lines = text.splitlines()
+    in_table = table is None
+    header = re.compile(r"^\s*\[\s*([^\]]+?)\s*\]\s*(#.*)?$")
+    for i, line in enumerate(lines, 1):
+        m = header.match(line)
+        if m:
+            in_table = m.group(1) == table
+            if in_table and key is None:
+                return i
+            continue
+        if in_table and key is not None and re.match(rf"^\s*\"?{re.escape(key)}\"?\s*=", line):
+            return i
+    return None
+
+
+def _convert(value: Any, tp: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _convert(value, a, where)
+            except ConfigError as e:
+                errors.append(e.problem)
+        raise ConfigError(f"{where}: {errors[0] if errors else 'bad value'}")
+    if tp is Any:
+        return value
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        try:
+            return tp(value)
+        except ValueError:
+            known = ", ".join(repr(m.value) for m in tp)
+            raise ConfigError(f"{where}: {value!r} is not one of {known}") from None
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], where) for v in value)
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(v, a, where) for v, a in zip(value, args))
+    raise ConfigError(f"{where}: unsupported option type {tp!r}")
+
+
+def parse_config(cls, table: dict | None, source: str | Path = "<config>", table_name: str | None = None,
+                 text: str | None = None):
+    """Build the frozen dataclass `cls` from a TOML table; unknown keys and bad values raise ConfigError."""
+    table = dict(table or {})
+    hints = typing.get_type_hints(cls)
+    known = [f.name for f in dataclasses.fields(cls)]
+    prefix = f"[{table_name}] " if table_name else ""
+    for key in table:
+        if key not in known:
+            line = line_of_key(text, table_name, key) if text else None
+            raise ConfigError(f"{prefix}unknown option {key!r}; known options: {', '.join(known)}",
+                              source, line)
+    values = {}
+    for key, value in table.items():
+        line = line_of_key(text, table_name, key) if text else None
+        try:
+            values[key] = _convert(value, hints[key], f"{prefix}{key}")
+        except ConfigError as e:
+            raise ConfigError(e.problem, source, line) from None
+    try:
+        conf = cls(**values)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{prefix}{e}", source, line_of_key(text, table_name, None) if text else None) from None
+    check = getattr(conf, "validate", None)
+    if check is not None:
+        try:
+            check()
+        except ValueError as e:
+            raise ConfigError(f"{prefix}{e}", source) from None
+    return conf
+
+
+def config_to_dict(conf) -> dict:
+    """Plain JSON-able dict of a config dataclass (enums as values, tuples as lists), for hashing and reports."""
+
+    def plain(v):
+        if isinstance(v, enum.Enum):
+            return v.value
+        if isinstance(v, (tuple, list)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, Path):
+            return str(v)
+        return v
+
+    return {f.name: plain(getattr(conf, f.name)) for f in dataclasses.fields(conf)}
+
+
+def describe_config(cls) -> list[tuple[str, Any, str]]:
+    """(name, default, help) of every option, for `--help`-style listings and the docs."""
+    return [(f.name, f.default, f.metadata.get("help", "")) for f in dataclasses.fields(cls)]

@@ -1,0 +1,197 @@
+"""The import stage's normalised tables: writing them, and loading them back for the later stages.
+
+Internal units: metres in a local object frame, film millimetres, radians. The frame is described in
+frame.json; until the reference-frame module is wired in, the local frame is the project CRS shifted to a
+rounded origin at the block centre (no earth-curvature or map-scale correction)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from adjustment.block import Block, GroundPoints, ImageObservations, PosObservations
+from adjustment.camera import Camera
+from adjustment.rotation import AngleConvention
+
+
+def _strips_from_time_gaps(time_s: np.ndarray) -> np.ndarray:
+    """Strip numbers (0-based, in time order) cut where the exposure interval exceeds 3 x the median."""
+    order = np.argsort(time_s)
+    dt = np.diff(time_s[order])
+    strip_sorted = np.zeros(len(time_s), int)
+    if dt.size:
+        gap = dt > 3.0 * max(float(np.median(dt)), 1e-9)
+        strip_sorted[1:] = np.cumsum(gap)
+    out = np.empty(len(time_s), int)
+    out[order] = strip_sorted
+    return out
+
+
+def write_normalized(ctx, data: dict, conf) -> dict:
+    """Write the normalised inputs into the stage folder; return the stage summary."""
+    cam_file = data["camera"]
+    cam: Camera = cam_file.camera
+    images: list[str] = data["images"]
+    pos, gcps = data["pos"], data["gcps"]
+
+    # local frame origin: rounded centre of the POS positions, else of the GCPs, else zero
+    if pos is not None:
+        centre = pos.position.mean(axis=0)
+    elif gcps is not None:
+        centre = gcps.xyz.mean(axis=0)
+    else:
+        centre = np.zeros(3)
+    origin = np.array([np.round(centre[0], -2), np.round(centre[1], -2), 0.0])
+    frame = {"kind": "projected_offset", "crs": ctx.project.crs, "origin_m": origin.tolist(),
+             "angles": conf.pos_angles.value,
+             "note": "local = project CRS minus origin; no earth-curvature or map-scale correction"}
+    ctx.write_json("frame.json", frame)
+    ctx.write_json("camera.json", {
+        "name": cam.name, "kind": cam_file.kind, "focal_mm": cam.focal_mm, "pp_mm": list(cam.pp_mm),
+        "ppa_mm": list(cam_file.ppa_mm), "radial_k": list(cam.radial_k), "decentering_p": list(cam.decentering_p),
+        "format_mm": list(cam.format_mm), "fiducial_ids": list(cam.fiducial_ids),
+        "fiducials_mm": cam.fiducials_mm.tolist(), "pixel_pitch_um": cam.pixel_pitch_um,
+        "sensor_px": list(cam.sensor_px) if cam.sensor_px else None, "mark": cam_file.mark,
+        "template_path": str(cam_file.template_path) if cam_file.template_path else None,
+        "template_pixel_um": cam_file.template_pixel_um})
+
+    strip_of = {}
+    time_of = {}
+    if pos is not None:
+        strips = pos.strip if pos.strip is not None else _strips_from_time_gaps(pos.time_s)
+        sig_xyz = pos.sigma_xyz_m if pos.sigma_xyz_m is not None else np.full((len(pos.image_ids), 3),
+                                                                              conf.default_sigma_xyz_m)
+        sig_ang = pos.sigma_angle_rad if pos.sigma_angle_rad is not None else np.full(
+            (len(pos.image_ids), 3), np.deg2rad(conf.default_sigma_angle_deg))
+        local = pos.position - origin
+        rows = []
+        for i, im in enumerate(pos.image_ids):
+            strip_of[im], time_of[im] = int(strips[i]), float(pos.time_s[i])
+            rows.append([im, float(pos.time_s[i]), int(strips[i]), *map(float, local[i]),
+                         *map(float, pos.angles_rad[i]), *map(float, sig_xyz[i]), *map(float, sig_ang[i])])
+        ctx.write_csv("pos.csv", ["image", "time_s", "strip", "x_m", "y_m", "z_m", "phi_rad", "omega_rad",
+                                  "kappa_rad", "sigma_x_m", "sigma_y_m", "sigma_z_m", "sigma_phi_rad",
+                                  "sigma_omega_rad", "sigma_kappa_rad"], rows)
+    scans = data["scans"]
+    ctx.write_csv("images.csv", ["image", "scan", "width_px", "height_px", "scan_status", "time_s", "strip"],
+                  [[im, str(scans[im]["path"]) if im in scans else "", scans.get(im, {}).get("width", 0),
+                    scans.get(im, {}).get("height", 0), scans.get(im, {}).get("status", "no scan"),
+                    time_of.get(im, ""), strip_of.get(im, "")] for im in images])
+    if gcps is not None:
+        local = gcps.xyz - origin
+        ctx.write_csv("gcps.csv", ["id", "x_m", "y_m", "z_m", "sigma_x_m", "sigma_y_m", "sigma_z_m", "role"],
+                      [[pid, *map(float, local[i]), *map(float, gcps.sigma_xyz_m[i]),
+                        "check" if gcps.is_check[i] else "control"] for i, pid in enumerate(gcps.ids)])
+    if data["film_points"] is not None:
+        t = data["film_points"]
+        ctx.write_csv("film_points.csv", ["point", "image", "x_mm", "y_mm", "sigma_mm"],
+                      [[p, im, float(xy[0]), float(xy[1]), float(s)]
+                       for p, im, xy, s in zip(t.point_ids, t.image_ids, t.xy, t.sigma)])
+    if data["image_points"] is not None:
+        t = data["image_points"]
+        ctx.write_csv("image_points_px.csv", ["point", "image", "col_px", "row_px", "sigma_px"],
+                      [[p, im, float(xy[0]), float(xy[1]), float(s)]
+                       for p, im, xy, s in zip(t.point_ids, t.image_ids, t.xy, t.sigma)])
+    if data["fiducials"] is not None:
+        t = data["fiducials"]
+        ctx.write_csv("fiducials_manual.csv", ["image", "fiducial", "col_px", "row_px"],
+                      [[im, f, float(xy[0]), float(xy[1])]
+                       for im, f, xy in zip(t.image_ids, t.fiducial_ids, t.colrow_px)])
+    bad_scans = {im: s["status"] for im, s in scans.items() if s["status"] != "ok"}
+    return {
+        "n_images": len(images), "n_scans": len(scans), "unreadable_scans": bad_scans,
+        "n_pos": 0 if pos is None else len(pos.image_ids),
+        "n_strips": len(set(strip_of.values())) if strip_of else 0,
+        "strips_from": None if pos is None else ("file" if pos.strip is not None else "time gaps"),
+        "n_control": 0 if gcps is None else int((~gcps.is_check).sum()),
+        "n_check": 0 if gcps is None else int(gcps.is_check.sum()),
+        "n_film_observations": 0 if data["film_points"] is None else len(data["film_points"].point_ids),
+        "n_image_observations_px": 0 if data["image_points"] is None else len(data["image_points"].point_ids),
+        "frame": frame,
+    }
+
+
+# --------------------------------------------------------------------------------------------- loading
+
+
+def _read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@dataclass
+class Normalized:
+    """The import stage's outputs, loaded."""
+
+    folder: Path
+    frame: dict
+    camera: Camera
+    camera_info: dict
+    images: list[dict]
+    pos: list[dict] | None
+    gcps: list[dict] | None
+    film_points: list[dict] | None
+    image_points_px: list[dict] | None
+    fiducials_manual: list[dict] | None
+
+
+def camera_from_json(d: dict) -> Camera:
+    """Camera from the import stage's camera.json."""
+    return Camera(name=d["name"], focal_mm=d["focal_mm"], pp_mm=tuple(d["pp_mm"]), radial_k=tuple(d["radial_k"]),
+                  decentering_p=tuple(d["decentering_p"]), format_mm=tuple(d["format_mm"]),
+                  fiducial_ids=tuple(d["fiducial_ids"]), fiducials_mm=np.array(d["fiducials_mm"], float).reshape(-1, 2),
+                  pixel_pitch_um=d["pixel_pitch_um"], sensor_px=tuple(d["sensor_px"]) if d["sensor_px"] else None)
+
+
+def load_normalized(folder: Path) -> Normalized:
+    """Load the import stage's outputs from its folder."""
+    folder = Path(folder)
+    cam = json.loads((folder / "camera.json").read_text())
+
+    def opt(name):
+        p = folder / name
+        return _read_csv(p) if p.is_file() else None
+
+    return Normalized(folder=folder, frame=json.loads((folder / "frame.json").read_text()),
+                      camera=camera_from_json(cam), camera_info=cam, images=_read_csv(folder / "images.csv"),
+                      pos=opt("pos.csv"), gcps=opt("gcps.csv"), film_points=opt("film_points.csv"),
+                      image_points_px=opt("image_points_px.csv"), fiducials_manual=opt("fiducials_manual.csv"))
+
+
+def block_from_film_points(norm: Normalized, extra_observations: list[dict] | None = None) -> Block:
+    """The adjustment's Block from film-mm observations (plus optional extra rows with the same columns)."""
+    rows = list(norm.film_points or []) + list(extra_observations or [])
+    image_ids = [r["image"] for r in norm.images]
+    img_index = {im: i for i, im in enumerate(image_ids)}
+    point_ids = list(dict.fromkeys([r["point"] for r in rows] + [g["id"] for g in (norm.gcps or [])]))
+    pt_index = {p: i for i, p in enumerate(point_ids)}
+    obs = ImageObservations(
+        image_index=np.array([img_index[r["image"]] for r in rows], int),
+        point_index=np.array([pt_index[r["point"]] for r in rows], int),
+        xy_film_mm=np.array([[float(r["x_mm"]), float(r["y_mm"])] for r in rows], float).reshape(-1, 2),
+        sigma_mm=np.array([float(r["sigma_mm"]) for r in rows], float))
+    g = norm.gcps or []
+    ground = GroundPoints(
+        point_index=np.array([pt_index[r["id"]] for r in g], int),
+        xyz_m=np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in g], float).reshape(-1, 3),
+        sigma_xyz_m=np.array([[float(r["sigma_x_m"]), float(r["sigma_y_m"]), float(r["sigma_z_m"])] for r in g],
+                             float).reshape(-1, 3),
+        is_check=np.array([r["role"] == "check" for r in g], bool))
+    conv = AngleConvention(norm.frame.get("angles", "phi_omega_kappa"))
+    pos = None
+    if norm.pos:
+        p = {r["image"]: r for r in norm.pos}
+        rows_p = [p[im] for im in image_ids]
+        f = lambda keys: np.array([[float(r[k]) for k in keys] for r in rows_p], float)  # noqa: E731
+        pos = PosObservations(
+            image_index=np.arange(len(image_ids)), time_s=f(["time_s"])[:, 0],
+            strip=np.array([int(r["strip"]) for r in rows_p], int), antenna_xyz_m=f(["x_m", "y_m", "z_m"]),
+            angles_rad=f(["phi_rad", "omega_rad", "kappa_rad"]),
+            sigma_xyz_m=f(["sigma_x_m", "sigma_y_m", "sigma_z_m"]),
+            sigma_angles_rad=f(["sigma_phi_rad", "sigma_omega_rad", "sigma_kappa_rad"]), convention=conv)
+    return Block(camera=norm.camera, image_ids=image_ids, point_ids=point_ids, observations=obs, ground=ground,
+                 pos=pos, convention=conv, meta={"frame": norm.frame})

@@ -1,0 +1,468 @@
+"""Readers of the project's input files (docs/formats.md). Every bad row raises InputError with the file,
+the line number and the problem; nothing is written by a reader."""
+
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from adjustment.camera import Camera, radial_k_from_table
+
+from .errors import InputError
+
+ANGLE_UNITS = {"deg": math.pi / 180.0, "rad": 1.0, "gon": math.pi / 200.0}
+
+
+@dataclass
+class Table:
+    """Rows of a CSV file as columns of strings, with the source line of each row."""
+
+    path: Path
+    header: list[str]
+    columns: dict[str, list[str]]
+    lines: list[int]
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+    def has(self, name: str) -> bool:
+        """Whether the header has this column."""
+        return name in self.columns
+
+    def text(self, name: str) -> list[str]:
+        """A column of non-empty strings."""
+        values = self.columns[name]
+        for v, line in zip(values, self.lines):
+            if v == "":
+                raise InputError(f"empty value in column {name!r}; fill it in", self.path, line)
+        return values
+
+    def numbers(self, name: str, default: float | None = None) -> np.ndarray:
+        """A column as finite floats; empty cells take `default` when one is given."""
+        if name not in self.columns:
+            if default is None:
+                raise InputError(f"missing column {name!r}; the header has {', '.join(self.header)}", self.path, 1)
+            return np.full(len(self), float(default))
+        out = np.empty(len(self))
+        for i, (v, line) in enumerate(zip(self.columns[name], self.lines)):
+            if v == "" and default is not None:
+                out[i] = default
+                continue
+            try:
+                out[i] = float(v)
+            except ValueError:
+                raise InputError(f"column {name!r}: {v!r} is not a number", self.path, line) from None
+            if not math.isfinite(out[i]):
+                raise InputError(f"column {name!r}: {v!r} is not a finite number", self.path, line)
+        return out
+
+    def integers(self, name: str) -> np.ndarray:
+        """A column as integers."""
+        out = np.empty(len(self), int)
+        for i, (v, line) in enumerate(zip(self.text(name), self.lines)):
+            try:
+                out[i] = int(v)
+            except ValueError:
+                raise InputError(f"column {name!r}: {v!r} is not an integer", self.path, line) from None
+        return out
+
+    def line_of(self, row: int) -> int:
+        """Source line of row `row`."""
+        return self.lines[row]
+
+
+def read_table(path: Path, required: list[str]) -> Table:
+    """Read a CSV file (one header row, '#' comment lines); check the required columns and row lengths."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found; check the path in the project file", path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise InputError(f"not a UTF-8 text file ({e.reason}); save it as UTF-8 CSV", path) from None
+    rows = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        rows.append((lineno, line))
+    if not rows:
+        raise InputError("the file is empty; it needs a header row and data rows", path)
+    parsed = list(csv.reader([r[1] for r in rows], skipinitialspace=True))
+    header = [h.strip() for h in parsed[0]]
+    header_line = rows[0][0]
+    seen = set()
+    for h in header:
+        if h in seen:
+            raise InputError(f"column {h!r} appears twice in the header", path, header_line)
+        seen.add(h)
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise InputError(f"missing column(s) {', '.join(missing)}; the header has {', '.join(header)} "
+                         f"(see docs/formats.md)", path, header_line)
+    columns = {h: [] for h in header}
+    lines = []
+    for (lineno, _), values in zip(rows[1:], parsed[1:]):
+        if len(values) != len(header):
+            raise InputError(f"{len(values)} values but the header has {len(header)} columns", path, lineno)
+        for h, v in zip(header, values):
+            columns[h].append(v.strip())
+        lines.append(lineno)
+    if not lines:
+        raise InputError("no data rows below the header", path, header_line)
+    return Table(path, header, columns, lines)
+
+
+def _unique(table: Table, values: list, what: str) -> None:
+    seen: dict = {}
+    for i, v in enumerate(values):
+        if v in seen:
+            raise InputError(f"duplicate {what} {v!r} (first on line {table.line_of(seen[v])})", table.path,
+                             table.line_of(i))
+        seen[v] = i
+
+
+# ----------------------------------------------------------------------------------------------------------
+# camera
+
+
+@dataclass
+class CameraFile:
+    """A camera file: the model plus what the image stages need (fiducial appearance, kind)."""
+
+    camera: Camera
+    kind: str  # "film" or "digital"
+    mark: dict = field(default_factory=dict)
+    template_path: Path | None = None
+    template_pixel_um: float | None = None
+    ppa_mm: tuple[float, float] = (0.0, 0.0)
+
+
+def _toml(path: Path) -> tuple[dict, str]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found; check the path in the project file", path)
+    text = path.read_text(encoding="utf-8")
+    try:
+        return tomllib.loads(text), text
+    except tomllib.TOMLDecodeError as e:
+        line = getattr(e, "lineno", None)
+        raise InputError(f"not valid TOML: {e}", path, line) from None
+
+
+def _pair(d: dict, key: str, path: Path, text: str, table: str, default=None) -> tuple[float, float]:
+    from .config import line_of_key
+
+    v = d.get(key, default)
+    if v is None:
+        raise InputError(f"[{table}] {key} is missing; give two numbers, e.g. {key} = [0.0, 0.0]", path,
+                         line_of_key(text, table, None))
+    if (not isinstance(v, (list, tuple)) or len(v) != 2
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+        raise InputError(f"[{table}] {key} must be two numbers, got {v!r}", path, line_of_key(text, table, key))
+    return float(v[0]), float(v[1])
+
+
+def read_camera(path: Path) -> CameraFile:
+    """Read a camera file (docs/formats.md): focal length, principal point, distortion, fiducials or sensor."""
+    from .config import line_of_key
+
+    path = Path(path)
+    d, text = _toml(path)
+    known_tables = {"camera", "distortion", "fiducials", "sensor"}
+    for t in d:
+        if t not in known_tables:
+            raise InputError(f"unknown table [{t}]; known: {', '.join(sorted(known_tables))}", path,
+                             line_of_key(text, t, None))
+    cam = d.get("camera")
+    if not isinstance(cam, dict):
+        raise InputError("the [camera] table is missing", path)
+    known = {"name", "kind", "focal_length_mm", "ppa_mm", "ppbs_mm", "format_mm"}
+    for k in cam:
+        if k not in known:
+            raise InputError(f"[camera] unknown key {k!r}; known: {', '.join(sorted(known))}", path,
+                             line_of_key(text, "camera", k))
+    kind = cam.get("kind", "film")
+    if kind not in ("film", "digital"):
+        raise InputError(f"[camera] kind must be 'film' or 'digital', got {kind!r}", path,
+                         line_of_key(text, "camera", "kind"))
+    f = cam.get("focal_length_mm")
+    if not isinstance(f, (int, float)) or isinstance(f, bool) or not f > 0:
+        raise InputError(f"[camera] focal_length_mm must be a positive number, got {f!r}", path,
+                         line_of_key(text, "camera", "focal_length_mm"))
+    ppa = _pair(cam, "ppa_mm", path, text, "camera", (0.0, 0.0))
+    ppbs = _pair(cam, "ppbs_mm", path, text, "camera", ppa)
+    fmt = _pair(cam, "format_mm", path, text, "camera", None)
+
+    dist = d.get("distortion", {})
+    known = {"radial_k", "decentering_p", "radius_mm", "distortion_um"}
+    for k in dist:
+        if k not in known:
+            raise InputError(f"[distortion] unknown key {k!r}; known: {', '.join(sorted(known))}", path,
+                             line_of_key(text, "distortion", k))
+    radial_k = (0.0, 0.0, 0.0)
+    if "radius_mm" in dist or "distortion_um" in dist:
+        r, du = dist.get("radius_mm"), dist.get("distortion_um")
+        if not isinstance(r, list) or not isinstance(du, list) or len(r) != len(du):
+            raise InputError("[distortion] radius_mm and distortion_um must be lists of the same length", path,
+                             line_of_key(text, "distortion", "radius_mm"))
+        try:
+            radial_k = radial_k_from_table(r, du)
+        except ValueError as e:
+            raise InputError(f"[distortion] {e}", path, line_of_key(text, "distortion", "radius_mm")) from None
+    if "radial_k" in dist:
+        k = dist["radial_k"]
+        if not isinstance(k, list) or not 1 <= len(k) <= 3:
+            raise InputError("[distortion] radial_k must be a list of 1 to 3 numbers", path,
+                             line_of_key(text, "distortion", "radial_k"))
+        radial_k = tuple(float(x) for x in list(k) + [0.0] * (3 - len(k)))
+    dec = _pair(dist, "decentering_p", path, text, "distortion", (0.0, 0.0))
+
+    fid_ids: tuple[str, ...] = ()
+    fid_xy = np.zeros((0, 2))
+    mark: dict = {}
+    template_path = None
+    template_um = None
+    pitch = None
+    sensor = None
+    if kind == "film":
+        fids = d.get("fiducials")
+        if not isinstance(fids, dict):
+            raise InputError("a film camera needs a [fiducials] table with ids and xy_mm", path)
+        known = {"ids", "xy_mm", "template", "template_pixel_um", "mark"}
+        for k in fids:
+            if k not in known:
+                raise InputError(f"[fiducials] unknown key {k!r}; known: {', '.join(sorted(known))}", path,
+                                 line_of_key(text, "fiducials", k))
+        ids = fids.get("ids")
+        xy = fids.get("xy_mm")
+        if not isinstance(ids, list) or not isinstance(xy, list) or len(ids) != len(xy) or len(ids) < 3:
+            raise InputError("[fiducials] ids and xy_mm must be lists of the same length (at least 3)", path,
+                             line_of_key(text, "fiducials", "xy_mm"))
+        try:
+            fid_xy = np.array(xy, float).reshape(len(ids), 2)
+        except (TypeError, ValueError):
+            raise InputError("[fiducials] xy_mm must be a list of [x, y] pairs", path,
+                             line_of_key(text, "fiducials", "xy_mm")) from None
+        fid_ids = tuple(str(i) for i in ids)
+        if len(set(fid_ids)) != len(fid_ids):
+            raise InputError("[fiducials] ids has duplicates", path, line_of_key(text, "fiducials", "ids"))
+        mark = dict(fids.get("mark", {}))
+        if "template" in fids:
+            template_path = (path.parent / fids["template"]).resolve()
+            if not template_path.is_file():
+                raise InputError(f"[fiducials] template {fids['template']!r} not found next to the camera file",
+                                 path, line_of_key(text, "fiducials", "template"))
+            template_um = float(fids.get("template_pixel_um", 0.0)) or None
+            if template_um is None:
+                raise InputError("[fiducials] template_pixel_um is needed with a template image", path,
+                                 line_of_key(text, "fiducials", "template"))
+        if not mark and template_path is None:
+            raise InputError("[fiducials] give a mark description or a template image", path,
+                             line_of_key(text, "fiducials", None))
+    else:
+        s = d.get("sensor")
+        if not isinstance(s, dict) or "pixel_pitch_um" not in s or "size_px" not in s:
+            raise InputError("a digital camera needs a [sensor] table with size_px and pixel_pitch_um", path)
+        pitch = float(s["pixel_pitch_um"])
+        size = s["size_px"]
+        if not isinstance(size, list) or len(size) != 2:
+            raise InputError("[sensor] size_px must be [width, height]", path, line_of_key(text, "sensor", "size_px"))
+        sensor = (int(size[0]), int(size[1]))
+    camera = Camera(name=str(cam.get("name", path.stem)), focal_mm=float(f), pp_mm=ppbs, radial_k=radial_k,
+                    decentering_p=dec, format_mm=fmt, fiducial_ids=fid_ids, fiducials_mm=fid_xy,
+                    pixel_pitch_um=pitch, sensor_px=sensor)
+    return CameraFile(camera=camera, kind=kind, mark=mark, template_path=template_path,
+                      template_pixel_um=template_um, ppa_mm=ppa)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# POS
+
+
+@dataclass
+class PosTable:
+    """POS rows as read (angles converted to radians, positions as given)."""
+
+    path: Path
+    lines: list[int]
+    image_ids: list[str]
+    time_s: np.ndarray
+    position: np.ndarray  # (m, 3): x, y, z in the project CRS, or lat, lon (deg), h
+    position_kind: str  # "projected" or "geodetic"
+    angles_rad: np.ndarray  # (m, 3) (phi, omega, kappa) or (roll, pitch, heading)
+    angle_kind: str  # "phi_omega_kappa" or "roll_pitch_heading"
+    strip: np.ndarray | None
+    sigma_xyz_m: np.ndarray | None
+    sigma_angle_rad: np.ndarray | None
+
+
+def _angle_columns(table: Table, names: tuple[str, str, str]) -> tuple[np.ndarray, str] | None:
+    found = []
+    for n in names:
+        cols = [(u, f"{n}_{u}") for u in ANGLE_UNITS if f"{n}_{u}" in table.columns]
+        if len(cols) > 1:
+            raise InputError(f"angle {n!r} is given twice ({', '.join(c for _, c in cols)}); keep one",
+                             table.path, 1)
+        found.append(cols[0] if cols else None)
+    if all(c is None for c in found):
+        return None
+    if any(c is None for c in found):
+        missing = [n for n, c in zip(names, found) if c is None]
+        raise InputError(f"attitude columns incomplete: missing {', '.join(missing)} (with _deg, _rad or _gon)",
+                         table.path, 1)
+    values = np.column_stack([table.numbers(col) * ANGLE_UNITS[u] for u, col in found])
+    units = {u for u, _ in found}
+    if units == {"rad"} and np.abs(values).max() > 2 * math.pi:
+        i = int(np.argmax(np.abs(values).max(axis=1)))
+        raise InputError(f"angles declared in radians but {np.abs(values[i]).max():.3f} exceeds 2 pi; "
+                         f"are they degrees? rename the columns to *_deg", table.path, table.line_of(i))
+    return values, "|".join(sorted(units))
+
+
+def read_pos(path: Path) -> PosTable:
+    """Read a POS file: image id, time, antenna position, attitude, optional strip and sigmas."""
+    t = read_table(path, ["image", "time_s"])
+    ids = t.text("image")
+    _unique(t, ids, "image")
+    time_s = t.numbers("time_s")
+    if all(t.has(c) for c in ("x_m", "y_m", "z_m")):
+        position = np.column_stack([t.numbers("x_m"), t.numbers("y_m"), t.numbers("z_m")])
+        kind = "projected"
+    elif all(t.has(c) for c in ("lat_deg", "lon_deg", "h_m")):
+        position = np.column_stack([t.numbers("lat_deg"), t.numbers("lon_deg"), t.numbers("h_m")])
+        kind = "geodetic"
+        bad = np.flatnonzero(np.abs(position[:, 0]) > 90)
+        if bad.size:
+            raise InputError(f"lat_deg {position[bad[0], 0]} is beyond +/-90: are lat_deg and lon_deg swapped?",
+                             t.path, t.line_of(bad[0]))
+    else:
+        raise InputError("no position columns: give x_m,y_m,z_m (project CRS) or lat_deg,lon_deg,h_m", t.path, 1)
+    opk = _angle_columns(t, ("phi", "omega", "kappa"))
+    rph = _angle_columns(t, ("roll", "pitch", "heading"))
+    if opk and rph:
+        raise InputError("both phi/omega/kappa and roll/pitch/heading columns are given; keep one set", t.path, 1)
+    if not opk and not rph:
+        raise InputError("no attitude columns: give phi,omega,kappa or roll,pitch,heading with _deg/_rad/_gon",
+                         t.path, 1)
+    angles, _ = opk or rph
+    strip = t.integers("strip") if t.has("strip") else None
+    sigma_xyz = None
+    if t.has("sigma_xyz_m"):
+        s = t.numbers("sigma_xyz_m")
+        sigma_xyz = np.column_stack([s, s, s])
+    elif all(t.has(c) for c in ("sigma_x_m", "sigma_y_m", "sigma_z_m")):
+        sigma_xyz = np.column_stack([t.numbers("sigma_x_m"), t.numbers("sigma_y_m"), t.numbers("sigma_z_m")])
+    sigma_ang = None
+    for u, f in ANGLE_UNITS.items():
+        if t.has(f"sigma_angle_{u}"):
+            s = t.numbers(f"sigma_angle_{u}") * f
+            sigma_ang = np.column_stack([s, s, s])
+    for name, s in (("sigma_xyz_m", sigma_xyz), ("sigma_angle", sigma_ang)):
+        if s is not None and np.any(s <= 0):
+            i = int(np.flatnonzero(np.any(s <= 0, axis=1))[0])
+            raise InputError(f"{name} must be positive", t.path, t.line_of(i))
+    return PosTable(path=t.path, lines=t.lines, image_ids=ids, time_s=time_s, position=position,
+                    position_kind=kind, angles_rad=angles,
+                    angle_kind="phi_omega_kappa" if opk else "roll_pitch_heading", strip=strip,
+                    sigma_xyz_m=sigma_xyz, sigma_angle_rad=sigma_ang)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# ground points and image measurements
+
+
+@dataclass
+class GcpTable:
+    """Surveyed points as read."""
+
+    path: Path
+    lines: list[int]
+    ids: list[str]
+    xyz: np.ndarray
+    sigma_xyz_m: np.ndarray
+    is_check: np.ndarray
+
+
+def read_gcps(path: Path) -> GcpTable:
+    """Read ground control and check points: id, x, y, z, sigmas, role (control | check)."""
+    t = read_table(path, ["id", "x_m", "y_m", "z_m", "role"])
+    ids = t.text("id")
+    _unique(t, ids, "point id")
+    xyz = np.column_stack([t.numbers("x_m"), t.numbers("y_m"), t.numbers("z_m")])
+    sig = np.column_stack([t.numbers("sigma_x_m", 0.0), t.numbers("sigma_y_m", 0.0), t.numbers("sigma_z_m", 0.0)])
+    if np.any(sig < 0):
+        i = int(np.flatnonzero(np.any(sig < 0, axis=1))[0])
+        raise InputError("sigmas must be >= 0 (0 makes a fixed control point)", t.path, t.line_of(i))
+    roles = t.text("role")
+    for i, r in enumerate(roles):
+        if r not in ("control", "check"):
+            raise InputError(f"role must be 'control' or 'check', got {r!r}", t.path, t.line_of(i))
+    return GcpTable(path=t.path, lines=t.lines, ids=ids, xyz=xyz, sigma_xyz_m=sig,
+                    is_check=np.array([r == "check" for r in roles]))
+
+
+@dataclass
+class MeasurementTable:
+    """Image measurements as read: in scan pixels (col, row) or film mm (x, y)."""
+
+    path: Path
+    lines: list[int]
+    point_ids: list[str]
+    image_ids: list[str]
+    xy: np.ndarray  # (n, 2) col/row px or x/y mm
+    sigma: np.ndarray  # (n,) px or mm
+    unit: str  # "px" or "mm"
+
+
+def _measurements(t: Table, cols: tuple[str, str], sigma_col: str, sigma_scale: float, default_sigma: float,
+                  unit: str) -> MeasurementTable:
+    pts, imgs = t.text("point"), t.text("image")
+    _unique(t, list(zip(pts, imgs)), "measurement (point, image)")
+    xy = np.column_stack([t.numbers(cols[0]), t.numbers(cols[1])])
+    sigma = t.numbers(sigma_col, default_sigma) * sigma_scale
+    if np.any(sigma <= 0):
+        i = int(np.flatnonzero(sigma <= 0)[0])
+        raise InputError(f"{sigma_col} must be positive", t.path, t.line_of(i))
+    return MeasurementTable(path=t.path, lines=t.lines, point_ids=pts, image_ids=imgs, xy=xy, sigma=sigma,
+                            unit=unit)
+
+
+def read_image_points_px(path: Path, default_sigma_px: float = 0.5) -> MeasurementTable:
+    """Read manual image measurements in scan pixels: point, image, col_px, row_px, [sigma_px]."""
+    t = read_table(path, ["point", "image", "col_px", "row_px"])
+    return _measurements(t, ("col_px", "row_px"), "sigma_px", 1.0, default_sigma_px, "px")
+
+
+def read_film_points(path: Path, default_sigma_um: float = 6.0) -> MeasurementTable:
+    """Read image coordinates already in film mm: point, image, x_mm, y_mm, [sigma_um]."""
+    t = read_table(path, ["point", "image", "x_mm", "y_mm"])
+    return _measurements(t, ("x_mm", "y_mm"), "sigma_um", 1e-3, default_sigma_um, "mm")
+
+
+@dataclass
+class FiducialTable:
+    """Manual fiducial measurements: image, fiducial id, col, row (scan pixels)."""
+
+    path: Path
+    lines: list[int]
+    image_ids: list[str]
+    fiducial_ids: list[str]
+    colrow_px: np.ndarray
+
+
+def read_manual_fiducials(path: Path, fiducial_ids: tuple[str, ...]) -> FiducialTable:
+    """Read a manual fiducial override file; fiducial ids must be the camera's."""
+    t = read_table(path, ["image", "fiducial", "col_px", "row_px"])
+    imgs, fids = t.text("image"), t.text("fiducial")
+    _unique(t, list(zip(imgs, fids)), "(image, fiducial)")
+    for i, f in enumerate(fids):
+        if f not in fiducial_ids:
+            raise InputError(f"fiducial {f!r} is not one of the camera's ({', '.join(fiducial_ids)})", t.path,
+                             t.line_of(i))
+    return FiducialTable(path=t.path, lines=t.lines, image_ids=imgs, fiducial_ids=fids,
+                         colrow_px=np.column_stack([t.numbers("col_px"), t.numbers("row_px")]))

@@ -1,0 +1,341 @@
+"""The cached stage runner.
+
+A stage's key is a hash of its name and version, its config section, the contents of the input files it
+reads directly, and its upstream stages' keys. `run` executes a stage only when its key changed or one of
+its outputs is missing. A stage writes into a staging folder; the manifest is written last, then the
+folder is renamed into place, so a run killed at any moment never leaves a stage that looks complete.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .atomic import write_json_atomic, write_text_atomic
+from .config import config_to_dict
+from .errors import InputError, PipelineError, StageError
+from .executor import make_executor, map_with_progress
+from .hashing import FileHasher, sha256_file, sha256_json
+from .project import Project
+
+log = logging.getLogger("pipeline")
+
+MANIFEST = "manifest.json"
+SUMMARY = "summary.json"
+WORK_MARKER = ".filmtri-work"
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A registered stage: its config class, upstream stages, the input files it reads, and its function."""
+
+    name: str
+    config: type
+    upstream: tuple[str, ...]
+    run: Callable[["StageContext"], dict]
+    inputs: Callable[[Project, Any], dict[str, Path]]
+    version: str = "1"
+    description: str = ""
+    validate: Callable[[Project, Any], None] | None = None  # reads inputs in memory, raises InputError
+
+
+class StageContext:
+    """What a running stage sees: its config, the upstream folders, an output folder, the executor."""
+
+    def __init__(self, project: Project, stage: Stage, conf, out_dir: Path, upstream: dict[str, Path],
+                 executor_factory: Callable[[], Any], quiet: bool = False):
+        self.project = project
+        self.stage = stage
+        self.conf = conf
+        self.out_dir = out_dir
+        self.upstream = upstream
+        self._executor_factory = executor_factory
+        self._executor = None
+        self.quiet = quiet
+        self.log = logging.getLogger(f"pipeline.{stage.name}")
+
+    # ------------------------------------------------------------------ inputs
+    def upstream_dir(self, stage: str) -> Path:
+        """Folder of a fresh upstream stage's outputs."""
+        if stage not in self.upstream:
+            raise StageError(f"stage {self.stage.name!r} did not declare {stage!r} as upstream")
+        return self.upstream[stage]
+
+    # ------------------------------------------------------------------ outputs
+    def path(self, name: str) -> Path:
+        """Path of an output file inside the stage's (staging) folder; subfolders are created."""
+        p = self.out_dir / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def write_json(self, name: str, value) -> Path:
+        """Write a JSON output."""
+        p = self.path(name)
+        write_json_atomic(p, value)
+        return p
+
+    def write_text(self, name: str, text: str) -> Path:
+        """Write a text output."""
+        p = self.path(name)
+        write_text_atomic(p, text)
+        return p
+
+    def write_csv(self, name: str, header: list[str], rows: Iterable[Iterable]) -> Path:
+        """Write a CSV output (floats with full precision)."""
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(header)
+        for row in rows:
+            w.writerow([repr(float(v)) if isinstance(v, float) else v for v in row])
+        return self.write_text(name, buf.getvalue())
+
+    # ------------------------------------------------------------------ parallel work
+    @property
+    def executor(self):
+        """The project's executor (created on first use)."""
+        if self._executor is None:
+            self._executor = self._executor_factory()
+        return self._executor
+
+    def map(self, fn: Callable, items: Iterable, desc: str) -> list:
+        """fn(item) for every item through the executor, in order, with a progress bar."""
+        return map_with_progress(self.executor, fn, items, f"{self.stage.name}: {desc}", self.quiet)
+
+    def close(self) -> None:
+        """Shut the executor down."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+
+@dataclass
+class StageState:
+    """Whether a stage is fresh, stale or missing, and why."""
+
+    name: str
+    state: str  # "fresh" | "stale" | "missing"
+    reasons: list[str] = field(default_factory=list)
+    key: str = ""
+    manifest: dict | None = None
+
+
+class Runner:
+    """Computes keys, reports status and runs stages of one project."""
+
+    def __init__(self, project: Project, stages: list[Stage], quiet: bool = False):
+        self.project = project
+        self.stages = stages
+        self.by_name = {s.name: s for s in stages}
+        self.quiet = quiet
+        self.hasher = FileHasher(project.hash_cache_path())
+
+    # ------------------------------------------------------------------ keys and status
+    def _components(self, stage: Stage, keys: dict[str, str]) -> dict:
+        conf = self.project.stage_conf(stage.name, stage.config)
+        files = stage.inputs(self.project, conf)
+        inputs = {}
+        for name, p in sorted(files.items()):
+            if not Path(p).is_file():
+                raise InputError(f"input {name!r} of stage {stage.name!r} not found", p)
+            inputs[name] = self.hasher(Path(p))
+        return {"stage": stage.name, "version": stage.version, "config": config_to_dict(conf),
+                "inputs": inputs, "upstream": {u: keys[u] for u in stage.upstream}}
+
+    def keys(self) -> dict[str, tuple[str, dict]]:
+        """(key, components) of every stage, in order."""
+        keys: dict[str, str] = {}
+        out = {}
+        for s in self.stages:
+            comp = self._components(s, keys)
+            keys[s.name] = sha256_json(comp)
+            out[s.name] = (keys[s.name], comp)
+        return out
+
+    def _read_manifest(self, stage: str) -> dict | None:
+        p = self.project.stage_dir(stage) / MANIFEST
+        if not p.is_file():
+            return None
+        try:
+            return json.loads(p.read_text())
+        except (json.JSONDecodeError, OSError):
+            return None
+
+    def state(self, stage: Stage, key: str, comp: dict, states: dict[str, StageState]) -> StageState:
+        """The state of one stage given its freshly computed key."""
+        m = self._read_manifest(stage.name)
+        if m is None:
+            return StageState(stage.name, "missing", ["never run (no manifest)"], key)
+        reasons = []
+        for name, info in m.get("outputs", {}).items():
+            p = self.project.stage_dir(stage.name) / name
+            if not p.is_file():
+                reasons.append(f"output {name} is missing")
+            elif p.stat().st_size != info["size"]:
+                reasons.append(f"output {name} was modified")
+        if m.get("key") != key:
+            old = m.get("components", {})
+            if old.get("version") != comp["version"]:
+                reasons.append(f"stage version {old.get('version')} -> {comp['version']}")
+            oc, nc = old.get("config", {}), comp["config"]
+            for k in sorted(set(oc) | set(nc)):
+                if oc.get(k) != nc.get(k):
+                    reasons.append(f"option {k}: {oc.get(k)!r} -> {nc.get(k)!r}")
+            oi, ni = old.get("inputs", {}), comp["inputs"]
+            for k in sorted(set(oi) | set(ni)):
+                if k not in oi:
+                    reasons.append(f"new input {k}")
+                elif k not in ni:
+                    reasons.append(f"input {k} removed")
+                elif oi[k] != ni[k]:
+                    reasons.append(f"input {k} changed")
+            ou, nu = old.get("upstream", {}), comp["upstream"]
+            for k in sorted(set(ou) | set(nu)):
+                if ou.get(k) != nu.get(k):
+                    reasons.append(f"upstream {k} changed")
+            if not reasons:
+                reasons.append("key changed")
+        for u in stage.upstream:
+            if states[u].state != "fresh":
+                reasons.append(f"upstream {u} is {states[u].state}")
+        return StageState(stage.name, "fresh" if not reasons else "stale", reasons, key, m)
+
+    def status(self) -> list[StageState]:
+        """State of every stage, in order."""
+        states: dict[str, StageState] = {}
+        for name, (key, comp) in self.keys().items():
+            states[name] = self.state(self.by_name[name], key, comp, states)
+        return list(states.values())
+
+    # ------------------------------------------------------------------ running
+    def _cleanup_leftovers(self) -> None:
+        if not self.project.work_dir.is_dir():
+            return
+        for p in self.project.work_dir.iterdir():
+            if p.is_dir() and p.name.startswith(".") and (".partial-" in p.name or ".old-" in p.name):
+                shutil.rmtree(p, ignore_errors=True)
+
+    def _ensure_work_dir(self) -> None:
+        wd = self.project.work_dir
+        if wd.exists() and any(wd.iterdir()) and not (wd / WORK_MARKER).exists():
+            raise InputError(f"work_dir {wd} exists and was not made by this pipeline; choose an empty or new "
+                             f"folder in [project] work_dir", self.project.path)
+        wd.mkdir(parents=True, exist_ok=True)
+        (wd / WORK_MARKER).touch()
+
+    def select(self, from_stage: str | None, only: str | None) -> list[str]:
+        """Names of the stages a run considers."""
+        names = [s.name for s in self.stages]
+        for n in (from_stage, only):
+            if n is not None and n not in names:
+                raise InputError(f"unknown stage {n!r}; stages: {', '.join(names)}")
+        if only:
+            return [only]
+        if from_stage:
+            return names[names.index(from_stage):]
+        return names
+
+    def run(self, from_stage: str | None = None, only: str | None = None, force: bool = False) -> list[dict]:
+        """Run the selected stages whose key changed or whose outputs are missing; return one record each."""
+        selected = self.select(from_stage, only)
+        forced = set(selected) if (force or from_stage) else set()
+        keyed = self.keys()
+        states: dict[str, StageState] = {}
+        records = []
+        for s in self.stages:  # validate before anything is written: a broken project writes nothing
+            if s.name in selected and s.validate is not None:
+                s.validate(self.project, self.project.stage_conf(s.name, s.config))
+        self._ensure_work_dir()
+        self._cleanup_leftovers()
+        try:
+            for s in self.stages:
+                key, comp = keyed[s.name]
+                st = self.state(s, key, comp, states)
+                if s.name not in selected:
+                    states[s.name] = st
+                    continue
+                for u in s.upstream:
+                    if states[u].state != "fresh":
+                        raise PipelineError(f"stage {s.name!r} needs {u!r}, which is {states[u].state}; run "
+                                            f"without --only, or run {u!r} first")
+                if st.state == "fresh" and s.name not in forced:
+                    log.info("%-18s reused (key %s)", s.name, key[:12])
+                    records.append({"stage": s.name, "ran": False, "seconds": 0.0})
+                    states[s.name] = st
+                    continue
+                why = "forced" if s.name in forced and st.state == "fresh" else "; ".join(st.reasons)
+                log.info("%-18s running (%s)", s.name, why)
+                seconds = self._execute(s, key, comp)
+                log.info("%-18s done in %.1f s", s.name, seconds)
+                records.append({"stage": s.name, "ran": True, "seconds": seconds})
+                states[s.name] = StageState(s.name, "fresh", [], key, self._read_manifest(s.name))
+        finally:
+            self.hasher.save()
+        return records
+
+    def _execute(self, stage: Stage, key: str, comp: dict) -> float:
+        project = self.project
+        token = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        staging = project.staging_dir(stage.name, token)
+        staging.mkdir(parents=True)
+        conf = project.stage_conf(stage.name, stage.config)
+        upstream = {u: project.stage_dir(u) for u in stage.upstream}
+        ex = project.executor
+        ctx = StageContext(project, stage, conf, staging, upstream,
+                           lambda: make_executor(ex.kind, ex.workers, ex.address), self.quiet)
+        t0 = time.time()
+        try:
+            summary = stage.run(ctx) or {}
+            write_json_atomic(staging / SUMMARY, summary)
+            delay = float(os.environ.get("FILMTRI_DEBUG_SLOW_COMMIT_S", "0") or 0)
+            if delay > 0:  # test hook: widens the window between outputs and manifest for the kill test
+                time.sleep(delay)
+            outputs = {}
+            for p in sorted(staging.rglob("*")):
+                if p.is_file():
+                    rel = p.relative_to(staging).as_posix()
+                    outputs[rel] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
+            seconds = time.time() - t0
+            manifest = {"stage": stage.name, "key": key, "components": comp, "outputs": outputs,
+                        "started_unix": t0, "seconds": round(seconds, 3)}
+            write_json_atomic(staging / MANIFEST, manifest)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        finally:
+            ctx.close()
+        final = project.stage_dir(stage.name)
+        retired = project.retired_dir(stage.name, token)
+        if final.exists():
+            os.replace(final, retired)
+        os.replace(staging, final)
+        shutil.rmtree(retired, ignore_errors=True)
+        return seconds
+
+    # ------------------------------------------------------------------ cleaning
+    def clean(self, stage: str | None = None) -> list[Path]:
+        """Delete one stage's outputs, or the whole work folder; returns what was removed."""
+        wd = self.project.work_dir
+        if not wd.exists():
+            return []
+        if not (wd / WORK_MARKER).exists():
+            raise InputError(f"{wd} was not made by this pipeline; not deleting it", self.project.path)
+        if stage is None:
+            shutil.rmtree(wd)
+            return [wd]
+        if stage not in self.by_name:
+            raise InputError(f"unknown stage {stage!r}; stages: {', '.join(self.by_name)}")
+        d = self.project.stage_dir(stage)
+        if d.exists():
+            shutil.rmtree(d)
+            return [d]
+        return []

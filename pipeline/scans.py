@@ -1,0 +1,63 @@
+"""Scan files: probing their size and reading windows with rasterio (the whole scan is never read here)."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+
+def probe_scan(path: Path) -> dict:
+    """Size, type and readability of a scan from its header; status 'ok' or the reason it cannot be used."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    info = {"path": Path(path), "width": 0, "height": 0, "bands": 0, "dtype": "", "status": "ok"}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(path) as ds:
+                info.update(width=ds.width, height=ds.height, bands=ds.count, dtype=ds.dtypes[0])
+                # read one small window at the far corner: a truncated file fails here, not later
+                w = min(16, ds.width)
+                h = min(16, ds.height)
+                ds.read(1, window=((ds.height - h, ds.height), (ds.width - w, ds.width)))
+    except (RasterioIOError, OSError, ValueError) as e:
+        info["status"] = f"unreadable: {str(e).splitlines()[0][:200]}"
+    return info
+
+
+class WindowReader:
+    """`reader(row0, col0, height, width)` -> band-1 array of that window (zero-padded outside the scan)."""
+
+    def __init__(self, path: Path):
+        import rasterio
+
+        self.path = Path(path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self._ds = rasterio.open(self.path)
+        self.shape = (self._ds.height, self._ds.width)
+
+    def __call__(self, row0: int, col0: int, height: int, width: int) -> np.ndarray:
+        from rasterio.windows import Window
+
+        return self._ds.read(1, window=Window(col0, row0, width, height), boundless=True, fill_value=0)
+
+    def overview(self, factor: int) -> np.ndarray:
+        """The scan decimated by an integer factor (rasterio resamples while reading: bounded memory)."""
+        from rasterio.enums import Resampling
+
+        h, w = self.shape
+        return self._ds.read(1, out_shape=(max(1, h // factor), max(1, w // factor)), resampling=Resampling.average)
+
+    def close(self) -> None:
+        """Close the file."""
+        self._ds.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,19 @@
+"""The registered stages, in pipeline order. Only stages that really exist are listed."""
+
+from __future__ import annotations
+
+from ..runner import Stage
+from . import import_stage
+
+ORDER = ("import", "inner_orientation", "matching", "adjustment", "dg", "orthophoto", "report")
+
+
+def registered() -> list[Stage]:
+    """Every stage that exists, in pipeline order."""
+    stages = [import_stage.STAGE]
+    return sorted(stages, key=lambda s: ORDER.index(s.name))
+
+
+def stage_configs() -> dict[str, type]:
+    """Config class of each registered stage, by name (the project file's stage tables)."""
+    return {s.name: s.config for s in registered()}

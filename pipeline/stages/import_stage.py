@@ -1,0 +1,113 @@
+"""Stage `import`: validate every input of the project and write it normalised for the later stages
+(internal units: m, mm, rad; a local object frame; one table per kind)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from adjustment.rotation import AngleConvention
+
+from ..config import config_to_dict, option
+from ..errors import InputError
+from ..normalized import write_normalized
+from ..project import Project
+from ..readers import (read_camera, read_film_points, read_gcps, read_image_points_px, read_manual_fiducials,
+                       read_pos)
+from ..runner import Stage, StageContext
+from ..scans import probe_scan
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImportConf:
+    """Options of the import stage."""
+
+    pos_angles: AngleConvention = option(AngleConvention.PHI_OMEGA_KAPPA,
+                                         "order of the POS attitude angles: phi_omega_kappa (seed eq. 2) or "
+                                         "omega_phi_kappa")
+    default_sigma_xyz_m: float = option(0.10, "GNSS antenna sigma (m) where pos.csv gives none")
+    default_sigma_angle_deg: float = option(0.01, "IMU attitude sigma (deg) where pos.csv gives none")
+    default_sigma_px: float = option(0.5, "sigma (scan px) of manual image measurements that give none")
+    default_sigma_um: float = option(6.0, "sigma (um) of film-mm image measurements that give none")
+
+    def validate(self) -> None:
+        for k in ("default_sigma_xyz_m", "default_sigma_angle_deg", "default_sigma_px", "default_sigma_um"):
+            if getattr(self, k) <= 0:
+                raise ValueError(f"{k} must be positive")
+
+
+def _inputs(project: Project, conf: ImportConf) -> dict[str, Path]:
+    return project.inputs.files()
+
+
+def read_project_inputs(project: Project, conf: ImportConf) -> dict:
+    """Read and cross-check every input in memory; raises InputError naming the file and line."""
+    cam = read_camera(project.inputs.camera)
+    scans = {}
+    for p in project.inputs.scans:
+        image = p.stem
+        if image in scans:
+            raise InputError(f"two scans have the image id {image!r} ({scans[image]['path'].name}, {p.name}); "
+                             f"image ids are the file names without suffix and must be unique", p)
+        scans[image] = probe_scan(p)
+    pos = read_pos(project.inputs.pos) if project.inputs.pos else None
+    gcps = read_gcps(project.inputs.gcps) if project.inputs.gcps else None
+    img_px = read_image_points_px(project.inputs.image_points, conf.default_sigma_px) \
+        if project.inputs.image_points else None
+    film = read_film_points(project.inputs.film_points, conf.default_sigma_um) if project.inputs.film_points else None
+    fids = read_manual_fiducials(project.inputs.fiducials, cam.camera.fiducial_ids) \
+        if project.inputs.fiducials else None
+    if pos is not None and pos.angle_kind == "roll_pitch_heading":
+        raise InputError("roll/pitch/heading attitudes need the navigation-frame conversion, which this version "
+                         "does not have yet; give phi/omega/kappa in the project CRS", pos.path, 1)
+    if pos is not None and pos.position_kind == "geodetic":
+        raise InputError("geodetic POS positions (lat/lon/h) need the reference-frame conversion, which this "
+                         "version does not have yet; give x_m, y_m, z_m in the project CRS", pos.path, 1)
+
+    # the image list: the scans when there are any, else every image that has POS or measurements
+    if scans:
+        images = list(scans)
+    else:
+        images = list(dict.fromkeys((pos.image_ids if pos else []) + (film.image_ids if film else [])))
+    known = set(images)
+    if pos is not None:
+        pos_images = set(pos.image_ids)
+        for i, im in enumerate(pos.image_ids):
+            if im not in known:
+                raise InputError(f"image {im!r} has POS but no scan; add the scan or remove the row", pos.path,
+                                 pos.lines[i])
+        missing = [im for im in images if im not in pos_images]
+        if missing:
+            raise InputError(f"image {missing[0]!r} has no POS row ({len(missing)} image(s) without POS); add "
+                             f"the rows or remove the pos file to adjust without POS", pos.path)
+    for table in (img_px, film, fids):
+        if table is None:
+            continue
+        for i, im in enumerate(table.image_ids):
+            if im not in known:
+                raise InputError(f"unknown image {im!r}; images are {', '.join(images[:4])}"
+                                 f"{', ...' if len(images) > 4 else ''}", table.path, table.lines[i])
+    if img_px is not None:
+        for i, (im, xy) in enumerate(zip(img_px.image_ids, img_px.xy)):
+            if im in scans:
+                h, w = scans[im]["height"], scans[im]["width"]
+                if not (-0.5 <= xy[0] <= w - 0.5 and -0.5 <= xy[1] <= h - 0.5):
+                    raise InputError(f"({xy[0]:.1f}, {xy[1]:.1f}) px lies outside scan {im!r} ({w} x {h} px)",
+                                     img_px.path, img_px.lines[i])
+    return {"camera": cam, "scans": scans, "images": images, "pos": pos, "gcps": gcps, "image_points": img_px,
+            "film_points": film, "fiducials": fids}
+
+
+def run(ctx: StageContext) -> dict:
+    """Validate and normalise the project's inputs."""
+    data = read_project_inputs(ctx.project, ctx.conf)
+    summary = write_normalized(ctx, data, ctx.conf)
+    summary["config"] = config_to_dict(ctx.conf)
+    return summary
+
+
+STAGE = Stage(name="import", config=ImportConf, upstream=(), run=run, inputs=_inputs, version="1",
+              description="validate and normalise the project's inputs",
+              validate=lambda project, conf: (read_project_inputs(project, conf), None)[1])
