@@ -56,7 +56,7 @@ def radial_k_from_table(radius_mm, distortion_um) -> tuple[float, float, float]:
     s = max(float(np.abs(r).max()), 1.0)
     a = np.stack([(r / s) ** 3, (r / s) ** 5, (r / s) ** 7], axis=1)
     coef, *_ = np.linalg.lstsq(a, dr, rcond=None)
-    return float(coef[0] / s**2), float(coef[1] / s**4), float(coef[2] / s**6)
+    return float(coef[0] / s**3), float(coef[1] / s**5), float(coef[2] / s**7)
 
 
 def camera_from_object(xyz_m: np.ndarray, center_m: np.ndarray, R: np.ndarray) -> np.ndarray:
