@@ -34,6 +34,8 @@ def detect_strips(time_s, xy_m, heading_rad=None, max_gap_s: float | None = None
         raise StripError(f"{source}: positions must be an (n, 2) array of x, y in metres, got shape {xy.shape}")
     xy = xy[:, :2]
     n = xy.shape[0]
+    if n == 0:
+        raise StripError(f"{source}: no exposures")
     if not np.all(np.isfinite(xy)):
         raise StripError(f"{source}: positions contain empty or non-numeric values")
     if time_s is None:

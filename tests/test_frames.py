@@ -208,10 +208,23 @@ def test_grid_local_angle_round_trip(frame):
         back = frame.grid_from_local_angles(lat, lon, *loc, conv)
         for a, b in zip(back, (phi, omega, kappa)):
             assert np.abs(np.angle(np.exp(1j * (a - b)))).max() < RAD
-        # the local kappa differs from the grid kappa by about the convergence at the camera
+        # a level camera's kappa turns by minus the grid convergence at the camera plus the azimuth turn of
+        # the tangent frames, (lon - lon0) sin(lat0) (2 to 3e-2 and up to 4e-3 rad here)
         g = frame.meridian_convergence_rad(lat, lon)
-        dk = np.angle(np.exp(1j * (loc[2] - kappa)))
-        assert np.abs(dk + g).max() < 0.02  # kappa_local ~ kappa_grid - convergence (+ small tilt terms)
+        level = frame.local_from_grid_angles(lat, lon, 0 * phi, 0 * omega, kappa, conv)
+        dk = np.angle(np.exp(1j * (level[2] - kappa)))
+        expected = -g + (lon - frame.lon0_rad) * np.sin(frame.lat0_rad)
+        assert np.abs(dk - expected).max() < 1e-4
+        assert np.abs(dk + g).max() > 3e-3  # the tangent-frame term matters at the block edges
+
+
+def test_local_frame_from_geodetic_block_across_the_antimeridian():
+    lat = np.radians([-16.9, -17.1, -17.0])
+    lon = np.radians([179.9, -179.9, 179.95])
+    f = LocalFrame.from_geodetic_block("EPSG:4326", lat, lon)
+    assert abs(abs(math.degrees(f.lon0_rad)) - 180.0) < 1e-9 and abs(math.degrees(f.lat0_rad) + 17.0) < 1e-9
+    xyz = f.local_from_geodetic(lat, lon, np.zeros(3))
+    assert np.abs(xyz[:, 0]).max() < 11_000  # +/-0.1 deg of longitude, not 360 deg
 
 
 # ------------------------------------------------------------------------------------------------ navigation
@@ -468,5 +481,7 @@ def test_detect_strips_errors():
         detect_strips(t, xy, source="pos.csv column time_s")
     with pytest.raises(StripError, match="exceeds 2 pi"):
         detect_strips(None, xy, heading_rad=np.full(len(xy), 270.0))
+    with pytest.raises(StripError, match="no exposures"):
+        detect_strips([], np.zeros((0, 2)))
     with pytest.raises(StripError, match="differ in length"):
         strip_reference_times([1, 1, 2], [0.0, 1.0])
