@@ -15,6 +15,7 @@ import pytest
 
 from adjustment.frames import (
     BODY_FROM_CAMERA_AERIAL,
+    ENU_FROM_NED,
     AngleUnitError,
     AreaOfUseError,
     FrameError,
@@ -30,7 +31,7 @@ from adjustment.frames import (
     navigation_from_rotation,
     rotation_ned_from_body,
 )
-from adjustment.rotation import AngleConvention, rotation_from_angles
+from adjustment.rotation import AngleConvention, angles_from_rotation, rotation_from_angles
 from adjustment.strips import StripError, detect_strips, strip_reference_times
 
 MM = 1e-3
@@ -285,10 +286,8 @@ def test_navigation_and_grid_attitudes_agree(frame):
     roll, pitch, heading = 0.01, -0.02, 2.0
     R_nav = frame.local_rotation_from_navigation(lat, lon, roll, pitch, heading)
     # the same camera in the grid frame: ENU at the camera from NED, then grid from ENU
-    from adjustment.frames import ENU_FROM_NED
     R_enu = ENU_FROM_NED @ rotation_ned_from_body(roll, pitch, heading) @ BODY_FROM_CAMERA_AERIAL
     R_grid = frame.rotation_enu_from_grid(lat, lon).T @ R_enu
-    from adjustment.rotation import angles_from_rotation
     loc = frame.local_from_grid_angles(lat, lon, *angles_from_rotation(R_grid, "phi_omega_kappa"))
     assert np.abs(rotation_from_angles(*loc) - R_nav).max() < 1e-12
 
