@@ -18,19 +18,6 @@ from adjustment.camera import Camera
 from adjustment.rotation import AngleConvention
 
 
-def _strips_from_time_gaps(time_s: np.ndarray) -> np.ndarray:
-    """Strip numbers (0-based, in time order) cut where the exposure interval exceeds 3 x the median."""
-    order = np.argsort(time_s)
-    dt = np.diff(time_s[order])
-    strip_sorted = np.zeros(len(time_s), int)
-    if dt.size:
-        gap = dt > 3.0 * max(float(np.median(dt)), 1e-9)
-        strip_sorted[1:] = np.cumsum(gap)
-    out = np.empty(len(time_s), int)
-    out[order] = strip_sorted
-    return out
-
-
 def write_normalized(ctx, data: dict, conf) -> dict:
     """Write the normalised inputs into the stage folder; return the stage summary."""
     cam_file = data["camera"]
@@ -38,18 +25,12 @@ def write_normalized(ctx, data: dict, conf) -> dict:
     images: list[str] = data["images"]
     pos, gcps = data["pos"], data["gcps"]
 
-    # local frame origin: rounded centre of the POS positions, else of the GCPs, else zero
-    if pos is not None:
-        centre = pos.position.mean(axis=0)
-    elif gcps is not None:
-        centre = gcps.xyz.mean(axis=0)
-    else:
-        centre = np.zeros(3)
-    origin = np.array([np.round(centre[0], -2), np.round(centre[1], -2), 0.0])
-    frame = {"kind": "projected_offset", "crs": ctx.project.crs, "origin_m": origin.tolist(),
-             "angles": conf.pos_angles.value,
-             "note": "local = project CRS minus origin; no earth-curvature or map-scale correction"}
+    conversion, local_xyz = data["conversion"], data["local"]
+    frame = {**conversion.description, "angles": conf.pos_angles.value}
     ctx.write_json("frame.json", frame)
+    if conversion.geoid.kind == "grid":
+        np.savez_compressed(ctx.path("geoid.npz"), grid_m=conversion.geoid.grid_m,
+                            affine=np.asarray(conversion.geoid.affine), name=conversion.geoid.name)
     ctx.write_json("camera.json", {
         "name": cam.name, "kind": cam_file.kind, "focal_mm": cam.focal_mm, "pp_mm": list(cam.pp_mm),
         "ppa_mm": list(cam_file.ppa_mm), "radial_k": list(cam.radial_k), "decentering_p": list(cam.decentering_p),
@@ -62,17 +43,18 @@ def write_normalized(ctx, data: dict, conf) -> dict:
     strip_of = {}
     time_of = {}
     if pos is not None:
-        strips = pos.strip if pos.strip is not None else _strips_from_time_gaps(pos.time_s)
+        strips = data["strips"]
         sig_xyz = pos.sigma_xyz_m if pos.sigma_xyz_m is not None else np.full((len(pos.image_ids), 3),
                                                                               conf.default_sigma_xyz_m)
         sig_ang = pos.sigma_angle_rad if pos.sigma_angle_rad is not None else np.full(
             (len(pos.image_ids), 3), np.deg2rad(conf.default_sigma_angle_deg))
-        local = pos.position - origin
+        local = local_xyz["pos_xyz"]
+        angles = local_xyz["pos_angles"]
         rows = []
         for i, im in enumerate(pos.image_ids):
             strip_of[im], time_of[im] = int(strips[i]), float(pos.time_s[i])
             rows.append([im, float(pos.time_s[i]), int(strips[i]), *map(float, local[i]),
-                         *map(float, pos.angles_rad[i]), *map(float, sig_xyz[i]), *map(float, sig_ang[i])])
+                         *map(float, angles[i]), *map(float, sig_xyz[i]), *map(float, sig_ang[i])])
         ctx.write_csv("pos.csv", ["image", "time_s", "strip", "x_m", "y_m", "z_m", "phi_rad", "omega_rad",
                                   "kappa_rad", "sigma_x_m", "sigma_y_m", "sigma_z_m", "sigma_phi_rad",
                                   "sigma_omega_rad", "sigma_kappa_rad"], rows)
@@ -82,7 +64,7 @@ def write_normalized(ctx, data: dict, conf) -> dict:
                     scans.get(im, {}).get("height", 0), scans.get(im, {}).get("status", "no scan"),
                     time_of.get(im, ""), strip_of.get(im, "")] for im in images])
     if gcps is not None:
-        local = gcps.xyz - origin
+        local = local_xyz["gcp_xyz"]
         ctx.write_csv("gcps.csv", ["id", "x_m", "y_m", "z_m", "sigma_x_m", "sigma_y_m", "sigma_z_m", "role"],
                       [[pid, *map(float, local[i]), *map(float, gcps.sigma_xyz_m[i]),
                         "check" if gcps.is_check[i] else "control"] for i, pid in enumerate(gcps.ids)])
@@ -106,7 +88,8 @@ def write_normalized(ctx, data: dict, conf) -> dict:
         "n_images": len(images), "n_scans": len(scans), "unreadable_scans": bad_scans,
         "n_pos": 0 if pos is None else len(pos.image_ids),
         "n_strips": len(set(strip_of.values())) if strip_of else 0,
-        "strips_from": None if pos is None else ("file" if pos.strip is not None else "time gaps"),
+        "strips": data["strip_report"],
+        "geoid": conversion.geoid.description,
         "n_control": 0 if gcps is None else int((~gcps.is_check).sum()),
         "n_check": 0 if gcps is None else int(gcps.is_check.sum()),
         "n_film_observations": 0 if data["film_points"] is None else len(data["film_points"].point_ids),

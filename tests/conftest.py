@@ -90,7 +90,12 @@ film_points = "observations_film.csv"
 
 [executor]
 kind = "serial"
-{extra}""")
+{extra}
+[import]
+# simulated in a flat map plane: the naive frame is the exact one for this block
+local_frame = "projected"
+gcp_heights = "ellipsoidal"
+""")
     return folder / "project.toml"
 
 

@@ -76,7 +76,7 @@ def test_option_change_reruns_and_status_says_why(sim_project):
     assert main(["-q", "run", str(sim_project)]) == 0
     code, out, _ = run_cli("status", str(sim_project))
     assert code == 0 and "import" in out and "fresh" in out
-    text = sim_project.read_text() + "\n[import]\ndefault_sigma_px = 0.7\n"
+    text = sim_project.read_text() + "default_sigma_px = 0.7\n"
     sim_project.write_text(text)
     code, out, _ = run_cli("status", str(sim_project))
     assert "stale" in out and "default_sigma_px: 0.5 -> 0.7" in out
@@ -153,7 +153,7 @@ def test_unknown_key_in_project(sim_project):
 
 
 def test_unknown_stage_option(sim_project):
-    sim_project.write_text(sim_project.read_text() + "\n[import]\ndefault_sigma_pix = 1.0\n")
+    sim_project.write_text(sim_project.read_text() + "default_sigma_pix = 1.0\n")
     _assert_fails(sim_project, "unknown option 'default_sigma_pix'", "default_sigma_px")
 
 

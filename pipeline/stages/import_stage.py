@@ -17,7 +17,9 @@ from ..project import Project
 from ..readers import (read_camera, read_film_points, read_gcps, read_image_points_px, read_manual_fiducials,
                        read_pos)
 from ..runner import Stage, StageContext
+from ..localframe import convert_inputs
 from ..scans import probe_scan
+from adjustment.strips import detect_strips
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -31,8 +33,21 @@ class ImportConf:
     default_sigma_angle_deg: float = option(0.01, "IMU attitude sigma (deg) where pos.csv gives none")
     default_sigma_px: float = option(0.5, "sigma (scan px) of manual image measurements that give none")
     default_sigma_um: float = option(6.0, "sigma (um) of film-mm image measurements that give none")
+    local_frame: str = option("topocentric", "computation frame: topocentric (ENU at the block centre, no map "
+                                             "distortion or earth curvature) or projected (the naive map plane)")
+    gcp_heights: str = option("orthometric", "heights in gcps.csv: orthometric (needs a geoid) or ellipsoidal")
+    pos_heights: str = option("ellipsoidal", "GNSS heights in pos.csv: ellipsoidal or orthometric")
+    geoid_undulation_m: float | None = option(None, "a constant geoid undulation N (m), h = H + N; or give "
+                                                    "[inputs] geoid, a GeoTIFF grid")
+    strip_max_turn_deg: float = option(20.0, "automatic strips (no strip column): a course change above this "
+                                             "starts a new strip")
 
     def validate(self) -> None:
+        if self.local_frame not in ("topocentric", "projected"):
+            raise ValueError(f"local_frame must be 'topocentric' or 'projected', got {self.local_frame!r}")
+        for k in ("gcp_heights", "pos_heights"):
+            if getattr(self, k) not in ("orthometric", "ellipsoidal"):
+                raise ValueError(f"{k} must be 'orthometric' or 'ellipsoidal', got {getattr(self, k)!r}")
         for k in ("default_sigma_xyz_m", "default_sigma_angle_deg", "default_sigma_px", "default_sigma_um"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"{k} must be positive")
@@ -59,12 +74,6 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
     film = read_film_points(project.inputs.film_points, conf.default_sigma_um) if project.inputs.film_points else None
     fids = read_manual_fiducials(project.inputs.fiducials, cam.camera.fiducial_ids) \
         if project.inputs.fiducials else None
-    if pos is not None and pos.angle_kind == "roll_pitch_heading":
-        raise InputError("roll/pitch/heading attitudes need the navigation-frame conversion, which this version "
-                         "does not have yet; give phi/omega/kappa in the project CRS", pos.path, 1)
-    if pos is not None and pos.position_kind == "geodetic":
-        raise InputError("geodetic POS positions (lat/lon/h) need the reference-frame conversion, which this "
-                         "version does not have yet; give x_m, y_m, z_m in the project CRS", pos.path, 1)
 
     # the image list: the scans when there are any, else every image that has POS or measurements
     if scans:
@@ -96,7 +105,22 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
                 if not (-0.5 <= xy[0] <= w - 0.5 and -0.5 <= xy[1] <= h - 0.5):
                     raise InputError(f"({xy[0]:.1f}, {xy[1]:.1f}) px lies outside scan {im!r} ({w} x {h} px)",
                                      img_px.path, img_px.lines[i])
-    return {"camera": cam, "scans": scans, "images": images, "pos": pos, "gcps": gcps, "image_points": img_px,
+    conversion, local = convert_inputs(project.crs, conf, pos, gcps, project.inputs.geoid)
+    strips, strip_report = None, None
+    if pos is not None:
+        if pos.strip is not None:
+            strips = pos.strip
+            strip_report = {"from": "file"}
+        else:
+            try:
+                strips, strip_report = detect_strips(pos.time_s, local["pos_xyz"][:, :2],
+                                                     max_turn_deg=conf.strip_max_turn_deg, source=str(pos.path))
+            except ValueError as e:
+                raise InputError(f"cannot find the strips automatically ({e}); add a strip column", pos.path) \
+                    from None
+            strip_report = {"from": "time gaps and course changes", **strip_report}
+    return {"conversion": conversion, "local": local, "strips": strips, "strip_report": strip_report,
+            "camera": cam, "scans": scans, "images": images, "pos": pos, "gcps": gcps, "image_points": img_px,
             "film_points": film, "fiducials": fids}
 
 
