@@ -295,11 +295,15 @@ def make_texture(extent_m: tuple[float, float, float, float], texel_m: float,
             for side, grey in ((3.0 * p.target_m, 25.0), (p.target_m, 245.0)):
                 cv2.fillPoly(img, [_pts(c + 0.5 * side / t * square)], grey, cv2.LINE_8, _SHIFT)
 
-    # --- fine grain: uniform noise with the requested standard deviation -------------------------------
-    np.copyto(tmp, np.frombuffer(rng.bytes(rows * cols), np.uint8).reshape(rows, cols), casting="unsafe")
-    tmp -= np.float32(127.5)
-    tmp *= np.float32(p.grain_dn / 73.9)  # the standard deviation of uniform 0..255 is 73.9
-    img += tmp
+    # --- fine grain: uniform noise on a grid of 2 texels, interpolated (so that a scan pixel, which may
+    # cover more than a texel off-nadir, does not alias it into noise), scaled to grain_dn -------------
+    g_r, g_c = rows // 2 + 2, cols // 2 + 2
+    grain = np.frombuffer(rng.bytes(g_r * g_c), np.uint8).reshape(g_r, g_c).astype(np.float32)
+    grain -= np.float32(127.5)
+    # uniform 0..255 has a standard deviation of 73.9; bilinear interpolation by 2 keeps about 0.66 of it
+    grain *= np.float32(p.grain_dn / (73.9 * 0.66))
+    img += cv2.resize(grain, (g_c * 2, g_r * 2), interpolation=cv2.INTER_LINEAR)[1:rows + 1, 1:cols + 1]
+    del grain
     del tmp
     np.clip(img, 0, 255, out=img)
     return GroundTexture(image=img.astype(np.uint8), x0_m=x0, y0_m=y0, texel_m=t)
