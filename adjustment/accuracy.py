@@ -1,0 +1,101 @@
+"""Accuracy of the adjustment: theoretical accuracy of points from Qxx through the Schur complement
+(seed eqs. 9-10) and practical accuracy at check points (seed eq. 11, Table 2)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .solver import Factor, Normals, Reduced, selected_inverse
+
+
+def _pairs_within(group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All ordered pairs (a, b), a and b indices into ``group``, with group[a] == group[b] (a == b included)."""
+    group = np.asarray(group, int)
+    n = group.size
+    if n == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    order = np.argsort(group, kind="stable")
+    g = group[order]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    counts = np.diff(np.r_[starts, n])
+    size = np.repeat(counts, counts)  # group size of each sorted element
+    a = np.repeat(np.arange(n), size)
+    first = np.repeat(np.repeat(starts, counts), size)
+    offs = np.arange(a.size) - np.repeat(np.cumsum(size) - size, size)
+    return order[a], order[first + offs]
+
+
+def _point_terms(obs_pt, Nep, Pinv):
+    Yb = Nep @ Pinv[obs_pt]
+    pa, pb = _pairs_within(obs_pt)
+    return Yb, pa, pb
+
+
+def point_covariances(ne: Normals, red: Reduced, fac: Factor, chk: tuple[np.ndarray, Normals] | None,
+                      dense_limit: int = 6000):
+    """Cofactor blocks (3 x 3) of every unknown point, Q_pp = N_pp^-1 + Z^T Q_rr Z with Z = N_rp N_pp^-1,
+    without inverting the full normal matrix; likewise for check points whose rays stayed out of the
+    adjustment (their normals in ``chk``). Also returns the EO cofactor blocks and Q_gg of the globals."""
+    n_img = ne.n_img
+    cols = ne.pg_cols
+    sets = [(ne.obs_img, ne.obs_pt, ne.Nep, red.Pinv, red.PgY, ne.n_pt)]
+    if chk is not None:
+        pts, cne = chk
+        Pinv_c = np.linalg.inv(cne.Npp)
+        PgY_c = Pinv_c @ cne.Npg if cols.size else np.zeros((pts.size, 3, 0))
+        sets.append((cne.obs_img, cne.obs_pt, cne.Nep, Pinv_c, PgY_c, pts.size))
+    terms = []
+    keys = []
+    for oi, op, Nep, Pinv, PgY, n in sets:
+        Yb, pa, pb = _point_terms(op, Nep, Pinv)
+        terms.append((Yb, pa, pb))
+        keys.append(oi[pa] * n_img + oi[pb])
+    allkeys = np.concatenate(keys)
+    uniq, inv = np.unique(allkeys, return_inverse=True)
+    Qee_u, eo_diag, Qeg, Qgg = selected_inverse(fac, red.S, n_img, uniq // n_img, uniq % n_img,
+                                                dense_limit=dense_limit)
+    out = []
+    start = 0
+    for (oi, op, Nep, Pinv, PgY, n), (Yb, pa, pb) in zip(sets, terms):
+        q = Qee_u[inv[start:start + pa.size]]
+        start += pa.size
+        contrib = Yb[pa].transpose(0, 2, 1) @ q @ Yb[pb]
+        Q = Pinv.copy()
+        np.add.at(Q, op[pa], contrib)
+        if cols.size:
+            cross = Yb.transpose(0, 2, 1) @ Qeg[oi][:, :, cols] @ PgY[op].transpose(0, 2, 1)
+            np.add.at(Q, op, cross + np.transpose(cross, (0, 2, 1)))
+            Q += PgY @ Qgg[np.ix_(cols, cols)] @ PgY.transpose(0, 2, 1)
+        out.append(Q)
+    chk_out = (chk[0], out[1]) if chk is not None else None
+    return out[0], chk_out, eo_diag, Qgg
+
+
+def theoretical_accuracy(sigma_xyz_m: np.ndarray) -> dict:
+    """Block theoretical accuracy (seed eq. 10) from per-point sigmas (n, 3) m: x, y, xy, z (None if empty)."""
+    s = np.asarray(sigma_xyz_m, float).reshape(-1, 3)
+    s = s[np.all(np.isfinite(s), axis=1)]
+    if s.shape[0] == 0:
+        return {"x": None, "y": None, "xy": None, "z": None}
+    m2 = np.mean(s**2, axis=0)
+    return {"x": float(np.sqrt(m2[0])), "y": float(np.sqrt(m2[1])), "xy": float(np.sqrt(m2[0] + m2[1])),
+            "z": float(np.sqrt(m2[2]))}
+
+
+def check_statistics(delta_m: np.ndarray) -> dict:
+    """Practical accuracy at check points (seed eq. 11) and the signed maximal residuals (seed Table 2)."""
+    d = np.asarray(delta_m, float).reshape(-1, 3)
+    d = d[np.all(np.isfinite(d), axis=1)]
+    out: dict = {"n": int(d.shape[0])}
+    if d.shape[0] == 0:
+        for k in ("x", "y", "xy", "z"):
+            out[f"rmse_{k}_m"] = None
+            out[f"max_{k}_m"] = None
+        return out
+    ms = np.mean(d**2, axis=0)
+    out["rmse_x_m"], out["rmse_y_m"], out["rmse_z_m"] = (float(np.sqrt(v)) for v in ms)
+    out["rmse_xy_m"] = float(np.sqrt(ms[0] + ms[1]))
+    for k, c in (("x", 0), ("y", 1), ("z", 2)):
+        out[f"max_{k}_m"] = float(d[np.argmax(np.abs(d[:, c])), c])
+    out["max_xy_m"] = float(np.hypot(d[:, 0], d[:, 1]).max())
+    return out

@@ -1,0 +1,711 @@
+"""POS-supported self-calibrating bundle block adjustment (seed section 2): `adjust(block, options)`.
+
+Observations: image coordinates in the film frame (mm) through the collinearity equations (seed eq. 1, with
+interior corrections, the camera's distortion and selectable APs, eq. 6), GNSS antenna positions
+(eqs. 3, 7), IMU attitudes (eqs. 4-5, 8), control points and virtual observations of the APs and of any
+POS parameter given an a-priori sigma. Unknowns: six EO elements per image, the object points (eliminated
+by a Schur complement) and the free global parameters. Gauss-Newton with Levenberg-Marquardt damping as
+fallback; rank defects are diagnosed (`adjustment.diagnosis`); accuracy per seed eqs. (9)-(11).
+Pure maths: arrays and dataclasses in and out, no file I/O.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .accuracy import check_statistics, point_covariances, theoretical_accuracy
+from .additional import ap_set
+from .block import Block
+from .diagnosis import REMEDY, describe, geometric_confounding, global_schur, null_space_drops
+from .errors import AdjustmentInputError, ConvergenceError, RankDefectError
+from .intersection import intersect_points, resect_vertical
+from .jacobians import gnss_model, image_model, imu_model, wrap_angle
+from .options import AdjustmentOptions, CheckRays, ControlPlan, GcpMode, OnRankDefect, PosMode
+from .parameters import GlobalLayout, build_layout
+from .posmodel import Grouping, PosGroups, apply_pos_calibration, eo_from_pos, pos_groups
+from .rotation import AngleConvention, angles_from_rotation, rotation_derivatives, rotation_from_angles
+from .solver import Factor, ImageBlocks, RowBlocks, assemble, back_substitute, reduce, selected_inverse
+
+__all__ = ["AdjustmentOptions", "AdjustmentResult", "adjust", "select_control"]
+
+
+# ----------------------------------------------------------------------------------------------- results
+@dataclass
+class AdjustmentResult:
+    """Everything the adjustment estimated, with sigmas, residuals and accuracy figures (SI units in names)."""
+
+    options: AdjustmentOptions
+    convention: AngleConvention
+    image_ids: list[str]
+    point_ids: list[str]
+    centers_m: np.ndarray  # (n_images, 3) perspective centres
+    angles_rad: np.ndarray  # (n_images, 3) (phi, omega, kappa) in `convention`
+    sigma_centers_m: np.ndarray  # (n_images, 3)
+    sigma_angles_rad: np.ndarray  # (n_images, 3)
+    eo_covariance: np.ndarray  # (n_images, 6, 6) (X_S, Y_S, Z_S, phi, omega, kappa)
+    points_m: np.ndarray  # (n_points, 3); check points intersected afterwards; NaN when undetermined
+    sigma_points_m: np.ndarray  # (n_points, 3); 0 for fixed control, NaN when not computed
+    point_status: np.ndarray  # (n_points,) "tie", "control", "fixed", "check", "undetermined"
+    global_names: list[str]
+    global_values: np.ndarray
+    global_sigmas: np.ndarray  # 0 for parameters that are not estimated
+    global_status: list[str]  # estimated / known / merged / dropped
+    global_correlation: np.ndarray  # (n_free, n_free) among the estimated globals
+    global_free_names: list[str]
+    v_image_mm: np.ndarray  # (n_obs, 2) adjusted - observed film coordinates; NaN for unused observations
+    v_gnss_m: np.ndarray  # (n_pos, 3) adjusted - observed antenna positions (NaN without GNSS)
+    v_imu_rad: np.ndarray  # (n_pos, 3)
+    v_gcp_m: np.ndarray  # (n_ground, 3) adjusted - surveyed for the control points used (NaN otherwise)
+    control_ids: list[str]
+    check_ids: list[str]
+    check_delta_m: np.ndarray  # (n_check, 3) adjusted - surveyed
+    check_sigma_m: np.ndarray  # (n_check, 3) theoretical sigma of the adjusted check points
+    check_survey_sigma_m: np.ndarray  # (n_check, 3)
+    sigma0: float  # a-posteriori sigma of unit weight (dimensionless)
+    sigma_ref_um: float  # a-priori image sigma of unit weight (median of the image sigmas)
+    n_observations: int
+    n_unknowns: int
+    iterations: int
+    converged: bool
+    log: list[dict] = field(default_factory=list)
+    diagnosis: list[dict] = field(default_factory=list)
+    timing_s: dict = field(default_factory=dict)
+
+    @property
+    def redundancy(self) -> int:
+        return self.n_observations - self.n_unknowns
+
+    def parameter(self, name: str) -> tuple[float, float]:
+        """(value, sigma) of a global parameter by name."""
+        i = self.global_names.index(name)
+        return float(self.global_values[i]), float(self.global_sigmas[i])
+
+    def summary(self) -> dict:
+        """JSON-serialisable figures: sigma0 (um), sizes, check-point RMSE and maxima (seed eq. 11, Table 2),
+        theoretical accuracy (seed eqs. 9-10) and the POS systematic parameters with sigmas."""
+        chk = check_statistics(self.check_delta_m)
+        th = theoretical_accuracy(self.sigma_points_m[self.point_status == "tie"])
+        thc = theoretical_accuracy(self.check_sigma_m)
+        exp = theoretical_accuracy(np.sqrt(self.check_sigma_m**2 + self.check_survey_sigma_m**2))
+        out = {
+            "sigma0": float(self.sigma0),
+            "sigma0_um": float(self.sigma0 * self.sigma_ref_um),
+            "iterations": int(self.iterations),
+            "converged": bool(self.converged),
+            "n_images": len(self.image_ids),
+            "n_points": int(np.sum(self.point_status == "tie")),
+            "n_control": len(self.control_ids),
+            "n_observations": int(self.n_observations),
+            "n_unknowns": int(self.n_unknowns),
+            "redundancy": int(self.redundancy),
+            "n_check": int(chk["n"]),
+        }
+        for k in ("x", "y", "xy", "z"):
+            out[f"check_rmse_{k}_m"] = chk[f"rmse_{k}_m"]
+        for k in ("x", "y", "xy", "z"):
+            out[f"check_max_{k}_m"] = chk[f"max_{k}_m"]
+        for k in ("x", "y", "xy", "z"):
+            out[f"theoretical_{k}_m"] = th[k]
+        for k in ("x", "y", "xy", "z"):
+            out[f"check_theoretical_{k}_m"] = thc[k]
+        for k in ("x", "y", "xy", "z"):
+            out[f"check_expected_{k}_m"] = exp[k]
+        pos = {}
+        for i, n in enumerate(self.global_names):
+            pos[n] = {"value": float(self.global_values[i]), "sigma": float(self.global_sigmas[i]),
+                      "status": self.global_status[i]}
+        out["parameters"] = pos
+        out["diagnosis"] = [{k: v for k, v in d.items()} for d in self.diagnosis]
+        out["log"] = [{k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in e.items()}
+                      for e in self.log]
+        out["timing_s"] = {k: float(v) for k, v in self.timing_s.items()}
+        return out
+
+
+# ----------------------------------------------------------------------------------------------- control
+def select_control(block: Block, plan: ControlPlan | str, centers_m: np.ndarray) -> np.ndarray:
+    """Mask over block.ground rows of the points used as control under a plan (seed Table 2).
+
+    The candidates are the ground points not marked as check; "corners4" / "diagonal2" / "centre1" take the
+    candidates nearest the corners (SW and NE for the diagonal) / the centre of the bounding box of the
+    projection centres; the other candidates become check points.
+    """
+    plan = ControlPlan(plan)
+    g = block.ground
+    cand = ~np.asarray(g.is_check, bool)
+    mask = np.zeros(len(cand), bool)
+    if plan == ControlPlan.ALL:
+        return cand
+    if plan == ControlPlan.NONE or not cand.any():
+        return mask
+    c = np.asarray(centers_m, float)[:, :2]
+    c = c[np.all(np.isfinite(c), axis=1)]
+    (x0, y0), (x1, y1) = c.min(axis=0), c.max(axis=0)
+    targets = {ControlPlan.CORNERS4: [(x0, y1), (x1, y1), (x0, y0), (x1, y0)],
+               ControlPlan.DIAGONAL2: [(x0, y0), (x1, y1)],
+               ControlPlan.CENTRE1: [(0.5 * (x0 + x1), 0.5 * (y0 + y1))]}[plan]
+    idx = np.flatnonzero(cand)
+    xy = np.asarray(g.xyz_m, float)[idx, :2]
+    for t in targets:
+        d = np.hypot(xy[:, 0] - t[0], xy[:, 1] - t[1])
+        d[mask[idx]] = np.inf
+        mask[idx[int(np.argmin(d))]] = True
+    return mask
+
+
+# ----------------------------------------------------------------------------------------------- problem
+@dataclass
+class _Problem:
+    """The fixed structure of one adjustment (indices, weights, observations)."""
+
+    camera: object
+    conv: AngleConvention
+    pos_conv: AngleConvention
+    aps: object
+    layout: GlobalLayout
+    n_img: int
+    # image observations used in the adjustment
+    obs_rows: np.ndarray  # rows of block.observations
+    obs_img: np.ndarray
+    obs_unknown: np.ndarray  # unknown-point index, -1 for fixed control
+    obs_fixed_xyz: np.ndarray  # (n, 3) coordinates of fixed points (NaN otherwise)
+    obs_xy: np.ndarray
+    obs_w: np.ndarray
+    unknown_points: np.ndarray  # block point index of every unknown point
+    # POS
+    gnss_rows: np.ndarray
+    imu_rows: np.ndarray
+    pos_img: np.ndarray  # image of every POS row
+    gnss_obs: np.ndarray
+    gnss_w: np.ndarray
+    imu_obs: np.ndarray
+    imu_w: np.ndarray
+    groups: dict  # kind -> PosGroups
+    # control
+    gcp_unknown: np.ndarray  # unknown-point index of weighted control points
+    gcp_xyz: np.ndarray
+    gcp_w: np.ndarray
+
+
+@dataclass
+class _State:
+    C: np.ndarray
+    ang: np.ndarray
+    X: np.ndarray  # (n_unknown, 3)
+    g: np.ndarray  # all globals
+
+
+def _group_values(state_g: np.ndarray, idx: np.ndarray, groups: PosGroups | None, rows: np.ndarray):
+    if groups is None or groups.n == 0 or idx.size == 0:
+        return np.zeros((rows.size, 3))
+    return state_g[idx][groups.index[rows]]
+
+
+def _linearize(P: _Problem, s: _State, want_blocks: bool = True):
+    """Residuals (observed - computed) and Jacobian blocks of every observation group at state s."""
+    L = P.layout
+    fpos = L.free_position()
+    n_gf = L.n_free
+    R = rotation_from_angles(*s.ang.T, conv=P.conv)
+    dR = rotation_derivatives(*s.ang.T, conv=P.conv)
+    # image observations
+    ii = P.obs_img
+    X = np.where(P.obs_unknown[:, None] >= 0, s.X[np.maximum(P.obs_unknown, 0)], P.obs_fixed_xyz)
+    ap = s.g[L.ap_idx] if L.ap_idx.size else np.zeros(0)
+    interior = s.g[L.interior_idx] if L.interior_idx is not None else np.zeros(3)
+    J = image_model(P.camera, P.aps, ap, interior, s.C[ii], R[ii], tuple(d[ii] for d in dR), X)
+    l_img = P.obs_xy - J.xy_film_mm
+    img_cols_all = []
+    img_jac = []
+    if L.interior_idx is not None:
+        img_cols_all.append(L.interior_idx)
+        img_jac.append(J.interior)
+    if L.ap_idx.size:
+        img_cols_all.append(L.ap_idx)
+        img_jac.append(J.ap)
+    if img_cols_all:
+        cols_all = np.concatenate(img_cols_all)
+        jg = np.concatenate(img_jac, axis=2)
+        keep = fpos[cols_all] >= 0
+        jg, cols = jg[:, :, keep], fpos[cols_all][keep]
+    else:
+        jg, cols = np.zeros((len(ii), 2, 0)), np.zeros(0, int)
+    image = ImageBlocks(ii, P.obs_unknown, P.obs_w, l_img, J.eo, J.point, jg, cols)
+    rows = []
+    out = {"image": l_img}
+    # GNSS
+    if P.gnss_rows.size:
+        r = P.gnss_rows
+        im = P.pos_img[r]
+        gs, gd = P.groups.get("gnss_shift"), P.groups.get("gnss_drift")
+        lever = s.g[L.lever_idx]
+        G = gnss_model(s.C[im], R[im], tuple(d[im] for d in dR), lever,
+                       _group_values(s.g, L.gnss_shift_idx, gs, r), _group_values(s.g, L.gnss_drift_idx, gd, r),
+                       gd.dt_s[r] if gd is not None and gd.n else np.zeros(r.size))
+        l = P.gnss_obs - G.pred
+        jglob = np.zeros((r.size, 3, n_gf))
+        _place(jglob, fpos[L.lever_idx][None, :].repeat(r.size, 0), G.system)
+        if gs is not None and gs.n:
+            _place(jglob, fpos[L.gnss_shift_idx][gs.index[r]], G.shift)
+        if gd is not None and gd.n:
+            _place(jglob, fpos[L.gnss_drift_idx][gd.index[r]], G.drift)
+        rows.append(RowBlocks(im, P.gnss_w, l, G.eo, jglob))
+        out["gnss"] = l
+    if P.imu_rows.size:
+        r = P.imu_rows
+        im = P.pos_img[r]
+        gs, gd = P.groups.get("imu_shift"), P.groups.get("imu_drift")
+        M = imu_model(R[im], tuple(d[im] for d in dR), s.g[L.bore_idx], P.pos_conv,
+                      _group_values(s.g, L.imu_shift_idx, gs, r), _group_values(s.g, L.imu_drift_idx, gd, r),
+                      gd.dt_s[r] if gd is not None and gd.n else np.zeros(r.size))
+        l = wrap_angle(P.imu_obs - M.pred)
+        jglob = np.zeros((r.size, 3, n_gf))
+        _place(jglob, fpos[L.bore_idx][None, :].repeat(r.size, 0), M.system)
+        if gs is not None and gs.n:
+            _place(jglob, fpos[L.imu_shift_idx][gs.index[r]], M.shift)
+        if gd is not None and gd.n:
+            _place(jglob, fpos[L.imu_drift_idx][gd.index[r]], M.drift)
+        rows.append(RowBlocks(im, P.imu_w, l, M.eo, jglob))
+        out["imu"] = l
+    gcp_l = P.gcp_xyz - s.X[P.gcp_unknown] if P.gcp_unknown.size else np.zeros((0, 3))
+    out["gcp"] = gcp_l
+    prior = np.flatnonzero(L.free & np.isfinite(L.prior_sigma))
+    prior_l = L.prior_value[prior] - s.g[prior]
+    ne = assemble(P.n_img, len(P.unknown_points), n_gf, image, rows, P.gcp_unknown, P.gcp_w, gcp_l,
+                  fpos[prior], 1.0 / L.prior_sigma[prior] ** 2, prior_l)
+    return ne, out, J
+
+
+def _place(jglob: np.ndarray, cols: np.ndarray, blocks: np.ndarray) -> None:
+    """jglob[r, :, cols[r, c]] = blocks[r, :, c] for the free columns (cols >= 0)."""
+    for c in range(cols.shape[1]):
+        ok = cols[:, c] >= 0
+        if ok.any():
+            jglob[np.flatnonzero(ok), :, cols[ok, c]] = blocks[ok, :, c]
+
+
+def _count_observations(P: _Problem) -> int:
+    L = P.layout
+    return int(2 * P.obs_rows.size + 3 * P.gnss_rows.size + 3 * P.imu_rows.size + 3 * P.gcp_unknown.size
+               + np.sum(L.free & np.isfinite(L.prior_sigma)))
+
+
+def _apply_step(P: _Problem, s: _State, dr: np.ndarray, dp: np.ndarray) -> _State:
+    n = P.n_img
+    de = dr[: 6 * n].reshape(n, 6)
+    g = s.g.copy()
+    g[P.layout.free] += dr[6 * n:]
+    return _State(s.C + de[:, :3], s.ang + de[:, 3:], s.X + dp, g)
+
+
+# ----------------------------------------------------------------------------------------------- adjust
+def adjust(block: Block, options: AdjustmentOptions | None = None) -> AdjustmentResult:
+    """POS-supported self-calibrating bundle block adjustment of a block (seed section 2, eqs. 1-11)."""
+    t_start = time.perf_counter()
+    options = options or AdjustmentOptions()
+    _check_block(block)
+    conv = AngleConvention(options.angle_convention or block.convention)
+    cam = block.camera
+    n_img = len(block.image_ids)
+    n_pts = len(block.point_ids)
+    obs = block.observations
+    aps = ap_set(options.additional_parameters, cam.format_mm)
+    diagnosis: list[dict] = []
+
+    # POS: observations (corrected in the calibrated mode) and the lever arm / boresight they assume
+    use_pos = block.pos is not None and options.pos_mode != PosMode.NONE and (options.use_gnss or
+                                                                              options.use_imu)
+    pos = block.pos
+    if options.pos_mode == PosMode.CALIBRATED and pos is not None:
+        cal = options.pos_calibration
+        pos = apply_pos_calibration(pos, cal)
+        lever0, bore0 = np.asarray(cal.lever_arm_m, float), np.asarray(cal.boresight_rad, float)
+    else:
+        lever0, bore0 = np.asarray(options.lever_arm_m, float), np.asarray(options.boresight_rad, float)
+    pos_conv = AngleConvention(pos.convention) if pos is not None else conv
+
+    # approximate exterior orientation: given, else from the POS (direct georeferencing), else resection
+    C0, A0 = _approximate_eo(block, conv, pos, lever0, bore0, cam)
+    R0 = rotation_from_angles(*A0.T, conv=conv)
+
+    # control plan and the role of every point
+    g = block.ground
+    gi = np.asarray(g.point_index, int)
+    ctrl_mask = select_control(block, options.control_plan, C0) if len(gi) else np.zeros(0, bool)
+    status = np.full(n_pts, "tie", dtype=object)
+    sig_g = np.array(g.sigma_xyz_m, float) if len(gi) else np.zeros((0, 3))
+    if options.gcp_sigma_xy_m is not None:
+        sig_g[:, :2] = options.gcp_sigma_xy_m
+    if options.gcp_sigma_z_m is not None:
+        sig_g[:, 2] = options.gcp_sigma_z_m
+    for k, p in enumerate(gi):
+        if ctrl_mask[k]:
+            fixed = options.gcp_mode == GcpMode.FIXED or np.any(sig_g[k] <= 0)
+            status[p] = "fixed" if fixed else "control"
+        else:
+            status[p] = "check"
+    ground_xyz = np.full((n_pts, 3), np.nan)
+    ground_xyz[gi] = np.asarray(g.xyz_m, float)
+
+    # image observations: weights, and which enter the adjustment
+    sigma_mm = (np.full(len(obs), options.image_sigma_um * 1e-3) if options.image_sigma_um is not None
+                else np.asarray(obs.sigma_mm, float))
+    oi, op = np.asarray(obs.image_index, int), np.asarray(obs.point_index, int)
+    xy = np.asarray(obs.xy_film_mm, float)
+    as_tie = status.copy()
+    if options.check_rays == CheckRays.TIE:
+        as_tie[as_tie == "check"] = "tie"
+    # approximate points: given, else ground coordinates for control, else intersection
+    if block.approx_points_m is not None:
+        X0 = np.array(block.approx_points_m, float)
+    else:
+        X0, _ = intersect_points(oi, op, xy, sigma_mm, n_pts, C0, A0, conv, cam)
+    ctrl_pts = (status == "control") | (status == "fixed")
+    X0[ctrl_pts] = ground_xyz[ctrl_pts]
+    rays = np.bincount(op, minlength=n_pts)
+    undetermined = (as_tie == "tie") & ((rays < 2) | ~np.all(np.isfinite(X0), axis=1))
+    status[undetermined & (status == "tie")] = "undetermined"
+    as_tie[undetermined] = "undetermined"
+    enters = np.isin(as_tie[op], ["tie", "control", "fixed"])
+    unknown = np.flatnonzero(np.isin(as_tie, ["tie", "control"]))
+    unk_pos = -np.ones(n_pts, int)
+    unk_pos[unknown] = np.arange(unknown.size)
+    rows = np.flatnonzero(enters)
+    no_obs = np.setdiff1d(np.arange(n_img), oi[rows])
+    if use_pos:
+        no_obs = np.setdiff1d(no_obs, np.asarray(pos.image_index, int))
+    if no_obs.size:
+        raise AdjustmentInputError(f"image {block.image_ids[no_obs[0]]!r} ({no_obs.size} image(s)) has neither "
+                                   f"image measurements nor POS; remove it or measure tie points in it")
+    if undetermined.any():
+        diagnosis.append({"parameters": [f"{int(undetermined.sum())} object point(s)"], "kind": "points",
+                          "action": "left out", "reason": "fewer than two rays or a degenerate intersection",
+                          "remedy": "measure them in more images"})
+
+    # POS rows, groups and weights
+    groups: dict[str, PosGroups] = {}
+    empty = np.zeros(0, int)
+    if use_pos:
+        m = len(pos.image_index)
+        gn = np.arange(m) if options.use_gnss else empty
+        im_rows = np.arange(m) if options.use_imu else empty
+        uncal = options.pos_mode == PosMode.UNCALIBRATED
+        if options.use_gnss:
+            groups["gnss_shift"] = pos_groups(pos, options.gnss_shift if uncal else Grouping.NONE)
+            groups["gnss_drift"] = pos_groups(pos, options.gnss_drift if uncal else Grouping.NONE)
+        if options.use_imu:
+            groups["imu_shift"] = pos_groups(pos, options.imu_shift if uncal else Grouping.NONE)
+            groups["imu_drift"] = pos_groups(pos, options.imu_drift if uncal else Grouping.NONE)
+        sx = (np.full((m, 3), options.gnss_sigma_m) if options.gnss_sigma_m is not None
+              else np.asarray(pos.sigma_xyz_m, float))
+        sa = (np.full((m, 3), options.imu_sigma_rad) if options.imu_sigma_rad is not None
+              else np.asarray(pos.sigma_angles_rad, float))
+        pos_img = np.asarray(pos.image_index, int)
+        gnss_obs, imu_obs = np.asarray(pos.antenna_xyz_m, float), np.asarray(pos.angles_rad, float)
+    else:
+        uncal = False
+        gn = im_rows = empty
+        sx = sa = np.ones((0, 3))
+        pos_img = empty
+        gnss_obs = imu_obs = np.zeros((0, 3))
+    layout = build_layout(
+        aps, "interior" in options.additional_parameters, options.interior_sigma_um, options.ap_sigma_um,
+        lever0, options.estimate_lever_arm and uncal, options.lever_arm_sigma_m, bore0,
+        options.estimate_boresight and uncal, options.boresight_sigma_rad,
+        (groups["gnss_shift"], groups["gnss_drift"]) if "gnss_shift" in groups else None,
+        (groups["imu_shift"], groups["imu_drift"]) if "imu_shift" in groups else None,
+        {"gnss_shift": options.gnss_shift_sigma_m, "gnss_drift": options.gnss_drift_sigma_m_s,
+         "imu_shift": options.imu_shift_sigma_rad, "imu_drift": options.imu_drift_sigma_rad_s})
+    for kind, pi, sig in (("gnss", gn, sx), ("imu", im_rows, sa)):
+        if pi.size and not np.all(sig[pi] > 0):
+            raise AdjustmentInputError(f"the {kind.upper()} sigmas must be positive; set "
+                                       f"AdjustmentOptions.{kind}_sigma_* or fix the POS table")
+    # geometric confounding (fixed or merged by rule)
+    diagnosis += geometric_confounding(layout, R0, pos_img, groups.get("gnss_shift") if gn.size else None,
+                                       groups.get("imu_shift") if im_rows.size else None,
+                                       options.nadir_tilt_deg)
+
+    gcp_sel = gi[[status[p] == "control" for p in gi]] if len(gi) else empty
+    gk = np.array([np.flatnonzero(gi == p)[0] for p in gcp_sel], int)
+    P = _Problem(
+        camera=cam, conv=conv, pos_conv=pos_conv, aps=aps, layout=layout, n_img=n_img,
+        obs_rows=rows, obs_img=oi[rows], obs_unknown=unk_pos[op[rows]],
+        obs_fixed_xyz=np.where((status[op[rows]] == "fixed")[:, None], ground_xyz[op[rows]], np.nan),
+        obs_xy=xy[rows], obs_w=1.0 / sigma_mm[rows] ** 2, unknown_points=unknown,
+        gnss_rows=gn, imu_rows=im_rows, pos_img=pos_img,
+        gnss_obs=gnss_obs[gn], gnss_w=1.0 / sx[gn] ** 2, imu_obs=imu_obs[im_rows], imu_w=1.0 / sa[im_rows] ** 2,
+        groups=groups, gcp_unknown=unk_pos[gcp_sel], gcp_xyz=ground_xyz[gcp_sel],
+        gcp_w=1.0 / sig_g[gk] ** 2 if gk.size else np.zeros((0, 3)))
+    state = _State(C0.copy(), A0.copy(), X0[unknown].copy(), layout.value.copy())
+    t_setup = time.perf_counter()
+
+    # rank-defect diagnosis at the approximate values
+    ne, res, _ = _linearize(P, state)
+    diagnosis += _diagnose(P, ne, options)
+    ne, res, _ = _linearize(P, state)
+
+    # Gauss-Newton with Levenberg-Marquardt fallback
+    log: list[dict] = []
+    n_obs = _count_observations(P)
+    n_unk = 6 * n_img + 3 * unknown.size + layout.n_free
+    redundancy = n_obs - n_unk
+    if redundancy <= 0:
+        raise RankDefectError(f"the block has {n_obs} observations for {n_unk} unknowns (redundancy "
+                              f"{redundancy}); add tie points, control or POS")
+    lam = 0.0
+    converged = False
+    it = 0
+    for it in range(1, options.max_iterations + 1):
+        while True:
+            red = reduce(ne, lam)
+            fac = Factor(red.S)
+            dr = fac.solve(red.rhs)
+            dp = back_substitute(ne, red, dr)
+            trial = _apply_step(P, state, dr, dp)
+            ne_t, res_t, _ = _linearize(P, trial)
+            de, dpd, dgd = ne.diagonal()
+            ratio = max(_max_ratio(dr[: 6 * n_img], de.ravel()), _max_ratio(dp.ravel(), dpd.ravel()),
+                        _max_ratio(dr[6 * n_img:], dgd))
+            if ne_t.cost <= ne.cost * (1 + 1e-10) or ratio < options.tolerance_sigma:
+                break
+            lam = 1e-4 if lam == 0 else lam * 10.0
+            if lam > 1e8:
+                raise ConvergenceError(f"the adjustment diverged: no step reduces the weighted residuals "
+                                       f"(sigma0 {np.sqrt(ne.cost / redundancy):.3g}); check the approximate "
+                                       f"values and gross errors in the observations")
+        step_e = dr[: 6 * n_img].reshape(n_img, 6)
+        log.append({"iteration": it, "sigma0": float(np.sqrt(ne_t.cost / redundancy)),
+                    "max_correction_sigma": float(ratio),
+                    "max_d_center_m": float(np.abs(step_e[:, :3]).max()),
+                    "max_d_angle_rad": float(np.abs(step_e[:, 3:]).max()),
+                    "max_d_point_m": float(np.abs(dp).max()) if dp.size else 0.0,
+                    "damping": float(lam)})
+        state, ne, res = trial, ne_t, res_t
+        lam = 0.0 if lam <= 1e-3 else lam / 10.0
+        if ratio < options.tolerance_sigma:
+            converged = True
+            break
+    if not converged:
+        raise ConvergenceError(f"no convergence in {options.max_iterations} iterations (last max correction "
+                               f"{log[-1]['max_correction_sigma']:.3g} sigma, sigma0 {log[-1]['sigma0']:.4g}); "
+                               f"raise max_iterations or check for gross errors")
+    t_solve = time.perf_counter()
+    sigma0 = float(np.sqrt(ne.cost / redundancy))
+    s2 = sigma0**2 if options.posterior_scaling else 1.0
+    result = _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2,
+                      sigma_mm, n_obs, n_unk, it, converged, log, diagnosis)
+    t_end = time.perf_counter()
+    result.timing_s = {"setup": t_setup - t_start, "iterations": t_solve - t_setup,
+                       "covariance": t_end - t_solve, "total": t_end - t_start}
+    return result
+
+
+def _max_ratio(step: np.ndarray, diag: np.ndarray) -> float:
+    """max |step| * sqrt(N_ii): the largest correction in units of its conditional sigma."""
+    if step.size == 0:
+        return 0.0
+    return float(np.max(np.abs(step) * np.sqrt(np.maximum(diag, 0.0))))
+
+
+def _check_block(block: Block) -> None:
+    obs = block.observations
+    n = len(obs)
+    n_img, n_pts = len(block.image_ids), len(block.point_ids)
+    for name, arr, shape in (("image_index", obs.image_index, (n,)), ("point_index", obs.point_index, (n,)),
+                             ("xy_film_mm", obs.xy_film_mm, (n, 2)), ("sigma_mm", obs.sigma_mm, (n,))):
+        if np.shape(arr) != shape:
+            raise AdjustmentInputError(f"Block.observations.{name} has shape {np.shape(arr)}, expected {shape}")
+    if n == 0:
+        raise AdjustmentInputError("the block has no image observations; measure tie points first")
+    if np.min(obs.image_index) < 0 or np.max(obs.image_index) >= n_img:
+        raise AdjustmentInputError(f"Block.observations.image_index must lie in 0..{n_img - 1}")
+    if np.min(obs.point_index) < 0 or np.max(obs.point_index) >= n_pts:
+        raise AdjustmentInputError(f"Block.observations.point_index must lie in 0..{n_pts - 1}")
+    if not np.all(np.asarray(obs.sigma_mm) > 0):
+        raise AdjustmentInputError("Block.observations.sigma_mm must be positive (mm); set image_sigma_um")
+    if not np.all(np.isfinite(obs.xy_film_mm)):
+        raise AdjustmentInputError("Block.observations.xy_film_mm has NaN/inf entries; remove those rows")
+    g = block.ground
+    k = len(g.point_index)
+    for name, arr, shape in (("xyz_m", g.xyz_m, (k, 3)), ("sigma_xyz_m", g.sigma_xyz_m, (k, 3)),
+                             ("is_check", g.is_check, (k,))):
+        if np.shape(arr) != shape:
+            raise AdjustmentInputError(f"Block.ground.{name} has shape {np.shape(arr)}, expected {shape}")
+    if k and len(np.unique(g.point_index)) != k:
+        raise AdjustmentInputError("Block.ground lists a point twice; keep one row per surveyed point")
+
+
+def _approximate_eo(block: Block, conv: AngleConvention, pos, lever0, bore0, cam):
+    n_img = len(block.image_ids)
+    if block.approx_centers_m is not None and block.approx_angles_rad is not None:
+        C0 = np.array(block.approx_centers_m, float)
+        A0 = np.array(block.approx_angles_rad, float)
+        if AngleConvention(block.convention) != conv:
+            A0 = np.stack(angles_from_rotation(rotation_from_angles(*A0.T, conv=block.convention), conv=conv), -1)
+        if C0.shape != (n_img, 3) or A0.shape != (n_img, 3):
+            raise AdjustmentInputError(f"Block.approx_centers_m / approx_angles_rad need shape ({n_img}, 3)")
+        return C0, A0
+    C0 = np.full((n_img, 3), np.nan)
+    A0 = np.full((n_img, 3), np.nan)
+    if pos is not None:
+        C0, A0, _ = eo_from_pos(pos, n_img, lever0, bore0, conv)
+    missing = np.flatnonzero(~np.all(np.isfinite(C0), axis=1))
+    if missing.size:
+        # spatial resection from the surveyed points (control and check) measured in the image
+        g = block.ground
+        obs = block.observations
+        where = {int(p): k for k, p in enumerate(g.point_index)}
+        for i in missing:
+            sel = np.flatnonzero((np.asarray(obs.image_index) == i) &
+                                 np.isin(obs.point_index, list(where)))
+            if sel.size < 3:
+                raise AdjustmentInputError(
+                    f"image {block.image_ids[i]!r} has no approximate orientation: it has no POS and only "
+                    f"{sel.size} surveyed point(s) for a resection; give Block.approx_centers_m / "
+                    f"approx_angles_rad (e.g. a DG solution) or measure 3+ surveyed points in it")
+            xyz = np.asarray(g.xyz_m, float)[[where[int(p)] for p in obs.point_index[sel]]]
+            C0[i], A0[i] = resect_vertical(obs.xy_film_mm[sel], xyz, cam, conv)
+    return C0, A0
+
+
+def _diagnose(P: _Problem, ne, options: AdjustmentOptions) -> list[dict]:
+    """Numerical rank-defect diagnosis of the global parameters; drops (fixes) or raises per the options."""
+    L = P.layout
+    if L.n_free == 0:
+        global_schur(reduce(ne).S, P.n_img)  # raises on an EO datum defect
+        return []
+    red = reduce(ne)
+    G, _ = global_schur(red.S, P.n_img)
+    free_idx = np.flatnonzero(L.free)
+    drops = null_space_drops(G, np.diag(red.S[6 * P.n_img:, 6 * P.n_img:].toarray()), options.rank_tolerance)
+    out = []
+    for sel, ev in drops:
+        idx = free_idx[sel]
+        names = [L.names[i] for i in idx]
+        kinds = sorted({L.kinds[i] for i in idx}, key=list(REMEDY).index)
+        remedy = "; ".join(f"{k}: {REMEDY[k]}" for k in kinds)
+        reason = ("not determined by the observations (no observation is sensitive to it once the "
+                  "orientations are free)" if ev == 0.0 else
+                  f"not determined by the observations: the groups {', '.join(kinds)} and the block's "
+                  f"orientation can change together without changing any residual (eigenvalue {ev:.1e})")
+        msg = f"rank defect in {describe(names)}: {reason}; remedy: {remedy}"
+        if options.on_rank_defect == OnRankDefect.RAISE:
+            raise RankDefectError(msg)
+        L.fix(idx, "dropped")
+        out.append({"parameters": names, "kind": "observations", "action": "fixed at its approximate value",
+                    "reason": reason, "remedy": remedy, "message": msg})
+    return out
+
+
+def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2, sigma_mm,
+             n_obs, n_unk, iterations, converged, log, diagnosis) -> AdjustmentResult:
+    L = P.layout
+    n_img, n_pts = P.n_img, len(block.point_ids)
+    obs = block.observations
+    ap = state.g[L.ap_idx] if L.ap_idx.size else np.zeros(0)
+    interior = state.g[L.interior_idx] if L.interior_idx is not None else np.zeros(3)
+    points = np.full((n_pts, 3), np.nan)
+    points[P.unknown_points] = state.X
+    fixed = status == "fixed"
+    points[fixed] = ground_xyz[fixed]
+    # check points: intersected from the adjusted orientations (their rays never entered the estimation)
+    chk = np.flatnonzero(status == "check")
+    oi, op = np.asarray(obs.image_index, int), np.asarray(obs.point_index, int)
+    chk_rows = np.flatnonzero(np.isin(op, chk)) if options.check_rays == CheckRays.INTERSECT else np.zeros(0, int)
+    if chk_rows.size:
+        Xc, rays_c = intersect_points(oi[chk_rows], op[chk_rows], obs.xy_film_mm[chk_rows], sigma_mm[chk_rows],
+                                      n_pts, state.C, state.ang, P.conv, P.camera, P.aps, ap, interior)
+        points[chk] = Xc[chk]
+    # residuals (adjusted - observed)
+    v_img = np.full((len(obs), 2), np.nan)
+    v_img[P.obs_rows] = -res["image"]
+    m = len(block.pos.image_index) if block.pos is not None else 0
+    v_gnss = np.full((m, 3), np.nan)
+    v_imu = np.full((m, 3), np.nan)
+    if "gnss" in res:
+        v_gnss[P.gnss_rows] = -res["gnss"]
+    if "imu" in res:
+        v_imu[P.imu_rows] = -res["imu"]
+    gi = np.asarray(block.ground.point_index, int)
+    v_gcp = np.full((len(gi), 3), np.nan)
+    used = ctrl_mask.copy() if len(gi) else np.zeros(0, bool)
+    if len(gi):
+        v_gcp[used] = points[gi[used]] - ground_xyz[gi[used]]
+    # covariances
+    sig_pts = np.full((n_pts, 3), np.nan)
+    sig_pts[fixed] = 0.0
+    eo_cov = np.full((n_img, 6, 6), np.nan)
+    n_gf = L.n_free
+    corr = np.full((n_gf, n_gf), np.nan)
+    g_sig = np.zeros(len(L))
+    chk_sig = np.full((chk.size, 3), np.nan)
+    if options.covariance:
+        red = reduce(ne)
+        fac = Factor(red.S)
+        chk_ne = _check_normals(P, state, chk_rows, block, sigma_mm, points, n_pts) if chk_rows.size else None
+        cov_pts, cov_chk, eo_blocks, Qgg = point_covariances(ne, red, fac, chk_ne, options.dense_inverse_limit)
+        eo_cov = s2 * eo_blocks
+        sig_pts[P.unknown_points] = np.sqrt(s2 * np.einsum("nii->ni", cov_pts))
+        if cov_chk is not None:
+            chk_sig = np.sqrt(s2 * np.einsum("nii->ni", cov_chk[1]))[np.searchsorted(cov_chk[0], chk)]
+        if n_gf:
+            d = np.sqrt(np.diag(Qgg))
+            corr = Qgg / np.outer(d, d)
+            g_sig[L.free] = np.sqrt(s2) * d
+    if options.check_rays == CheckRays.TIE and options.covariance and chk.size:
+        chk_sig = sig_pts[chk]
+    kmap = {int(p): k for k, p in enumerate(gi)}
+    chk_survey = np.array([np.asarray(block.ground.sigma_xyz_m, float)[kmap[int(p)]] for p in chk]).reshape(-1, 3)
+    return AdjustmentResult(
+        options=options, convention=P.conv, image_ids=list(block.image_ids), point_ids=list(block.point_ids),
+        centers_m=state.C, angles_rad=state.ang,
+        sigma_centers_m=np.sqrt(np.einsum("nii->ni", eo_cov)[:, :3]),
+        sigma_angles_rad=np.sqrt(np.einsum("nii->ni", eo_cov)[:, 3:]), eo_covariance=eo_cov,
+        points_m=points, sigma_points_m=sig_pts, point_status=np.asarray(status, dtype=str),
+        global_names=list(L.names), global_values=state.g.copy(), global_sigmas=g_sig,
+        global_status=list(L.status), global_correlation=corr,
+        global_free_names=[n for n, f in zip(L.names, L.free) if f],
+        v_image_mm=v_img, v_gnss_m=v_gnss, v_imu_rad=v_imu, v_gcp_m=v_gcp,
+        control_ids=[block.point_ids[p] for k, p in enumerate(gi) if ctrl_mask[k]],
+        check_ids=[block.point_ids[p] for p in chk], check_delta_m=points[chk] - ground_xyz[chk],
+        check_sigma_m=chk_sig, check_survey_sigma_m=chk_survey,
+        sigma0=sigma0, sigma_ref_um=float(np.median(sigma_mm[P.obs_rows]) * 1e3), n_observations=n_obs,
+        n_unknowns=n_unk, iterations=iterations, converged=converged, log=log, diagnosis=diagnosis)
+
+
+def _check_normals(P: _Problem, state: _State, chk_rows, block, sigma_mm, points, n_pts):
+    """Point blocks of the normal equations of the check-point rays (for their theoretical accuracy)."""
+    obs = block.observations
+    L = P.layout
+    oi = np.asarray(obs.image_index, int)[chk_rows]
+    op = np.asarray(obs.point_index, int)[chk_rows]
+    ok = np.all(np.isfinite(points[op]), axis=1)
+    oi, op, rows = oi[ok], op[ok], chk_rows[ok]
+    R = rotation_from_angles(*state.ang.T, conv=P.conv)
+    dR = rotation_derivatives(*state.ang.T, conv=P.conv)
+    ap = state.g[L.ap_idx] if L.ap_idx.size else np.zeros(0)
+    interior = state.g[L.interior_idx] if L.interior_idx is not None else np.zeros(3)
+    J = image_model(P.camera, P.aps, ap, interior, state.C[oi], R[oi], tuple(d[oi] for d in dR), points[op])
+    fpos = L.free_position()
+    cols_all, jac = [], []
+    if L.interior_idx is not None:
+        cols_all.append(L.interior_idx)
+        jac.append(J.interior)
+    if L.ap_idx.size:
+        cols_all.append(L.ap_idx)
+        jac.append(J.ap)
+    if cols_all:
+        ca = np.concatenate(cols_all)
+        jg = np.concatenate(jac, axis=2)
+        keep = fpos[ca] >= 0
+        jg, cols = jg[:, :, keep], fpos[ca][keep]
+    else:
+        jg, cols = np.zeros((oi.size, 2, 0)), np.zeros(0, int)
+    pts, local = np.unique(op, return_inverse=True)
+    image = ImageBlocks(oi, local, 1.0 / sigma_mm[rows] ** 2, np.zeros((oi.size, 2)), J.eo, J.point, jg, cols)
+    ne = assemble(P.n_img, pts.size, L.n_free, image, [], np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)),
+                  np.zeros(0, int), np.zeros(0), np.zeros(0))
+    return pts, ne

@@ -1,0 +1,135 @@
+"""Options of the POS-supported self-calibrating bundle block adjustment (one frozen dataclass)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from enum import StrEnum
+
+from .additional import AP_MODELS
+from .errors import AdjustmentInputError
+from .posmodel import Grouping, PosCalibration
+from .rotation import AngleConvention
+
+
+class ControlPlan(StrEnum):
+    """Which control candidates are used as GCPs; the others become check points (seed Table 2)."""
+
+    ALL = "all"  # every ground point not marked as check
+    CORNERS4 = "corners4"  # the candidates nearest the 4 corners of the block
+    DIAGONAL2 = "diagonal2"  # nearest the south-west and north-east corners
+    CENTRE1 = "centre1"  # nearest the block centre
+    NONE = "none"  # no ground control
+
+
+class PosMode(StrEnum):
+    """How the POS enters: self-calibrated, corrected with a known calibration, or not at all."""
+
+    UNCALIBRATED = "uncalibrated"
+    CALIBRATED = "calibrated"
+    NONE = "none"
+
+
+class GcpMode(StrEnum):
+    """Control points as weighted observations (their sigmas) or as fixed (error-free) coordinates."""
+
+    WEIGHTED = "weighted"
+    FIXED = "fixed"
+
+
+class CheckRays(StrEnum):
+    """Image rays of check points: kept out and intersected afterwards, or used as tie points."""
+
+    INTERSECT = "intersect"
+    TIE = "tie"
+
+
+class OnRankDefect(StrEnum):
+    """What a rank defect does: fix the undetermined parameters and report, or stop."""
+
+    DROP = "drop"
+    RAISE = "raise"
+
+
+@dataclass(frozen=True, kw_only=True)
+class AdjustmentOptions:
+    """Every choice of the adjustment; units in the names, None means "take it from the block"."""
+
+    angle_convention: AngleConvention | None = None  # EO angles; None: the block's convention
+    additional_parameters: tuple[str, ...] = ()  # any of "bauer", "ebner", "brown", "interior"
+    ap_sigma_um: float = 5.0  # a-priori sigma of every polynomial AP (virtual observation 0 +- sigma), um
+    interior_sigma_um: float = 20.0  # a-priori sigma of the f, x0, y0 corrections, um
+    image_sigma_um: float | None = None  # overrides the block's per-observation sigmas
+    control_plan: ControlPlan = ControlPlan.ALL
+    gcp_mode: GcpMode = GcpMode.WEIGHTED
+    gcp_sigma_xy_m: float | None = None  # overrides the ground points' sigmas
+    gcp_sigma_z_m: float | None = None
+    check_rays: CheckRays = CheckRays.INTERSECT
+    pos_mode: PosMode = PosMode.UNCALIBRATED
+    pos_calibration: PosCalibration | None = None  # required for pos_mode="calibrated"
+    use_gnss: bool = True
+    use_imu: bool = True
+    gnss_sigma_m: float | None = None  # overrides the POS sigmas
+    imu_sigma_rad: float | None = None
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # known (or approximate) antenna offset (u, v, w)
+    estimate_lever_arm: bool = False
+    lever_arm_sigma_m: float | None = None  # None: free when estimated; else weighted about lever_arm_m
+    boresight_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)  # known (or approximate) boresight
+    estimate_boresight: bool = True
+    boresight_sigma_rad: float | None = None
+    gnss_shift: Grouping = Grouping.STRIP  # seed eq. 7 a_X, a_Y, a_Z per strip / block / none
+    gnss_shift_sigma_m: float | None = None  # None: free; else a weighted virtual observation 0 +- sigma
+    gnss_drift: Grouping = Grouping.STRIP  # seed eq. 7 b_X, b_Y, b_Z
+    gnss_drift_sigma_m_s: float | None = None
+    imu_shift: Grouping = Grouping.STRIP  # seed eq. 8 a_phi, a_omega, a_kappa
+    imu_shift_sigma_rad: float | None = None
+    imu_drift: Grouping = Grouping.STRIP  # seed eq. 8 b_phi, b_omega, b_kappa
+    imu_drift_sigma_rad_s: float | None = None
+    max_iterations: int = 30
+    tolerance_sigma: float = 1e-3  # converged when every correction < this many of its conditional sigma
+    on_rank_defect: OnRankDefect = OnRankDefect.DROP
+    rank_tolerance: float = 1e-9  # smallest eigenvalue of the unit-diagonal global normal matrix
+    nadir_tilt_deg: float = 10.0  # below this tilt a block is "nadir" for the geometric confounding rules
+    covariance: bool = True  # compute Qxx blocks, point and check-point accuracies
+    posterior_scaling: bool = True  # sigmas = sigma0 * sqrt(Qxx) (seed eq. 9); False: a-priori
+    dense_inverse_limit: int = 6000  # reduced systems up to this size are inverted densely
+
+    def __post_init__(self):
+        for name, enum in (("angle_convention", AngleConvention), ("control_plan", ControlPlan),
+                           ("gcp_mode", GcpMode), ("check_rays", CheckRays), ("pos_mode", PosMode),
+                           ("gnss_shift", Grouping), ("gnss_drift", Grouping), ("imu_shift", Grouping),
+                           ("imu_drift", Grouping), ("on_rank_defect", OnRankDefect)):
+            v = getattr(self, name)
+            if v is None and name == "angle_convention":
+                continue
+            try:
+                object.__setattr__(self, name, enum(v))
+            except ValueError:
+                raise AdjustmentInputError(f"AdjustmentOptions.{name}={v!r} is not one of "
+                                           f"{[e.value for e in enum]}") from None
+        aps = tuple(self.additional_parameters)
+        bad = [a for a in aps if a not in AP_MODELS]
+        if bad:
+            raise AdjustmentInputError(f"AdjustmentOptions.additional_parameters has unknown model(s) {bad}; "
+                                       f"choose from {list(AP_MODELS)}")
+        if len(set(aps)) != len(aps):
+            raise AdjustmentInputError(f"AdjustmentOptions.additional_parameters lists a model twice: {aps}")
+        object.__setattr__(self, "additional_parameters", aps)
+        for name in ("ap_sigma_um", "interior_sigma_um", "tolerance_sigma", "rank_tolerance"):
+            if not getattr(self, name) > 0:
+                raise AdjustmentInputError(f"AdjustmentOptions.{name} must be positive, got {getattr(self, name)}")
+        for f in fields(self):
+            if f.name.endswith(("_sigma_m", "_sigma_rad", "_sigma_m_s", "_sigma_rad_s", "_sigma_um",
+                                "sigma_xy_m", "sigma_z_m")):
+                v = getattr(self, f.name)
+                if v is not None and not v > 0:
+                    raise AdjustmentInputError(f"AdjustmentOptions.{f.name} must be positive or None, got {v}")
+        for name in ("lever_arm_m", "boresight_rad"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if len(v) != 3:
+                raise AdjustmentInputError(f"AdjustmentOptions.{name} needs 3 values, got {v}")
+            object.__setattr__(self, name, v)
+        if self.pos_mode == PosMode.CALIBRATED and self.pos_calibration is None:
+            raise AdjustmentInputError("pos_mode='calibrated' needs pos_calibration=PosCalibration(...) with the "
+                                       "known lever arm, boresight, shifts and drifts; or use 'uncalibrated'")
+        if self.max_iterations < 1:
+            raise AdjustmentInputError(f"AdjustmentOptions.max_iterations must be >= 1, got {self.max_iterations}")
