@@ -1,0 +1,298 @@
+"""Least-squares matching (Gruen 1985) of small windows at full scan resolution, vectorised over points.
+
+Model, for the reference patch ``f(u)`` sampled on the integer offsets ``u = (du_col, du_row)``,
+``|du| <= h`` around the reference point, and the search image ``g``:
+
+    f(u) + v = r0 + r1 * g(t + A u)
+
+with the search position ``t`` (scan px, col and row) of the reference point, the affine ``A`` (2 x 2) and
+the linear radiometry ``r0, r1``: 8 parameters per point, Gauss-Newton on the linearised model with the
+analytic gradients of Keys' bicubic interpolation (a = -0.5). The a-posteriori sigma of ``t`` is
+``sigma0 * sqrt(diag(N^-1))`` (scan px), the usual LSM precision: it ignores the correlation of the
+residuals and is therefore optimistic for blurred images.
+
+Window reading goes through ``read_window(row0, col0, height, width) -> ndarray`` (zero outside the scan).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import MatchingError
+
+ReadWindow = Callable[[int, int, int, int], np.ndarray]
+
+_A = -0.5  # Keys' cubic convolution parameter
+
+# failure codes of LsmResult.status
+OK, OUTSIDE, DIVERGED, SHIFTED, LOW_CORRELATION, SINGULAR, NO_TEXTURE = range(7)
+STATUS_NAMES = ("ok", "window outside the search image", "did not converge", "moved beyond max_shift_px",
+                "correlation below min_correlation", "singular normal equations", "no texture")
+
+
+class LsmError(MatchingError):
+    """Least-squares matching inputs are inconsistent."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class LsmOptions:
+    """Options of least-squares matching; sizes in full-resolution scan pixels."""
+
+    half_window_px: int = 10  # the patch is (2 h + 1)^2 pixels
+    max_iterations: int = 30
+    tolerance_px: float = 1e-3  # converged when the update of t is below this
+    max_shift_px: float = 4.0  # reject a point that moves further than this from its start position
+    min_correlation: float = 0.7  # reject a point whose final correlation coefficient is lower
+    min_std_dn: float = 1.0  # reject a reference patch flatter than this (grey-value std)
+    batch: int = 256  # points solved together (memory ~ batch * (2h+1)^2 * 16 * 12 bytes)
+
+    def __post_init__(self):
+        if self.half_window_px < 3:
+            raise LsmError(f"half_window_px must be >= 3 (8 parameters need enough pixels), got "
+                           f"{self.half_window_px}")
+        if self.max_iterations < 1 or self.tolerance_px <= 0 or self.max_shift_px <= 0:
+            raise LsmError("max_iterations, tolerance_px and max_shift_px must be positive")
+
+
+@dataclass(kw_only=True)
+class LsmResult:
+    """Per point: refined position, affine, radiometry, a-posteriori precision and status (see STATUS_NAMES)."""
+
+    colrow_px: np.ndarray  # (k, 2) search position of the reference point, scan px (col, row)
+    affine: np.ndarray  # (k, 2, 2) search offsets per reference offset
+    radiometry: np.ndarray  # (k, 2) r0 (DN), r1
+    sigma_px: np.ndarray  # (k,) sqrt of the mean of the col and row variances of t, scan px
+    sigma_colrow_px: np.ndarray  # (k, 2)
+    sigma0_dn: np.ndarray  # (k,) a-posteriori sigma of unit weight, grey values
+    correlation: np.ndarray  # (k,) correlation coefficient of f and the resampled g
+    iterations: np.ndarray  # (k,) int
+    status: np.ndarray  # (k,) int, OK = 0
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Mask (k,) of points that converged and passed every check."""
+        return self.status == OK
+
+
+def _keys(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keys weights (..., 4) for offsets -1, 0, 1, 2 at fractional position f, and their derivatives."""
+    a = _A
+    d = np.stack([1.0 + f, f, 1.0 - f, 2.0 - f], axis=-1)
+    near = (a + 2) * d**3 - (a + 3) * d**2 + 1
+    far = a * d**3 - 5 * a * d**2 + 8 * a * d - 4 * a
+    w = np.where(d <= 1.0, near, far)
+    dnear = 3 * (a + 2) * d**2 - 2 * (a + 3) * d
+    dfar = 3 * a * d**2 - 10 * a * d + 8 * a
+    sign = np.array([1.0, 1.0, -1.0, -1.0])  # d(distance)/df for the four offsets
+    dw = np.where(d <= 1.0, dnear, dfar) * sign
+    return w, dw
+
+
+def bicubic(images: np.ndarray, col: np.ndarray, row: np.ndarray, gradients: bool = True):
+    """Values (k, p) and gradients d/dcol, d/drow of images (k, H, W) at (col, row) (k, p); Keys bicubic.
+
+    Returns (value, gx, gy, inside) with inside (k,) False where any sample needs pixels beyond the image.
+    """
+    k, H, W = images.shape
+    c0 = np.floor(col).astype(np.int64)
+    r0 = np.floor(row).astype(np.int64)
+    inside = np.all((c0 >= 1) & (c0 <= W - 3) & (r0 >= 1) & (r0 <= H - 3), axis=1)
+    c0c = np.clip(c0, 1, W - 3)
+    r0c = np.clip(r0, 1, H - 3)
+    wx, dwx = _keys(col - c0)
+    wy, dwy = _keys(row - r0)
+    base = (np.arange(k)[:, None] * H + (r0c - 1)) * W + (c0c - 1)
+    offs = (np.arange(4)[:, None] * W + np.arange(4)[None, :]).ravel()
+    patch = images.reshape(-1)[base[..., None] + offs].reshape(k, col.shape[1], 4, 4).astype(np.float64)
+    tmp = np.einsum("kpij,kpj->kpi", patch, wx)
+    val = np.einsum("kpi,kpi->kp", tmp, wy)
+    if not gradients:
+        return val, None, None, inside
+    gy = np.einsum("kpi,kpi->kp", tmp, dwy)
+    gx = np.einsum("kpi,kpij,kpj->kp", wy, patch, dwx)
+    return val, gx, gy, inside
+
+
+def patch_offsets(half_window_px: int) -> np.ndarray:
+    """Integer offsets (p, 2) (d_col, d_row) of a (2h+1)^2 patch, row-major."""
+    r = np.arange(-half_window_px, half_window_px + 1, dtype=float)
+    dc, dr = np.meshgrid(r, r)
+    return np.column_stack([dc.ravel(), dr.ravel()])
+
+
+def lsm_windows(ref_patches: np.ndarray, windows: np.ndarray, start_colrow: np.ndarray,
+                affine_init: np.ndarray | None = None, options: LsmOptions = LsmOptions()) -> LsmResult:
+    """LSM of reference patches (k, n, n) in search windows (k, H, W); positions in window px (col, row)."""
+    ref = np.asarray(ref_patches, np.float64)
+    win = np.asarray(windows, np.float32)
+    k, n = ref.shape[0], ref.shape[1]
+    h = options.half_window_px
+    if ref.shape[1:] != (2 * h + 1, 2 * h + 1) or win.ndim != 3 or win.shape[0] != k:
+        raise LsmError(f"reference patches {ref.shape} must be (k, {2 * h + 1}, {2 * h + 1}) for half_window_px "
+                       f"{h}, windows {win.shape} (k, H, W)")
+    u = patch_offsets(h)
+    p = u.shape[0]
+    f = ref.reshape(k, p)
+    t = np.asarray(start_colrow, float).reshape(k, 2).copy()
+    t_start = t.copy()
+    A = np.tile(np.eye(2), (k, 1, 1)) if affine_init is None else np.asarray(affine_init, float).reshape(k, 2, 2).copy()
+    status = np.full(k, OK, int)
+    status[f.std(axis=1) < options.min_std_dn] = NO_TEXTURE
+
+    def sample(t, A, rows=slice(None)):
+        pos = t[:, None, :] + np.einsum("kij,pj->kpi", A, u)
+        return bicubic(win[rows], pos[..., 0], pos[..., 1])
+
+    g, gx, gy, inside = sample(t, A)
+    status[~inside & (status == OK)] = OUTSIDE
+    gs = g.std(axis=1)
+    r1 = f.std(axis=1) / np.where(gs > 1e-9, gs, 1.0)
+    r0 = f.mean(axis=1) - r1 * g.mean(axis=1)
+    active = status == OK
+    iterations = np.zeros(k, int)
+    converged = np.zeros(k, bool)
+    N = np.zeros((k, 8, 8))
+    v = np.zeros((k, p))
+    for it in range(options.max_iterations):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        ga, gxa, gya = g[idx], gx[idx], gy[idx]
+        r1a = r1[idx, None]
+        J = np.empty((idx.size, p, 8))
+        J[..., 0] = r1a * gxa
+        J[..., 1] = r1a * gya
+        J[..., 2] = J[..., 0] * u[:, 0]
+        J[..., 3] = J[..., 0] * u[:, 1]
+        J[..., 4] = J[..., 1] * u[:, 0]
+        J[..., 5] = J[..., 1] * u[:, 1]
+        J[..., 6] = 1.0
+        J[..., 7] = ga
+        res = f[idx] - (r0[idx, None] + r1a * ga)
+        Na = np.einsum("kpi,kpj->kij", J, J)
+        b = np.einsum("kpi,kp->ki", J, res)
+        # equilibrate: the affine columns are h times the shift columns
+        s = np.sqrt(np.maximum(np.einsum("kii->ki", Na), 1e-30))
+        Ns = Na / (s[:, :, None] * s[:, None, :])
+        cond_ok = np.linalg.cond(Ns) < 1e10
+        bad = idx[~cond_ok]
+        status[bad] = SINGULAR
+        active[bad] = False
+        idx, Ns, b, s = idx[cond_ok], Ns[cond_ok], b[cond_ok], s[cond_ok]
+        dx = np.linalg.solve(Ns, (b / s)[..., None])[..., 0] / s
+        step = np.linalg.norm(dx[:, :2], axis=1)
+        dx *= np.minimum(1.0, 1.0 / np.maximum(step, 1e-12))[:, None]  # at most 1 px per iteration
+        t[idx] += dx[:, :2]
+        A[idx, 0, 0] += dx[:, 2]
+        A[idx, 0, 1] += dx[:, 3]
+        A[idx, 1, 0] += dx[:, 4]
+        A[idx, 1, 1] += dx[:, 5]
+        r0[idx] += dx[:, 6]
+        r1[idx] += dx[:, 7]
+        iterations[idx] = it + 1
+        det = np.linalg.det(A[idx])
+        wild = (np.linalg.norm(t[idx] - t_start[idx], axis=1) > options.max_shift_px) | (det < 0.1) | (det > 10)
+        status[idx[wild]] = SHIFTED
+        active[idx[wild]] = False
+        idx = idx[~wild]
+        dx = dx[~wild]
+        gn, gxn, gyn, ins = sample(t[idx], A[idx], idx)
+        g[idx], gx[idx], gy[idx] = gn, gxn, gyn
+        status[idx[~ins]] = OUTSIDE
+        active[idx[~ins]] = False
+        done = ins & (np.abs(dx[:, :2]).max(axis=1) < options.tolerance_px)
+        converged[idx[done]] = True
+        active[idx[done]] = False
+    status[(status == OK) & ~converged] = DIVERGED
+
+    # precision and quality at the solution (for every point that was sampled inside)
+    J = np.empty((k, p, 8))
+    J[..., 0] = r1[:, None] * gx
+    J[..., 1] = r1[:, None] * gy
+    J[..., 2] = J[..., 0] * u[:, 0]
+    J[..., 3] = J[..., 0] * u[:, 1]
+    J[..., 4] = J[..., 1] * u[:, 0]
+    J[..., 5] = J[..., 1] * u[:, 1]
+    J[..., 6] = 1.0
+    J[..., 7] = g
+    v = f - (r0[:, None] + r1[:, None] * g)
+    sigma0 = np.sqrt(np.sum(v * v, axis=1) / (p - 8))
+    N = np.einsum("kpi,kpj->kij", J, J)
+    s = np.sqrt(np.maximum(np.einsum("kii->ki", N), 1e-30))
+    Ns = N / (s[:, :, None] * s[:, None, :])
+    Qs = np.linalg.pinv(Ns)
+    q = np.einsum("kii->ki", Qs)[:, :2] / s[:, :2] ** 2
+    sig = sigma0[:, None] * np.sqrt(np.maximum(q, 0.0))
+    fc = f - f.mean(axis=1, keepdims=True)
+    gc = g - g.mean(axis=1, keepdims=True)
+    corr = np.sum(fc * gc, axis=1) / np.maximum(np.sqrt(np.sum(fc * fc, axis=1) * np.sum(gc * gc, axis=1)), 1e-12)
+    status[(status == OK) & (corr < options.min_correlation)] = LOW_CORRELATION
+    return LsmResult(colrow_px=t, affine=A, radiometry=np.column_stack([r0, r1]),
+                     sigma_px=np.sqrt(np.mean(sig**2, axis=1)), sigma_colrow_px=sig, sigma0_dn=sigma0,
+                     correlation=corr, iterations=iterations, status=status)
+
+
+def _read_square(read_window: ReadWindow, colrow_px: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Windows (k, 2r+1, 2r+1) float32 centred on the rounded positions, and their origins (k, 2) (col, row)."""
+    c = np.round(np.asarray(colrow_px, float)).astype(np.int64)
+    size = 2 * radius + 1
+    out = np.empty((len(c), size, size), np.float32)
+    for i, (cc, rr) in enumerate(c):
+        w = np.asarray(read_window(int(rr - radius), int(cc - radius), size, size))
+        if w.shape != (size, size):
+            raise LsmError(f"read_window returned shape {w.shape} for a {size} x {size} window; it must return "
+                           "band 1 of exactly the requested window (zero-padded outside the scan)")
+        out[i] = w
+    return out, (c - radius).astype(float)
+
+
+def reference_patches(read_window: ReadWindow, colrow_px: np.ndarray, options: LsmOptions = LsmOptions()
+                      ) -> np.ndarray:
+    """Reference patches (k, 2h+1, 2h+1) float32 sampled (bicubic) exactly around positions (k, 2) scan px."""
+    colrow_px = np.asarray(colrow_px, float).reshape(-1, 2)
+    h = options.half_window_px
+    out = np.empty((len(colrow_px), 2 * h + 1, 2 * h + 1), np.float32)
+    u = patch_offsets(h)
+    for s in range(0, len(colrow_px), options.batch):
+        pts = colrow_px[s:s + options.batch]
+        win, origin = _read_square(read_window, pts, h + 3)
+        pos = (pts - origin)[:, None, :] + u
+        val, *_ = bicubic(win, pos[..., 0], pos[..., 1], gradients=False)
+        out[s:s + len(pts)] = val.reshape(-1, 2 * h + 1, 2 * h + 1)
+    return out
+
+
+def refine_points(read_window: ReadWindow, ref_patches: np.ndarray, colrow_init_px: np.ndarray,
+                  affine_init: np.ndarray | None = None, options: LsmOptions = LsmOptions(),
+                  shape_px: tuple[int, int] | None = None) -> LsmResult:
+    """LSM of reference patches in one search scan, starting at colrow_init_px (k, 2); scan px in and out.
+
+    With the scan's shape_px (rows, cols), a point whose patch reaches beyond the scan is flagged OUTSIDE.
+    """
+    init = np.asarray(colrow_init_px, float).reshape(-1, 2)
+    k = len(init)
+    A0 = np.tile(np.eye(2), (k, 1, 1)) if affine_init is None else np.asarray(affine_init, float).reshape(k, 2, 2)
+    h = options.half_window_px
+    parts = []
+    for s in range(0, k, options.batch):
+        sl = slice(s, s + options.batch)
+        reach = float(np.abs(A0[sl]).sum(axis=2).max()) * h * 1.5 if k else h
+        radius = int(np.ceil(reach + options.max_shift_px + 4))
+        win, origin = _read_square(read_window, init[sl], radius)
+        r = lsm_windows(ref_patches[sl], win, init[sl] - origin, A0[sl], options)
+        r.colrow_px = r.colrow_px + origin
+        if shape_px is not None:
+            ext = h * np.abs(r.affine).sum(axis=2) + 2.0  # patch half-extent (col, row) plus the interpolation
+            beyond = np.any((r.colrow_px - ext < 0) | (r.colrow_px + ext > [shape_px[1] - 1, shape_px[0] - 1]),
+                            axis=1)
+            r.status[beyond] = OUTSIDE
+        parts.append(r)
+    if not parts:
+        z = np.zeros(0)
+        return LsmResult(colrow_px=np.zeros((0, 2)), affine=np.zeros((0, 2, 2)), radiometry=np.zeros((0, 2)),
+                         sigma_px=z, sigma_colrow_px=np.zeros((0, 2)), sigma0_dn=z, correlation=z,
+                         iterations=np.zeros(0, int), status=np.zeros(0, int))
+    return LsmResult(**{f: np.concatenate([getattr(r, f) for r in parts]) for f in LsmResult.__dataclass_fields__})

@@ -1,0 +1,110 @@
+"""Least-squares matching recovers a known sub-pixel shift and affine on a textured patch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from matching.lsm import OUTSIDE, LsmError, LsmOptions, bicubic, reference_patches, refine_points
+
+N_FREQ = 50
+
+
+def _texture(seed=3, max_freq=0.16):
+    """A band-limited texture T(col, row): a sum of random cosines (exact at any sub-pixel position)."""
+    rng = np.random.default_rng(seed)
+    freq = rng.uniform(-max_freq, max_freq, (N_FREQ, 2))
+    phase = rng.uniform(0, 2 * np.pi, N_FREQ)
+    amp = rng.uniform(4, 10, N_FREQ)
+
+    def T(c, r):
+        arg = 2 * np.pi * (c[..., None] * freq[:, 0] + r[..., None] * freq[:, 1]) + phase
+        return 120.0 + np.sum(amp * np.cos(arg), axis=-1)
+
+    return T
+
+
+def _reader(img):
+    def read_window(row0, col0, height, width):
+        out = np.zeros((height, width), img.dtype)
+        rs, cs = max(row0, 0), max(col0, 0)
+        re, ce = min(row0 + height, img.shape[0]), min(col0 + width, img.shape[1])
+        if re > rs and ce > cs:
+            out[rs - row0:re - row0, cs - col0:ce - col0] = img[rs:re, cs:ce]
+        return out
+    return read_window
+
+
+def _pair(noise_dn=0.0, seed=5):
+    """Reference scan I1(x) = T(x) and search scan I2(y) = 20 + 0.8 T(B y + d): known affine and shift."""
+    T = _texture()
+    size = 360
+    cc, rr = np.meshgrid(np.arange(size, dtype=float), np.arange(size, dtype=float))
+    B = np.array([[0.96, 0.11], [-0.08, 1.05]])
+    d = np.array([11.3721, -6.6183])
+    rng = np.random.default_rng(seed)
+    I1 = T(cc, rr) + rng.normal(0, noise_dn, cc.shape)
+    I2 = 20.0 + 0.8 * T(B[0, 0] * cc + B[0, 1] * rr + d[0], B[1, 0] * cc + B[1, 1] * rr + d[1])
+    I2 = I2 + rng.normal(0, noise_dn, cc.shape)
+    return I1.astype(np.float32), I2.astype(np.float32), B, d
+
+
+def test_bicubic_gradients_match_finite_differences():
+    rng = np.random.default_rng(0)
+    img = rng.normal(0, 1, (1, 20, 20)).astype(np.float32)
+    c = rng.uniform(3, 15, (1, 50))
+    r = rng.uniform(3, 15, (1, 50))
+    v, gx, gy, inside = bicubic(img, c, r)
+    e = 1e-5
+    np.testing.assert_allclose(gx, (bicubic(img, c + e, r)[0] - bicubic(img, c - e, r)[0]) / (2 * e), atol=1e-4)
+    np.testing.assert_allclose(gy, (bicubic(img, c, r + e)[0] - bicubic(img, c, r - e)[0]) / (2 * e), atol=1e-4)
+    # interpolation reproduces the samples at integer positions
+    v0, *_ = bicubic(img, np.array([[5.0]]), np.array([[7.0]]))
+    assert v0[0, 0] == pytest.approx(img[0, 7, 5], abs=1e-6)
+    assert inside.all()
+
+
+def test_lsm_recovers_shift_and_affine_without_noise():
+    I1, I2, B, d = _pair(noise_dn=0.0)
+    rng = np.random.default_rng(1)
+    p = rng.uniform(80, 280, (150, 2))
+    q = (p - d) @ np.linalg.inv(B).T  # the search position of each reference point
+    opt = LsmOptions(half_window_px=10)
+    ref = reference_patches(_reader(I1), p, opt)
+    start = q + rng.uniform(-1.5, 1.5, q.shape)  # ~ the SIFT positions at pyramid level 1
+    res = refine_points(_reader(I2), ref, start, None, opt)
+    assert res.ok.mean() >= 0.95
+    err = np.linalg.norm(res.colrow_px[res.ok] - q[res.ok], axis=1)
+    assert err.max() < 0.05
+    np.testing.assert_allclose(res.affine[res.ok], np.broadcast_to(np.linalg.inv(B), (res.ok.sum(), 2, 2)),
+                               atol=5e-3)
+    np.testing.assert_allclose(res.radiometry[res.ok, 1], 1 / 0.8, rtol=5e-3)
+
+
+def test_lsm_with_noise_sigma_is_honest():
+    """With 2 DN of noise on both images, errors stay < 0.05 px and scale with the reported sigma."""
+    I1, I2, B, d = _pair(noise_dn=2.0)
+    rng = np.random.default_rng(2)
+    p = rng.uniform(80, 280, (150, 2))
+    q = (p - d) @ np.linalg.inv(B).T
+    opt = LsmOptions(half_window_px=12)
+    ref = reference_patches(_reader(I1), p, opt)
+    res = refine_points(_reader(I2), ref, q + rng.uniform(-1.0, 1.0, q.shape), None, opt)
+    ok = res.ok
+    assert ok.mean() >= 0.95
+    err = res.colrow_px[ok] - q[ok]
+    assert np.abs(err).max() < 0.05
+    # the a-posteriori sigma describes the error: the normalised errors have an rms of about 1 (noise
+    # in the reference patch is not in the model, hence up to sqrt(2) more)
+    z = err / res.sigma_colrow_px[ok]
+    assert 0.7 < np.sqrt(np.mean(z**2)) < 2.0
+
+
+def test_lsm_flags_windows_outside_and_bad_options():
+    I1, I2, B, d = _pair()
+    opt = LsmOptions(half_window_px=8)
+    ref = reference_patches(_reader(I1), np.array([[150.0, 150.0]]), opt)
+    res = refine_points(_reader(I2), ref, np.array([[-40.0, 100.0]]), None, opt, shape_px=I2.shape)
+    assert res.status[0] == OUTSIDE and not res.ok[0]
+    with pytest.raises(LsmError, match="half_window_px"):
+        LsmOptions(half_window_px=2)
