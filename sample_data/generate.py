@@ -52,9 +52,9 @@ class GenerateParams:
     seed: int = 5  # scan placement, scan noise, manual measurement noise
     texel_per_gsd: float = 1.0  # ground texture texel / ground sample distance of the scans
     manual_sigma_px: float = 0.3  # noise of the manual GCP / check point measurements in scan pixels
-    turned_deg: dict = None  # image index (as a string) -> scanner rotation code 90 / 180 / 270
+    turned_deg: dict | None = None  # image index (as a string) -> scanner rotation code 90 / 180 / 270
     mirrored: tuple[int, ...] = ()  # image indices scanned emulsion down
-    mark: dict = None  # the fiducial mark description written to camera.toml
+    mark: dict | None = None  # the fiducial mark description written to camera.toml
 
     @classmethod
     def from_dict(cls, values: dict) -> "GenerateParams":

@@ -254,20 +254,14 @@ def _data_strip_raster(image_index: int, style: FilmStyle, res_mm: float = 0.05)
     return img, res_mm
 
 
-def render_film(sim: SimBlock, image_index: int, texture: GroundTexture, geometry: ScanGeometry,
-                style: FilmStyle = FilmStyle(), coarse_step_px: int = 16) -> np.ndarray:
-    """The developed film (float32 DN) seen through a pixel grid: picture by inverse collinearity, marks."""
-    if not 0 <= image_index < len(sim.block.image_ids):
-        raise RenderError(f"image_index {image_index} is out of range 0..{len(sim.block.image_ids) - 1}")
+def texel_maps(sim: SimBlock, image_index: int, texture: GroundTexture, geometry: ScanGeometry,
+               coarse_step_px: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Texel (col, row) maps (float32, the canvas' shape) of the terrain point seen by every pixel (eq. 1)."""
     if coarse_step_px < 1:
         raise RenderError(f"coarse_step_px must be >= 1, got {coarse_step_px}")
-    camera = sim.block.camera
     rows, cols = geometry.shape_px
-    m = geometry.film_from_pixel
-    pixel_mm = float(np.sqrt(abs(np.linalg.det(m[:, :2]))))
     center = sim.truth.centers_m[image_index]
     R = rotation_from_angles(*sim.truth.angles_rad[image_index])
-
     # ground texel coordinates on a coarse grid, one sample beyond the canvas on every side
     step = int(coarse_step_px)
     n_c, n_r = -(-cols // step) + 2, -(-rows // step) + 2
@@ -275,13 +269,26 @@ def render_film(sim: SimBlock, image_index: int, texture: GroundTexture, geometr
     gr = (np.arange(n_r) - 0.5) * step - 0.5
     cc, rr = np.meshgrid(gc, gr)
     xy_film = geometry.film_from_pixel_xy(np.column_stack([cc.ravel(), rr.ravel()]))
-    ground = ground_from_film(xy_film, center, R, camera, sim.terrain)
+    ground = ground_from_film(xy_film, center, R, sim.block.camera, sim.terrain)
     tc, tr = texture.texel_from_ground(ground[:, 0], ground[:, 1])
     # cv2.resize (bilinear) puts coarse sample k at pixel (k + 0.5) * step - 0.5: exactly our grid
-    map_c = cv2.resize(tc.reshape(n_r, n_c).astype(np.float32), (n_c * step, n_r * step),
-                       interpolation=cv2.INTER_LINEAR)[step:step + rows, step:step + cols]
-    map_r = cv2.resize(tr.reshape(n_r, n_c).astype(np.float32), (n_c * step, n_r * step),
-                       interpolation=cv2.INTER_LINEAR)[step:step + rows, step:step + cols]
+    size = (n_c * step, n_r * step)
+    map_c = cv2.resize(tc.reshape(n_r, n_c).astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    map_r = cv2.resize(tr.reshape(n_r, n_c).astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    return map_c[step:step + rows, step:step + cols], map_r[step:step + rows, step:step + cols]
+
+
+def render_film(sim: SimBlock, image_index: int, texture: GroundTexture, geometry: ScanGeometry,
+                style: FilmStyle = FilmStyle(), coarse_step_px: int = 16) -> np.ndarray:
+    """The film (float32 DN) on a pixel grid: picture by inverted collinearity (seed eq. 1), surround, marks, strip."""
+    if not 0 <= image_index < len(sim.block.image_ids):
+        raise RenderError(f"image_index {image_index} is out of range 0..{len(sim.block.image_ids) - 1}")
+    camera = sim.block.camera
+    rows, cols = geometry.shape_px
+    m = geometry.film_from_pixel
+    pixel_mm = float(np.sqrt(abs(np.linalg.det(m[:, :2]))))
+
+    map_c, map_r = texel_maps(sim, image_index, texture, geometry, coarse_step_px)
     picture = cv2.remap(texture.image, map_c, map_r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     del map_c, map_r
 

@@ -1,8 +1,8 @@
 """A synthetic ground texture that looks like farmland seen from the air, as a raster (no file I/O).
 
-Field parcels (Voronoi cells) with their own grey level and furrow or crop-row texture, field margins and
-farm tracks, a few main roads, villages of buildings with shadows, forest patches and tree clumps (dark
-crowns with shadows), signalised targets at surveyed points, and fine grain. Every size is in metres, so
+Field blocks (Voronoi cells) between farm tracks, cut into strip fields with their own grey level and
+furrow or crop-row texture, grass margins, a few main roads, villages of buildings with shadows, forests
+and tree clumps (dark crowns with shadows), signalised targets at surveyed points, and fine grain. Every size is in metres, so
 the texture looks alike at any texel size; everything is drawn from one seed. Texel (c, r) has its centre
 at X = x0_m + c * texel_m, Y = y0_m - r * texel_m (row 0 is the north edge, as a map).
 """
@@ -27,10 +27,12 @@ class TextureParams:
 
     seed: int = 11
     margin_m: float = 60.0  # texture drawn this far beyond the requested extent
-    parcel_m: float = 140.0  # mean spacing of field parcels
+    block_m: float = 380.0  # mean size of the field blocks (between farm tracks) ...
+    field_width_m: tuple[float, float] = (30.0, 110.0)  # ... cut into strip fields of these widths ...
+    cross_cut_fraction: float = 0.4  # ... some of which are cut across once more
     furrow_m: tuple[float, float] = (2.0, 5.0)  # range of furrow / crop-row spacings
     margin_strip_m: float = 2.0  # width of the grass margins between fields
-    track_fraction: float = 0.25  # share of parcel boundaries that carry a bright farm track
+    track_fraction: float = 0.5  # share of field-block boundaries that carry a bright farm track
     track_m: float = 3.5
     n_roads: int = 4
     road_m: float = 7.0
@@ -40,7 +42,7 @@ class TextureParams:
     building_height_m: tuple[float, float] = (3.0, 10.0)
     sun_azimuth_deg: float = 150.0  # shadows fall away from the sun
     sun_elevation_deg: float = 40.0
-    forest_fraction: float = 0.08  # share of parcels that are forest
+    forest_fraction: float = 0.08  # share of field blocks that are forest
     n_clumps_per_km2: float = 25.0  # isolated tree clumps
     crown_m: tuple[float, float] = (2.0, 5.0)  # tree crown radius range
     target_m: float = 1.6  # side of the white square of a signalised point
@@ -86,6 +88,19 @@ def _pts(xy_tex: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(xy_tex) * (1 << _SHIFT)).astype(np.int32)
 
 
+def _clip_halfplane(poly: np.ndarray, normal: np.ndarray, c: float) -> np.ndarray:
+    """The part of a convex polygon (n, 2) where normal . p <= c (Sutherland-Hodgman, one edge)."""
+    out = []
+    d = poly @ normal - c
+    for i in range(len(poly)):
+        j = (i + 1) % len(poly)
+        if d[i] <= 0:
+            out.append(poly[i])
+        if d[i] * d[j] < 0:
+            out.append(poly[i] + (poly[j] - poly[i]) * d[i] / (d[i] - d[j]))
+    return np.asarray(out).reshape(-1, 2)
+
+
 def _noise_octaves_into(rng, out: np.ndarray, texel_m: float, scales_m, amps) -> np.ndarray:
     """Add smooth random fields with the given feature sizes (m) and amplitudes into `out` (float32)."""
     rows, cols = out.shape
@@ -104,6 +119,7 @@ def _fill_cells(out: np.ndarray, cells: list[np.ndarray], values) -> np.ndarray:
     """Fill each Voronoi cell (texel polygon) of `out` with its value (a per-cell attribute raster)."""
     for poly, v in zip(cells, values):
         cv2.fillPoly(out, [poly], float(v), cv2.LINE_8, _SHIFT)
+        cv2.polylines(out, [poly], True, float(v), 1, cv2.LINE_8, _SHIFT)  # no seams between neighbours
     return out
 
 
@@ -133,26 +149,57 @@ def make_texture(extent_m: tuple[float, float, float, float], texel_m: float,
         xy_m = np.atleast_2d(np.asarray(xy_m, float))
         return np.column_stack([(xy_m[:, 0] - x0) / t, (y0 - xy_m[:, 1]) / t])
 
-    # --- field parcels: jittered-grid Voronoi cells, elongated along one direction ---------------------
-    stretch = rng.uniform(1.3, 2.2)
-    ng_c = int(np.ceil(w_m / (p.parcel_m * stretch))) + 2
-    ng_r = int(np.ceil(h_m / p.parcel_m)) + 2
+    # --- field blocks (jittered-grid Voronoi cells), cut into strip fields, some cut across -------------
+    ng_c = int(np.ceil(w_m / p.block_m)) + 2
+    ng_r = int(np.ceil(h_m / p.block_m)) + 2
     gc, gr = np.meshgrid(np.arange(ng_c) - 0.5, np.arange(ng_r) - 0.5)
-    sites_m = (np.column_stack([gc.ravel(), gr.ravel()]) + rng.uniform(-0.42, 0.42, (gc.size, 2))) * p.parcel_m
-    sites_m[:, 0] *= stretch
-    sites_tex = sites_m / t
+    sites_tex = (np.column_stack([gc.ravel(), gr.ravel()]) + rng.uniform(-0.4, 0.4, (gc.size, 2))) * p.block_m / t
     big = float(max(rows, cols) * 4)
     subdiv = cv2.Subdiv2D((int(-big), int(-big), int(3 * big), int(3 * big)))
     subdiv.insert([(float(a), float(b)) for a, b in sites_tex])
     facets, _ = subdiv.getVoronoiFacetList([])
-    cells = [_pts(f) for f in facets]
+    blocks = []
+    for f in facets:  # the cells clipped to the raster (plus a small border)
+        f = np.asarray(f, float)
+        for normal, c in (((-1, 0), 2.0), ((0, -1), 2.0), ((1, 0), cols + 2.0), ((0, 1), rows + 2.0)):
+            f = _clip_halfplane(f, np.array(normal, float), c)
+            if len(f) < 3:
+                break
+        else:
+            blocks.append(f)
+    fields_tex, field_theta, field_block = [], [], []
+    for b, poly in enumerate(blocks):
+        th = rng.uniform(0, np.pi)
+        along = np.array([np.cos(th), -np.sin(th)])  # the strips' direction in texel (col, row) units
+        across = np.array([-along[1], along[0]])
+        proj = poly @ across
+        cuts = [proj.min()]
+        while cuts[-1] < proj.max():
+            cuts.append(cuts[-1] + rng.uniform(*p.field_width_m) / t)
+        for s0, s1 in zip(cuts[:-1], cuts[1:]):
+            strip = _clip_halfplane(_clip_halfplane(poly, -across, -s0), across, s1)
+            if len(strip) < 3:
+                continue
+            parts = [strip]
+            if rng.random() < p.cross_cut_fraction:
+                a = strip @ along
+                c = rng.uniform(a.min() + 0.3 * (a.max() - a.min()), a.max() - 0.3 * (a.max() - a.min()))
+                parts = [_clip_halfplane(strip, along, c), _clip_halfplane(strip, -along, -c)]
+            for part in parts:
+                if len(part) >= 3:
+                    fields_tex.append(part)
+                    field_block.append(b)
+                    # furrows mostly along the field, sometimes across it
+                    field_theta.append(th + (np.pi / 2 if rng.random() < 0.2 else 0.0) + rng.normal(0, 0.03))
+    cells = [_pts(f) for f in fields_tex]
     n_par = len(cells)
 
     # kinds: 0 ploughed (furrows), 1 crop rows, 2 meadow (mottled), 3 forest
-    kind = rng.choice(4, n_par, p=[0.45, 0.25, 0.3 - p.forest_fraction, p.forest_fraction])
+    kind = rng.choice(4, n_par, p=[0.46, 0.26, 0.26, 0.02])  # a few single forest strips (shelterbelts) ...
+    kind[(rng.random(len(blocks)) < p.forest_fraction)[np.asarray(field_block, int)]] = 3  # ... and forest blocks
     base = rng.uniform(85, 190, n_par)
     base[kind == 3] = rng.uniform(55, 75, int((kind == 3).sum()))
-    theta = rng.uniform(0, np.pi, n_par)
+    theta = np.asarray(field_theta)
     lam = rng.uniform(p.furrow_m[0], p.furrow_m[1], n_par)
     amp = np.where(kind == 0, rng.uniform(10, 22, n_par), np.where(kind == 1, rng.uniform(5, 12, n_par), 0.0))
     # furrow phase per texel = 2 pi (X cos th + Y sin th) / lambda + phi0, in texel units (row = -Y)
@@ -210,12 +257,14 @@ def make_texture(extent_m: tuple[float, float, float, float], texel_m: float,
     del kind_img
     trees(fxy, rng.uniform(*p.crown_m, len(fxy)), rng.uniform(35, 70, len(fxy)))
 
-    # --- field margins and farm tracks along parcel boundaries ----------------------------------------
+    # --- grass margins between fields, farm tracks along some field-block boundaries ---------------------
     margin_w = max(int(round(p.margin_strip_m / t)), 1)
-    for poly in cells:
-        cv2.polylines(img, [poly], True, float(rng.uniform(110, 150)), margin_w, cv2.LINE_8, _SHIFT)
+    for poly, k in zip(cells, kind):
+        if k != 3:  # no margins inside a forest
+            cv2.polylines(img, [poly], True, float(rng.uniform(110, 150)), margin_w, cv2.LINE_8, _SHIFT)
     track_w = max(int(round(p.track_m / t)), 1)
-    for poly in cells:
+    for poly in blocks:
+        poly = _pts(poly)
         for j in np.flatnonzero(rng.random(len(poly)) < p.track_fraction / 2):  # edges are shared by 2 cells
             seg = np.stack([poly[j], poly[(j + 1) % len(poly)]])
             cv2.polylines(img, [seg], False, float(rng.uniform(185, 215)), track_w, cv2.LINE_8, _SHIFT)

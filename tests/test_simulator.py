@@ -26,7 +26,9 @@ from adjustment.rotation import (AngleConvention, angles_from_rotation, rotation
                                  rotation_from_angles)
 from sample_data import generate
 from sample_data.block import DEG, BlockParams, simulate_block
-from sample_data.render import (RenderError, ScanParams, ground_from_film, film_geometry, scan_geometry)
+from sample_data.render import (RenderError, ScanParams, film_geometry, ground_from_film, scan_geometry,
+                                texel_maps)
+from sample_data.texture import GroundTexture, TextureParams, make_texture
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_TOML = REPO / "sample_data" / "sample.toml"
@@ -196,6 +198,58 @@ def test_ground_from_film_inverts_the_projection(sample_sim):
         assert np.abs(project(ground, tr.centers_m[i], R, bk.camera) - xy).max() < 1e-6
 
 
+def test_coarse_grid_texel_maps_match_the_exact_ray_terrain_intersection(sample_sim):
+    """The renderer interpolates ground coordinates from a 16-pixel grid; at the sample's 80 um scans the
+    interpolation error must stay far below a texel (= a pixel at nadir)."""
+    cfg = generate.load_config(SAMPLE_TOML)
+    bk, tr = sample_sim.block, sample_sim.truth
+    texel_m = cfg.scan.pixel_um * 1e-6 * cfg.block.photo_scale * cfg.generate.texel_per_gsd
+    frame = GroundTexture(image=np.zeros((1, 1), np.uint8), x0_m=-1000.0, y0_m=5000.0, texel_m=texel_m)
+    rng = np.random.default_rng(7)
+    for i, rot in ((0, 0), (11, 90)):
+        geo = scan_geometry(bk.image_ids[i], rng, cfg.scan, rotation_deg=rot, mirrored=(i == 11))
+        map_c, map_r = texel_maps(sample_sim, i, frame, geo, cfg.scan.coarse_step_px)
+        rows, cols = geo.shape_px
+        assert map_c.shape == map_r.shape == (rows, cols)
+        cr = np.column_stack([rng.integers(0, cols, 3000), rng.integers(0, rows, 3000)])
+        xy = geo.film_from_pixel_xy(cr)
+        xy = xy[np.all(np.abs(xy) < 115.0, axis=1)]  # inside the picture
+        cr = np.round(geo.pixel_from_film_xy(xy)).astype(int)
+        ground = ground_from_film(geo.film_from_pixel_xy(cr), tr.centers_m[i],
+                                  rotation_from_angles(*tr.angles_rad[i]), bk.camera, sample_sim.terrain)
+        exact_c, exact_r = frame.texel_from_ground(ground[:, 0], ground[:, 1])
+        err = np.hypot(map_c[cr[:, 1], cr[:, 0]] - exact_c, map_r[cr[:, 1], cr[:, 0]] - exact_r)
+        assert err.max() < 0.02, err.max()  # float32 maps: ~1e-3 texel resolution at 1e4 texels
+
+
+def test_texture_is_deterministic_multiscale_and_finite():
+    extent = (0.0, 0.0, 700.0, 500.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow or invalid values anywhere
+        a = make_texture(extent, 0.5, TextureParams(seed=4))
+        b = make_texture(extent, 0.5, TextureParams(seed=4))
+        c = make_texture(extent, 0.5, TextureParams(seed=5))
+    assert np.array_equal(a.image, b.image) and not np.array_equal(a.image, c.image)
+    img = a.image.astype(np.float32)
+    # structure at every scale: band-pass energy (differences of Gaussians) at 1, 6 and 36 texels
+    blur = [img] + [cv2.GaussianBlur(img, (0, 0), s) for s in (1.0, 6.0, 36.0)]
+    bands = [float(np.std(blur[k] - blur[k + 1])) for k in range(3)]
+    assert min(bands) > 3.0, bands
+    # ground coordinates map onto the raster as documented: texel (0, 0) is the north-west corner
+    col, row = a.texel_from_ground(a.x0_m, a.y0_m)
+    assert abs(col) < 1e-12 and abs(row) < 1e-12
+    assert a.image.shape[1] * a.texel_m >= 700.0 and a.image.shape[0] * a.texel_m >= 500.0
+
+
+def test_texture_rejects_bad_input():
+    with pytest.raises(ValueError, match="texel_m"):
+        make_texture((0, 0, 10, 10), 0.0)
+    with pytest.raises(ValueError, match="empty"):
+        make_texture((0, 0, -10, 10), 1.0)
+    with pytest.raises(ValueError, match="unknown texture parameter"):
+        TextureParams.from_dict({"parcels_m": 3})
+
+
 # --- scan geometry conventions -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("rotation, mirrored, side", [(0, False, "left"), (0, True, "right"), (90, False, "bottom"),
@@ -322,6 +376,12 @@ def test_fiducial_marks_are_at_their_true_pixel_positions(tiny_project):
             rr, cc = np.mgrid[r0 - half:r0 + half + 1, c0 - half:c0 + half + 1]
             found = np.array([np.sum(w * cc) / w.sum(), np.sum(w * rr) / w.sum()])
             errors.append(found - (c, r))
+        # the data strip beside the frame (film x < -115 mm) is where the affine says, the surround is dark
+        strip = np.round(pixel_from_film(m, [[-123.5, y] for y in np.linspace(-60, 60, 40)])).astype(int)
+        surround = np.round(pixel_from_film(m, [[-123.5, y] for y in np.linspace(85, 110, 20)])).astype(int)
+        vals = img[strip[:, 1], strip[:, 0]]
+        dark = img[surround[:, 1], surround[:, 0]]
+        assert vals.mean() > dark.mean() + 30 and dark.mean() < cfg.film.surround_dn + 3 * cfg.scan.noise_dn
     errors = np.array(errors)
     assert len(errors) == 8 * len(truth)
     assert np.abs(errors).max() < 0.3, np.abs(errors).max()
