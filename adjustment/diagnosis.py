@@ -90,7 +90,11 @@ def geometric_confounding(layout: GlobalLayout, R_approx: np.ndarray, pos_image:
         out.append({"parameters": [layout.names[i] for i in idx], "action": "fixed at its known/approximate "
                     f"value; its effect is absorbed by {into}", "reason": reason, "kind": "geometry"})
 
-    if layout.bore_idx is not None and imu_shift is not None and imu_shift.n:
+    def free_group(idx: np.ndarray) -> bool:
+        """A shift group absorbs a confounded parameter only when it is free (no a-priori sigma)."""
+        return idx.size > 0 and bool(np.all(layout.free[idx.ravel()] & ~np.isfinite(layout.prior_sigma[idx.ravel()])))
+
+    if layout.bore_idx is not None and imu_shift is not None and imu_shift.n and free_group(layout.imu_shift_idx):
         merge([layout.bore_idx[2]], "the IMU kappa shift",
               "a constant IMU kappa shift and the boresight kappa are one and the same rotation about the "
               "(near-vertical) camera axis")
@@ -99,7 +103,8 @@ def geometric_confounding(layout: GlobalLayout, R_approx: np.ndarray, pos_image:
                   f"every IMU-shift group ({imu_shift.grouping.value}) is flown in a single direction, so the "
                   f"boresight phi/omega and a constant phi/omega shift are the same rotation; they separate only "
                   f"through opposite flight directions within a group")
-    if layout.lever_idx is not None and gnss_shift is not None and gnss_shift.n:
+    if layout.lever_idx is not None and gnss_shift is not None and gnss_shift.n and \
+            free_group(layout.gnss_shift_idx):
         merge([layout.lever_idx[2]], "the GNSS Z shift",
               "in a nadir block the vertical lever arm moves every antenna by the same height, exactly like a "
               "GNSS height shift")
