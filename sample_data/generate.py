@@ -224,6 +224,7 @@ def write_project(out: Path, cfg: Config, *, layout: str | None = None, scans: b
     work = Path(work_dir).resolve() if work_dir is not None else REPO / "work" / name
 
     out.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale(out)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -242,6 +243,25 @@ def write_project(out: Path, cfg: Config, *, layout: str | None = None, scans: b
     shutil.rmtree(old, ignore_errors=True)
     log.info("wrote %s in %.1f s", out, time.perf_counter() - t_start)
     return out
+
+
+def _remove_stale(out: Path) -> None:
+    """Remove the temporary folders of earlier runs into `out` that were killed (their process is gone)."""
+    for q in list(out.parent.glob(f".{out.name}.partial-*")) + list(out.parent.glob(f".{out.name}.old-*")):
+        try:
+            pid = int(q.name.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        try:
+            os.kill(pid, 0)
+            alive = pid != os.getpid()
+        except ProcessLookupError:
+            alive = False
+        except PermissionError:
+            alive = True
+        if not alive:
+            log.info("removing %s, left by a killed run", q)
+            shutil.rmtree(q, ignore_errors=True)
 
 
 def _write_all(d: Path, sim: SimBlock, cfg: Config, *, name: str, scans: bool, work_rel: str) -> None:

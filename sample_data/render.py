@@ -259,6 +259,8 @@ def texel_maps(sim: SimBlock, image_index: int, texture: GroundTexture, geometry
     """Texel (col, row) maps (float32, the canvas' shape) of the terrain point seen by every pixel (eq. 1)."""
     if coarse_step_px < 1:
         raise RenderError(f"coarse_step_px must be >= 1, got {coarse_step_px}")
+    if not 0 <= image_index < len(sim.block.image_ids):
+        raise RenderError(f"image_index {image_index} is out of range 0..{len(sim.block.image_ids) - 1}")
     rows, cols = geometry.shape_px
     center = sim.truth.centers_m[image_index]
     R = rotation_from_angles(*sim.truth.angles_rad[image_index])
@@ -281,8 +283,6 @@ def texel_maps(sim: SimBlock, image_index: int, texture: GroundTexture, geometry
 def render_film(sim: SimBlock, image_index: int, texture: GroundTexture, geometry: ScanGeometry,
                 style: FilmStyle = FilmStyle(), coarse_step_px: int = 16) -> np.ndarray:
     """The film (float32 DN) on a pixel grid: picture by inverted collinearity (seed eq. 1), surround, marks, strip."""
-    if not 0 <= image_index < len(sim.block.image_ids):
-        raise RenderError(f"image_index {image_index} is out of range 0..{len(sim.block.image_ids) - 1}")
     camera = sim.block.camera
     rows, cols = geometry.shape_px
     m = geometry.film_from_pixel

@@ -2,9 +2,9 @@
 
 Field blocks (Voronoi cells) between farm tracks, cut into strip fields with their own grey level and
 furrow or crop-row texture, grass margins, a few main roads, villages of buildings with shadows, forests
-and tree clumps (dark crowns with shadows), signalised targets at surveyed points, and fine grain. Every size is in metres, so
-the texture looks alike at any texel size; everything is drawn from one seed. Texel (c, r) has its centre
-at X = x0_m + c * texel_m, Y = y0_m - r * texel_m (row 0 is the north edge, as a map).
+and tree clumps (dark crowns with shadows), signalised targets at surveyed points, and fine grain. Every
+size is in metres, so the texture looks alike at any texel size; everything is drawn from one seed.
+Texel (c, r) has its centre at X = x0_m + c * texel_m, Y = y0_m - r * texel_m (row 0 is the north edge).
 """
 
 from __future__ import annotations

@@ -562,6 +562,28 @@ def test_a_failed_run_leaves_the_previous_project_untouched(tmp_path, monkeypatc
     assert sorted(p.name for p in tmp_path.iterdir()) == ["proj", "tiny_500.toml"]
 
 
+def test_a_killed_run_leaves_no_project_and_the_next_run_cleans_up(tmp_path):
+    import os
+    import signal
+    import time
+
+    cfg = tiny_config(tmp_path, 150.0)
+    out = tmp_path / "proj"
+    proc = subprocess.Popen([sys.executable, "-m", "sample_data.generate", "--config", str(cfg), "--out", str(out),
+                             "--work-dir", str(tmp_path / "w")], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    partial = tmp_path / f".proj.partial-{proc.pid}"
+    deadline = time.monotonic() + 60
+    while not (partial / "scans").is_dir() or not any((partial / "scans").iterdir()):
+        assert proc.poll() is None and time.monotonic() < deadline, "the generator ended before it could be killed"
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert not out.exists() and partial.is_dir()  # no half-written project, only its temporary folder
+    generate.write_project(out, generate.load_config(tiny_config(tmp_path, 500.0)), work_dir=tmp_path / "w")
+    assert (out / "truth" / "truth.json").is_file() and not partial.exists()
+
+
 def test_generator_refuses_to_overwrite_a_folder_that_is_not_a_sample(tmp_path):
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
