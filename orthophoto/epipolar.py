@@ -1,0 +1,161 @@
+"""Normalised (epipolar) image pairs of stereo models, and triangulation from their disparities (pure maths).
+
+A model's normalised frame (adjustment/stereo.py) has x along the base; both normalised images are central
+projections into its x-y plane at focal length f_n (mm) from their own perspective centres, so that
+homologous points share the same row. Normalised image pixels (col, row) of side s (left/right) sit at
+``x_n = x0_s + col * pixel_mm``, ``y_n = y0 - row * pixel_mm`` (mm). The disparity ``d = col_left - col_right``
+gives the x-parallax ``p = x0_left - x0_right + d * pixel_mm`` and the point
+``X = O_left + R_normal * (B / p) * (x_left, y_n, -f_n)`` (normal case).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from adjustment.camera import distortion_mm, ideal_from_film
+from adjustment.stereo import StereoModel
+
+from .rectify import OrientedImage, OrthoError, _CV_INTERP, _PAD, Interp
+
+
+@dataclass(frozen=True)
+class EpipolarGeometry:
+    """Pixel grids of the two normalised images of a model (mm in the normalised image plane)."""
+
+    model: StereoModel
+    focal_mm: float
+    pixel_mm: float
+    x0_left_mm: float  # x_n of column 0 of the left image
+    x0_right_mm: float
+    y0_mm: float  # y_n of row 0 (both images)
+    width: int
+    height: int
+
+    def to_dict(self, image_ids: list[str] | None = None) -> dict:
+        """The geometry as plain JSON: model, focal, pixel, grid origins, size, and the triangulation rule."""
+        d = self.model.to_dict(image_ids)
+        d.update(focal_mm=self.focal_mm, pixel_mm=self.pixel_mm, x0_left_mm=self.x0_left_mm,
+                 x0_right_mm=self.x0_right_mm, y0_mm=self.y0_mm, width_px=self.width, height_px=self.height,
+                 convention="x_n = x0 + col * pixel_mm, y_n = y0 - row * pixel_mm; disparity d = col_left - "
+                            "col_right; X = O_left + R_normal (B / p) (x_left, y_n, -f), p = x0_left - x0_right"
+                            " + d pixel_mm")
+        return d
+
+
+def _normal_from_film(image: OrientedImage, xy_film_mm: np.ndarray, model: StereoModel, f: float) -> np.ndarray:
+    """Normalised image coordinates (k, 2) mm of film points of one image of the model."""
+    ideal = ideal_from_film(xy_film_mm, image.camera)
+    v = np.concatenate([ideal, np.full((len(ideal), 1), -image.camera.focal_mm)], axis=1) @ image.R.T
+    vn = v @ model.R_normal
+    return -f * vn[:, :2] / vn[:, 2:3]
+
+
+def epipolar_geometry(model: StereoModel, left: OrientedImage, right: OrientedImage, z_ref_m: float,
+                      pixel_mm: float | None = None) -> EpipolarGeometry:
+    """Grids of the normalised pair covering the overlap of the two images, disparity ~0 at height z_ref_m."""
+    f = float(left.camera.focal_mm)
+    for im, c in ((left, model.center_left_m), (right, model.center_right_m)):
+        if not np.allclose(im.center_m, c, atol=1e-6):
+            raise OrthoError(f"image {im.name}: its orientation differs from the model {model.name}'s; "
+                             "build the model from the same orientations")
+    if pixel_mm is None:
+        pixel_mm = float(np.sqrt(abs(np.linalg.det(left.pf.affine[:, :2])))) if left.pf.affine is not None \
+            else float(np.linalg.norm(left.pf.film_from_pixel(np.array([[1.0, 0.0]])) -
+                                      left.pf.film_from_pixel(np.array([[0.0, 0.0]]))))
+    nl = _normal_from_film(left, left.film_outline_mm(), model, f)
+    nr = _normal_from_film(right, right.film_outline_mm(), model, f)
+    # x-parallax of the reference point below the middle of the base
+    mid = 0.5 * (model.center_left_m + model.center_right_m)
+    p_ref = np.array([mid[0], mid[1], z_ref_m])
+    pn = []
+    for c in (model.center_left_m, model.center_right_m):
+        v = (p_ref - c) @ model.R_normal
+        pn.append(-f * v[:2] / v[2])
+    p_bar = float(pn[0][0] - pn[1][0])
+    x_lo = max(nl[:, 0].min(), nr[:, 0].min() + p_bar)
+    x_hi = min(nl[:, 0].max(), nr[:, 0].max() + p_bar)
+    y_lo = max(nl[:, 1].min(), nr[:, 1].min())
+    y_hi = min(nl[:, 1].max(), nr[:, 1].max())
+    if not (x_hi > x_lo and y_hi > y_lo):
+        raise OrthoError(f"model {model.name}: the two images do not overlap at height {z_ref_m:.1f} m")
+    width = int(np.floor((x_hi - x_lo) / pixel_mm)) + 1
+    height = int(np.floor((y_hi - y_lo) / pixel_mm)) + 1
+    return EpipolarGeometry(model, f, float(pixel_mm), float(x_lo), float(x_lo - p_bar), float(y_hi), width, height)
+
+
+def epipolar_maps(geom: EpipolarGeometry, image: OrientedImage, side: str, row0: int, height: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scan (col, row) float32 maps and validity of normalised rows row0..row0+height of one side."""
+    if side not in ("left", "right"):
+        raise OrthoError(f"side must be 'left' or 'right', got {side!r}")
+    x0 = geom.x0_left_mm if side == "left" else geom.x0_right_mm
+    R_cam = geom.model.R_left if side == "left" else geom.model.R_right
+    xn = (x0 + geom.pixel_mm * np.arange(geom.width))[None, :]
+    yn = (geom.y0_mm - geom.pixel_mm * np.arange(row0, row0 + height))[:, None]
+    # ray in the normal frame -> camera frame: c = R_cam^T R_normal (x_n, y_n, -f)
+    M = (R_cam.T @ geom.model.R_normal).astype(np.float64)
+    f = geom.focal_mm
+    cx = M[0, 0] * xn + M[0, 1] * yn - M[0, 2] * f
+    cy = M[1, 0] * xn + M[1, 1] * yn - M[1, 2] * f
+    cz = M[2, 0] * xn + M[2, 1] * yn - M[2, 2] * f
+    cam = image.camera
+    ideal = np.stack([-cam.focal_mm * cx / cz, -cam.focal_mm * cy / cz], axis=-1)
+    film = np.asarray(cam.pp_mm) + ideal + distortion_mm(ideal, cam.radial_k, cam.decentering_p)
+    valid = cz < 0
+    if image.film_bounds_mm is not None:
+        a, b, c, d = image.film_bounds_mm
+        valid &= (film[..., 0] >= a) & (film[..., 0] <= c) & (film[..., 1] >= b) & (film[..., 1] <= d)
+    cr = image.pf.pixel_from_film(film.reshape(-1, 2)).reshape(film.shape)
+    w, h = image.size_px
+    col, row = cr[..., 0].astype(np.float32), cr[..., 1].astype(np.float32)
+    valid &= (col >= -0.5) & (col <= w - 0.5) & (row >= -0.5) & (row <= h - 0.5)
+    return col, row, valid
+
+
+def epipolar_image(geom: EpipolarGeometry, image: OrientedImage, side: str, interp: Interp | str = Interp.CUBIC,
+                   band_rows: int = 256, nodata: float = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The normalised image (height, width[, bands]) of one side and its validity, resampled in row bands."""
+    interp = Interp(interp)
+    out, valid_all = None, np.zeros((geom.height, geom.width), bool)
+    w, h = image.size_px
+    for r0 in range(0, geom.height, band_rows):
+        hh = min(band_rows, geom.height - r0)
+        col, row, valid = epipolar_maps(geom, image, side, r0, hh)
+        if not valid.any():
+            continue
+        pad = _PAD[interp]
+        c0 = max(int(np.floor(col[valid].min())) - pad, 0)
+        q0 = max(int(np.floor(row[valid].min())) - pad, 0)
+        c1 = min(int(np.ceil(col[valid].max())) + pad + 1, w)
+        q1 = min(int(np.ceil(row[valid].max())) + pad + 1, h)
+        src = np.asarray(image.read_window(q0, c0, q1 - q0, c1 - c0))
+        mx = np.where(valid, col - np.float32(c0), np.float32(-10))
+        my = np.where(valid, row - np.float32(q0), np.float32(-10))
+        band = cv2.remap(src, mx, my, _CV_INTERP[interp], borderMode=cv2.BORDER_REPLICATE)
+        if out is None:
+            out = np.full((geom.height, geom.width) + band.shape[2:], nodata, band.dtype)
+        band[~valid] = nodata
+        out[r0:r0 + hh] = band
+        valid_all[r0:r0 + hh] = valid
+    if out is None:
+        raise OrthoError(f"image {image.name}: its normalised image in model {geom.model.name} is empty")
+    return out, valid_all
+
+
+def triangulate_disparity(geom: EpipolarGeometry, disparity_px: np.ndarray, valid: np.ndarray | None = None
+                          ) -> np.ndarray:
+    """Object points (k, 3) m of the valid left pixels with disparity d = col_left - col_right (normal case)."""
+    d = np.asarray(disparity_px, np.float64)
+    ok = np.isfinite(d) if valid is None else (np.asarray(valid, bool) & np.isfinite(d))
+    rows, cols = np.nonzero(ok)
+    dd = d[rows, cols]
+    xl = geom.x0_left_mm + geom.pixel_mm * cols
+    yn = geom.y0_mm - geom.pixel_mm * rows
+    p = geom.x0_left_mm - geom.x0_right_mm + geom.pixel_mm * dd
+    keep = p > 1e-9
+    s = geom.model.base_m / p[keep]
+    v = np.column_stack([xl[keep] * s, yn[keep] * s, -geom.focal_mm * s])
+    return geom.model.center_left_m + v @ geom.model.R_normal.T
