@@ -1,6 +1,8 @@
 """Thinning tracks to a well-spread set: a grid of regions over the film format of every image (3 x 3 are the
 Gruber positions; finer grids nest them), keeping in each region the tracks seen in the most images, then
-with the best matching score, until the region holds `per_region` kept tracks.
+with the best matching score, until the region holds `per_region` kept tracks; a track seen in only two
+images is kept only while a region holds fewer than `per_region_two_rays`, so that multi-ray points
+dominate where they exist and 2-ray points only fill regions that have nothing better.
 
 Regions are numbered row-major from the top-left of the photograph: column from film x (left to right),
 row from film y (top, y > 0, to bottom); points outside the format fall into the nearest border region.
@@ -29,12 +31,16 @@ class ThinningOptions:
 
     grid: tuple[int, int] = (5, 5)  # regions across x and along y; (3, 3) are exactly the Gruber positions
     per_region: int = 4  # kept tracks per region of every image
+    per_region_two_rays: int = 2  # a 2-ray track is kept only in regions holding fewer kept tracks than this
     min_images: int = 2  # tracks with fewer rays are never kept
 
     def __post_init__(self):
         if min(self.grid) < 1 or self.per_region < 1 or self.min_images < 2:
             raise ThinningError(f"grid {self.grid} and per_region {self.per_region} must be >= 1 and min_images "
                                 f"{self.min_images} >= 2")
+        if self.per_region_two_rays < 1:
+            raise ThinningError(f"per_region_two_rays {self.per_region_two_rays} must be >= 1: every region "
+                                "with points keeps at least one")
 
 
 def region_index(xy_film_mm: np.ndarray, format_mm: tuple[float, float], grid: tuple[int, int] = (3, 3)
@@ -67,10 +73,10 @@ def thin_tracks(tracks: "Tracks", xy_film_mm: np.ndarray, format_mm: tuple[float
     keys_of = np.split(key, tracks.start[1:-1]) if tracks.n_tracks else []
     count: dict[int, int] = {}
     keep = np.zeros(tracks.n_tracks, bool)
-    cap = options.per_region
     for t in order:
         if rays[t] < options.min_images:
             continue
+        cap = min(options.per_region_two_rays, options.per_region) if rays[t] == 2 else options.per_region
         ks = keys_of[t].tolist()
         if any(count.get(k, 0) < cap for k in ks):
             keep[t] = True

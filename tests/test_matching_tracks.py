@@ -125,3 +125,15 @@ def test_thinning_order_rays_then_score():
 def test_keypoint_affine_rotation_and_scale():
     A = keypoint_affine(4.0, 10.0, 8.0, 100.0)
     np.testing.assert_allclose(A, 2.0 * np.array([[0.0, -1.0], [1.0, 0.0]]), atol=1e-12)
+
+
+def test_two_ray_tracks_are_capped_per_region():
+    # one region of images 0 and 1: five 2-ray candidates and one 3-ray candidate
+    obs_track = np.r_[np.repeat(np.arange(5), 2), [5, 5, 5]]
+    obs_image = np.r_[np.tile([0, 1], 5), [0, 1, 2]]
+    tr = Tracks(obs_track=obs_track, obs_image=obs_image, obs_feature=np.arange(13),
+                start=np.r_[0, 2, 4, 6, 8, 10, 13], score=np.linspace(1.0, 0.5, 6))
+    keep = thin_tracks(tr, np.zeros((13, 2)), (230.0, 230.0),
+                       ThinningOptions(grid=(3, 3), per_region=4, per_region_two_rays=2))
+    # the 3-ray track first, then 2-ray tracks only while the region holds fewer than 2 points
+    np.testing.assert_array_equal(keep, [True, False, False, False, False, True])
