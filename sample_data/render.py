@@ -52,7 +52,7 @@ class FilmStyle:
     mark_dn: float = 232.0  # fiducial marks: bright on the dark surround
     mark_diameter_mm: float = 1.6  # dot_ring: outer diameter of the ring ...
     mark_line_mm: float = 0.15  # ... its line width ...
-    mark_dot_mm: float = 0.3  # ... and the diameter of the central dot
+    mark_dot_mm: float | None = None  # ... and the diameter of the central dot (None: 2 * mark_line_mm)
     notch_radius_mm: float = 2.4  # the camera masks a dark disc of this radius around every mark
     data_strip_x_mm: tuple[float, float] = (-128.0, -119.0)  # data strip beside the frame (film x range)
     data_strip_y_mm: tuple[float, float] = (-72.0, 72.0)
@@ -254,6 +254,24 @@ def _data_strip_raster(image_index: int, style: FilmStyle, res_mm: float = 0.05)
     return img, res_mm
 
 
+def _coarse_grid(geometry: ScanGeometry, step: int):
+    """Film coordinates (n_r * n_c, 2) of a coarse pixel grid reaching one sample beyond the canvas."""
+    rows, cols = geometry.shape_px
+    n_c, n_r = -(-cols // step) + 2, -(-rows // step) + 2
+    cc, rr = np.meshgrid((np.arange(n_c) - 0.5) * step - 0.5, (np.arange(n_r) - 0.5) * step - 0.5)
+    return geometry.film_from_pixel_xy(np.column_stack([cc.ravel(), rr.ravel()])), (n_r, n_c)
+
+
+def _upsample(values: np.ndarray, shape_rc: tuple[int, int], geometry: ScanGeometry, step: int) -> np.ndarray:
+    """Bilinear interpolation of coarse-grid values to every pixel (float32, the canvas' shape)."""
+    rows, cols = geometry.shape_px
+    n_r, n_c = shape_rc
+    # cv2.resize (bilinear) puts coarse sample k at pixel (k + 0.5) * step - 0.5: exactly our grid
+    full = cv2.resize(np.asarray(values, np.float32).reshape(n_r, n_c), (n_c * step, n_r * step),
+                      interpolation=cv2.INTER_LINEAR)
+    return full[step:step + rows, step:step + cols]
+
+
 def texel_maps(sim: SimBlock, image_index: int, texture: GroundTexture, geometry: ScanGeometry,
                coarse_step_px: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Texel (col, row) maps (float32, the canvas' shape) of the terrain point seen by every pixel (eq. 1)."""
@@ -261,60 +279,58 @@ def texel_maps(sim: SimBlock, image_index: int, texture: GroundTexture, geometry
         raise RenderError(f"coarse_step_px must be >= 1, got {coarse_step_px}")
     if not 0 <= image_index < len(sim.block.image_ids):
         raise RenderError(f"image_index {image_index} is out of range 0..{len(sim.block.image_ids) - 1}")
-    rows, cols = geometry.shape_px
     center = sim.truth.centers_m[image_index]
     R = rotation_from_angles(*sim.truth.angles_rad[image_index])
-    # ground texel coordinates on a coarse grid, one sample beyond the canvas on every side
-    step = int(coarse_step_px)
-    n_c, n_r = -(-cols // step) + 2, -(-rows // step) + 2
-    gc = (np.arange(n_c) - 0.5) * step - 0.5
-    gr = (np.arange(n_r) - 0.5) * step - 0.5
-    cc, rr = np.meshgrid(gc, gr)
-    xy_film = geometry.film_from_pixel_xy(np.column_stack([cc.ravel(), rr.ravel()]))
+    xy_film, shape = _coarse_grid(geometry, int(coarse_step_px))
     ground = ground_from_film(xy_film, center, R, sim.block.camera, sim.terrain)
     tc, tr = texture.texel_from_ground(ground[:, 0], ground[:, 1])
-    # cv2.resize (bilinear) puts coarse sample k at pixel (k + 0.5) * step - 0.5: exactly our grid
-    size = (n_c * step, n_r * step)
-    map_c = cv2.resize(tc.reshape(n_r, n_c).astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
-    map_r = cv2.resize(tr.reshape(n_r, n_c).astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
-    return map_c[step:step + rows, step:step + cols], map_r[step:step + rows, step:step + cols]
+    return (_upsample(tc, shape, geometry, int(coarse_step_px)),
+            _upsample(tr, shape, geometry, int(coarse_step_px)))
+
+
+def _beyond(out: np.ndarray, geometry: ScanGeometry, axis: int, limit_mm: float, outside_dn: float,
+            pixel_mm: float) -> None:
+    """Blend `out` to outside_dn where |film coordinate[axis]| > limit_mm (anti-aliased), in place."""
+    far = 300.0  # beyond any scanned film area (a smaller rectangle keeps the rotated windows tight)
+    for sign in (-1.0, 1.0):
+        lo, hi = np.array([-far, -far]), np.array([far, far])
+        if sign > 0:
+            lo[axis] = limit_mm - 2 * pixel_mm
+        else:
+            hi[axis] = -limit_mm + 2 * pixel_mm
+        win = _window(geometry, lo, hi)
+        if win is None:
+            continue
+        w = _film_xy_window(geometry, win)[axis]
+        cov = _coverage(limit_mm - np.abs(w), pixel_mm)
+        out[win] = (outside_dn + cov * (out[win] - outside_dn)).astype(np.float32)
 
 
 def render_film(sim: SimBlock, image_index: int, texture: GroundTexture, geometry: ScanGeometry,
                 style: FilmStyle = FilmStyle(), coarse_step_px: int = 16) -> np.ndarray:
     """The film (float32 DN) on a pixel grid: picture by inverted collinearity (seed eq. 1), surround, marks, strip."""
     camera = sim.block.camera
-    rows, cols = geometry.shape_px
-    m = geometry.film_from_pixel
-    pixel_mm = float(np.sqrt(abs(np.linalg.det(m[:, :2]))))
-
+    pixel_mm = float(np.sqrt(abs(np.linalg.det(geometry.film_from_pixel[:, :2]))))
     map_c, map_r = texel_maps(sim, image_index, texture, geometry, coarse_step_px)
     picture = cv2.remap(texture.image, map_c, map_r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     del map_c, map_r
 
-    # film coordinates of every pixel (float32 is ample for masks and vignetting)
-    col = np.arange(cols, dtype=np.float32)[None, :]
-    row = np.arange(rows, dtype=np.float32)[:, None]
-    x = np.float32(m[0, 0]) * col + np.float32(m[0, 1]) * row + np.float32(m[0, 2])
-    y = np.float32(m[1, 0]) * col + np.float32(m[1, 1]) * row + np.float32(m[1, 2])
+    # film grey = (lo + (hi - lo) * texture / 255) * vignetting: gain and offset are smooth fields
+    step = int(coarse_step_px)
+    xy_c, shape = _coarse_grid(geometry, step)
     lo, hi = style.picture_dn
+    vig = 1.0 - style.vignetting * np.sum(xy_c**2, axis=1) / 160.0**2
     out = picture.astype(np.float32)
-    out *= np.float32((hi - lo) / 255.0)
-    out += np.float32(lo)
-    r2 = x * x + y * y
-    r2 *= np.float32(-style.vignetting / 160.0**2)
-    r2 += np.float32(1.0)
-    out *= r2
-    half_x, half_y = 0.5 * camera.format_mm[0], 0.5 * camera.format_mm[1]
-    inside = np.minimum(np.float32(half_x) - np.abs(x), np.float32(half_y) - np.abs(y))
-    cover = _coverage(inside, np.float32(pixel_mm)).astype(np.float32)
-    del x, y, r2, inside
-    out -= np.float32(style.surround_dn)
-    out *= cover
-    out += np.float32(style.surround_dn)
+    del picture
+    out *= _upsample(vig * (hi - lo) / 255.0, shape, geometry, step)
+    out += _upsample(vig * lo, shape, geometry, step)
+    # the dark surround outside the picture area
+    for axis in (0, 1):
+        _beyond(out, geometry, axis, 0.5 * camera.format_mm[axis], style.surround_dn, pixel_mm)
 
     # fiducial marks in their dark notches (exact, anti-aliased, in float64 film coordinates)
     r_ring = 0.5 * style.mark_diameter_mm - 0.5 * style.mark_line_mm
+    dot_mm = 2 * style.mark_line_mm if style.mark_dot_mm is None else style.mark_dot_mm
     reach = style.notch_radius_mm + 2 * pixel_mm
     for fxy in np.asarray(camera.fiducials_mm, float):
         win = _window(geometry, fxy - reach, fxy + reach)
@@ -323,7 +339,7 @@ def render_film(sim: SimBlock, image_index: int, texture: GroundTexture, geometr
         wx, wy = _film_xy_window(geometry, win)
         d = np.hypot(wx - fxy[0], wy - fxy[1])
         notch = _coverage(d - style.notch_radius_mm, pixel_mm)  # 1 outside the notch
-        mark = np.maximum(_coverage(0.5 * style.mark_dot_mm - d, pixel_mm),
+        mark = np.maximum(_coverage(0.5 * dot_mm - d, pixel_mm),
                           _coverage(0.5 * style.mark_line_mm - np.abs(d - r_ring), pixel_mm))
         o = out[win]
         o = style.surround_dn + notch * (o - style.surround_dn)
@@ -355,15 +371,7 @@ def render_scan(sim: SimBlock, image_index: int, texture: GroundTexture, geometr
     m = geometry.film_from_pixel
     pixel_mm = float(np.sqrt(abs(np.linalg.det(m[:, :2]))))
     # beyond the film's long edges the scanner shows its dark border
-    col = np.arange(cols, dtype=np.float32)[None, :]
-    row = np.arange(rows, dtype=np.float32)[:, None]
-    y = np.float32(m[1, 0]) * col + np.float32(m[1, 1]) * row + np.float32(m[1, 2])
-    edge = _coverage(np.float32(0.5 * params.film_width_mm) - np.abs(y), np.float32(pixel_mm)).astype(np.float32)
-    del y
-    out -= np.float32(params.border_dn)
-    out *= edge
-    out += np.float32(params.border_dn)
-    del edge
+    _beyond(out, geometry, 1, 0.5 * params.film_width_mm, params.border_dn, pixel_mm)
     if params.blur_px > 0:
         out = cv2.GaussianBlur(out, (0, 0), params.blur_px)
     # dust specks (dark: they block the scanner's light), kept clear of the fiducial marks
