@@ -281,7 +281,10 @@ def _write_all(d: Path, sim: SimBlock, cfg: Config, *, name: str, scans: bool, w
         inputs["image_points"] = "gcp_image_px.csv"
     inputs["film_points"] = "observations_film.csv"
     _write_toml(d / "project.toml", {"project": {"name": name, "crs": gen.crs, "work_dir": work_rel},
-                                     "inputs": inputs, "import": {"pos_angles": "phi_omega_kappa"}},
+                                     "inputs": inputs,
+                                     # simulated in a flat map plane: the naive projected frame is exact here
+                                     "import": {"pos_angles": "phi_omega_kappa", "local_frame": "projected",
+                                                "gcp_heights": "ellipsoidal"}},
                 header="Simulated sample project written by sample_data/generate.py; the truth is in truth/.")
     _write_toml(d / "camera.toml", _camera_toml(sim, gen, cfg.film),
                 header="Simulated RC-30-like metric camera (sample_data/block.py make_camera).")
@@ -304,11 +307,15 @@ def _write_all(d: Path, sim: SimBlock, cfg: Config, *, name: str, scans: bool, w
                  g.sigma_xyz_m[j, 1], g.sigma_xyz_m[j, 2], "check" if g.is_check[j] else "control"]
                 for j, k in enumerate(g.point_index)])
 
-    # image observations in film mm (simulated noise)
+    # image observations in film mm (simulated noise); with scans, the GCPs and check points are measured in
+    # the scans (gcp_image_px.csv) and reach the film frame through the inner orientation, so the film file
+    # then holds the tie points only
     o = bk.observations
+    surveyed_set = set(int(k) for k in g.point_index)
+    rows_film = [j for j in range(len(o)) if not (scans and int(o.point_index[j]) in surveyed_set)]
     _write_csv(d / "observations_film.csv", ["point", "image", "x_mm", "y_mm", "sigma_um"],
                [[pids[o.point_index[j]], ids[o.image_index[j]], _f(o.xy_film_mm[j, 0], 6),
-                 _f(o.xy_film_mm[j, 1], 6), _f(o.sigma_mm[j] * 1e3, 3)] for j in range(len(o))])
+                 _f(o.xy_film_mm[j, 1], 6), _f(o.sigma_mm[j] * 1e3, 3)] for j in rows_film])
 
     # truth
     td = d / "truth"
@@ -332,7 +339,7 @@ def _write_all(d: Path, sim: SimBlock, cfg: Config, *, name: str, scans: bool, w
     _write_csv(td / "truth_observations_film.csv", ["point", "image", "x_mm", "y_mm"],
                [[pids[o.point_index[j]], ids[o.image_index[j]], _f(tr.ideal_xy_film_mm[j, 0], 8),
                  _f(tr.ideal_xy_film_mm[j, 1], 8)] for j in range(len(o))],
-               comment="noise-free film coordinates of observations_film.csv")
+               comment="noise-free film coordinates of every simulated observation")
 
     scan_rows, fid_rows, manual_rows = [], [], []
     if scans:

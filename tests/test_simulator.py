@@ -496,9 +496,12 @@ def test_generator_writes_every_file_with_the_documented_columns(tiny_project):
     assert {r["role"] for r in gcps} == {"control", "check"}
     assert all((r["role"] == "check") == r["id"].startswith("CHK") for r in gcps)
     obs = tables["observations_film.csv"]
-    assert len(obs) == len(bk.observations)
+    # with scans, the surveyed points are measured in the scans (gcp_image_px.csv), not in the film file
+    surveyed = set(int(k) for k in bk.ground.point_index)
+    tie = np.array([int(k) not in surveyed for k in bk.observations.point_index])
+    assert len(obs) == int(tie.sum()) and not any(r["point"].startswith(("GCP_", "CHK")) for r in obs)
     xy = np.array([[float(r["x_mm"]), float(r["y_mm"])] for r in obs])
-    assert np.abs(xy - bk.observations.xy_film_mm).max() < 1e-6
+    assert np.abs(xy - bk.observations.xy_film_mm[tie]).max() < 1e-6
     assert {float(r["sigma_um"]) for r in obs} == {sim.params.image_sigma_um}
 
     # manual measurements in scan pixels: the truth plus noise of the documented sigma
