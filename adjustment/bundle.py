@@ -19,7 +19,7 @@ import numpy as np
 from .accuracy import check_statistics, point_covariances, theoretical_accuracy
 from .additional import ap_set
 from .block import Block
-from .diagnosis import REMEDY, describe, geometric_confounding, global_schur, null_space_drops
+from .diagnosis import REMEDY, describe, geometric_confounding, global_schur, null_space_drops, weak_modes
 from .errors import AdjustmentInputError, ConvergenceError, RankDefectError
 from .intersection import intersect_points, resect_vertical
 from .jacobians import gnss_model, image_model, imu_model, wrap_angle
@@ -597,6 +597,18 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions) -> list[dict]:
         L.fix(idx, "dropped")
         out.append({"parameters": names, "kind": "observations", "action": "fixed at its approximate value",
                     "reason": reason, "remedy": remedy, "message": msg})
+    dropped = np.concatenate([sel for sel, _ in drops]) if drops else np.zeros(0, int)
+    keep = np.setdiff1d(np.arange(free_idx.size), dropped)
+    for sel, ev in weak_modes(G, keep, options.weak_tolerance):
+        idx = free_idx[sel]
+        names = [L.names[i] for i in idx]
+        kinds = sorted({L.kinds[i] for i in idx}, key=list(REMEDY).index)
+        out.append({"parameters": names, "kind": "weak", "action": "kept (estimated)",
+                    "reason": f"only weakly determined: eigenvalue {ev:.1e} of the unit-diagonal normal matrix "
+                              f"of the globals, so their sigmas are up to {1 / np.sqrt(ev):.0f} x those of "
+                              f"independent parameters",
+                    "remedy": "; ".join(f"{k}: {REMEDY[k]}" for k in kinds) + "; or give them a-priori sigmas",
+                    "message": f"weakly determined: {describe(names)} (eigenvalue {ev:.1e})"})
     return out
 
 

@@ -46,11 +46,23 @@ def describe(names: list[str]) -> str:
         elif len(grps) == 1:
             parts.append(f"{base}[{grps[0]}]")
         else:
-            nums = [g.split()[-1] for g in grps]
             kind = grps[0].split()[0]
-            parts.append(f"{base}[{kind} {nums[0]}..{nums[-1]}]" if len(grps) > 2 else
-                         f"{base}[{kind} {', '.join(nums)}]")
+            parts.append(f"{base}[{kind} {_runs([g.split()[-1] for g in grps])}]")
     return ", ".join(parts)
+
+
+def _runs(nums: list[str]) -> str:
+    """'0, 1, 2, 4' -> '0-2, 4' for integer labels (other labels are joined as they are)."""
+    try:
+        v = sorted(int(n) for n in nums)
+    except ValueError:
+        return ", ".join(nums)
+    out, start = [], v[0]
+    for a, b in zip(v, v[1:] + [None]):
+        if b is None or b != a + 1:
+            out.append(str(start) if start == a else f"{start}-{a}")
+            start = b
+    return ", ".join(out)
 
 
 def _single_heading(headings: np.ndarray, groups: PosGroups, rows_image: np.ndarray) -> bool:
@@ -160,3 +172,17 @@ def null_space_drops(G: np.ndarray, diag_before: np.ndarray, tol: float) -> list
         drops.append((keep[sel], float(w[null].min())))
         keep = keep[~sel]
     return drops
+
+
+def weak_modes(G: np.ndarray, keep: np.ndarray, tol: float) -> list[tuple[np.ndarray, float]]:
+    """Nearly singular directions of G restricted to ``keep``: (indices with large weight, eigenvalue)."""
+    if keep.size == 0:
+        return []
+    Gk = G[np.ix_(keep, keep)]
+    s = 1.0 / np.sqrt(np.diag(Gk))
+    w, V = np.linalg.eigh(Gk * s[:, None] * s[None, :])
+    out = []
+    for k in np.flatnonzero(w < tol):
+        mass = np.abs(V[:, k])
+        out.append((keep[mass >= 0.5 * mass.max()], float(w[k])))
+    return out

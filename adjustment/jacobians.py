@@ -55,7 +55,8 @@ def image_model(camera: Camera, aps: APSet, ap_um: np.ndarray, interior_um: np.n
     all arrays are per observation: center_m (n, 3), R (n, 3, 3), dR three (n, 3, 3), xyz_m (n, 3).
     """
     d = np.asarray(xyz_m, float) - np.asarray(center_m, float)
-    q = np.einsum("nji,nj->ni", R, d)
+    Rt = R.transpose(0, 2, 1)
+    q = (Rt @ d[:, :, None])[:, :, 0]
     f = camera.focal_mm + 1e-3 * float(interior_um[0])
     qz = q[:, 2]
     ideal = -f * q[:, :2] / qz[:, None]
@@ -76,14 +77,14 @@ def image_model(camera: Camera, aps: APSet, ap_um: np.ndarray, interior_um: np.n
     A[:, 0, 2] = f * q[:, 0] / qz**2
     A[:, 1, 2] = f * q[:, 1] / qz**2
     TA = T @ A
-    j_point = np.einsum("nak,njk->naj", TA, R)  # TA @ R^T
+    j_point = TA @ Rt
     j_eo = np.empty((n, 2, 6))
     j_eo[:, :, :3] = -j_point
     for k in range(3):
-        dq = np.einsum("nji,nj->ni", dR[k], d)
-        j_eo[:, :, 3 + k] = np.einsum("nak,nk->na", TA, dq)
+        dq = dR[k].transpose(0, 2, 1) @ d[:, :, None]
+        j_eo[:, :, 3 + k] = (TA @ dq)[:, :, 0]
     j_int = np.zeros((n, 2, 3))
-    j_int[:, :, 0] = 1e-3 * np.einsum("nab,nb->na", T, ideal / f)
+    j_int[:, :, 0] = 1e-3 * (T @ (ideal / f)[:, :, None])[:, :, 0]
     j_int[:, 0, 1] = 1e-3
     j_int[:, 1, 2] = 1e-3
     return ImageJacobians(pred, j_eo, j_point, b, j_int)

@@ -88,6 +88,7 @@ class AdjustmentOptions:
     tolerance_sigma: float = 1e-3  # converged when every correction < this many of its conditional sigma
     on_rank_defect: OnRankDefect = OnRankDefect.DROP
     rank_tolerance: float = 1e-9  # smallest eigenvalue of the unit-diagonal global normal matrix
+    weak_tolerance: float = 1e-4  # eigenvalues below this are reported as weakly determined (kept)
     nadir_tilt_deg: float = 10.0  # below this tilt a block is "nadir" for the geometric confounding rules
     covariance: bool = True  # compute Qxx blocks, point and check-point accuracies
     posterior_scaling: bool = True  # sigmas = sigma0 * sqrt(Qxx) (seed eq. 9); False: a-priori
@@ -114,7 +115,7 @@ class AdjustmentOptions:
         if len(set(aps)) != len(aps):
             raise AdjustmentInputError(f"AdjustmentOptions.additional_parameters lists a model twice: {aps}")
         object.__setattr__(self, "additional_parameters", aps)
-        for name in ("ap_sigma_um", "interior_sigma_um", "tolerance_sigma", "rank_tolerance"):
+        for name in ("ap_sigma_um", "interior_sigma_um", "tolerance_sigma", "rank_tolerance", "weak_tolerance"):
             if not getattr(self, name) > 0:
                 raise AdjustmentInputError(f"AdjustmentOptions.{name} must be positive, got {getattr(self, name)}")
         for f in fields(self):

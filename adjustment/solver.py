@@ -225,7 +225,7 @@ def reduce(ne: Normals, damping: float = 0.0) -> Reduced:
         cols = ne.pg_cols
         Seg[:, cols] -= Y @ ne.Npg.reshape(3 * n_pt, k)
         Sgg[np.ix_(cols, cols)] -= ne.Npg.reshape(-1, k).T @ PgY.reshape(-1, k)
-        rhs_g[cols] -= ne.Npg.reshape(-1, k).T @ ne.bp.ravel()
+        rhs_g[cols] -= PgY.reshape(-1, k).T @ ne.bp.ravel()
     Seg_s = sp.csr_matrix(Seg)
     S = sp.bmat([[See, Seg_s], [Seg_s.T, sp.csr_matrix(Sgg)]], format="csc")
     return Reduced(S, np.concatenate([rhs_e, rhs_g]), Pinv, Y, Nep, PgY)

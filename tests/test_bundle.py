@@ -1,0 +1,269 @@
+"""The POS-supported bundle adjustment on simulated blocks with known truth (noise only).
+
+Tolerances follow from the simulated noise: sigma0 within 5 % of 1 (the simulated image noise), every kept
+POS parameter within 3 of its estimated sigma of its truth, check-point RMSE at most 1.3 x the theoretical
+RMSE of the check-point differences (adjusted sigma and survey sigma combined).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from adjustment.bundle import AdjustmentOptions, adjust
+from adjustment.errors import AdjustmentInputError, RankDefectError
+from adjustment.jacobians import wrap_angle
+from adjustment.posmodel import pos_groups
+from adjustment.rotation import rotation_from_angles
+from sample_data.block import TEST1, BlockParams, imu_angles, simulate_block
+
+DEG = np.pi / 180
+SMALL = BlockParams(seed=11, n_strips=3, images_per_strip=7, n_check=12)
+
+
+@pytest.fixture(scope="module")
+def test1():
+    return simulate_block(TEST1)
+
+
+def _values(res, prefix):
+    idx = [i for i, n in enumerate(res.global_names) if n.startswith(prefix)]
+    return res.global_values[idx], res.global_sigmas[idx], [res.global_status[i] for i in idx]
+
+
+def _fit_groups(delta: np.ndarray, groups) -> tuple[np.ndarray, np.ndarray]:
+    """Per-group least-squares line a + b dt through per-exposure offsets: what a shift/drift absorbs."""
+    a = np.zeros((groups.n, delta.shape[1]))
+    b = np.zeros_like(a)
+    for g in range(groups.n):
+        m = groups.index == g
+        A = np.column_stack([np.ones(m.sum()), groups.dt_s[m]])
+        coef, *_ = np.linalg.lstsq(A, delta[m], rcond=None)
+        a[g], b[g] = coef
+    return a, b
+
+
+def _assert_within_3_sigma(est, sig, truth, what):
+    z = (est - truth) / sig
+    assert np.all(np.isfinite(z)) and np.all(sig > 0), what
+    assert np.abs(z).max() < 3.0, (what, np.round(z, 2))
+
+
+def test_noise_only_per_strip_pos_model(test1):
+    """TEST1, 4 corner GCPs, GNSS and IMU shift + drift per strip, boresight: sigma0, POS parameters, checks."""
+    sim = test1
+    t = sim.truth
+    res = adjust(sim.block, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(t.lever_arm_m)))
+    s = res.summary()
+    assert res.converged and s["iterations"] <= 8
+    assert abs(s["sigma0_um"] / sim.params.image_sigma_um - 1) < 0.05
+    assert s["n_check"] == 61 and s["n_control"] == 4
+    # the boresight is one rotation with the per-strip IMU shifts (every strip flies one direction): merged
+    merged = [d for d in res.diagnosis if d["kind"] == "geometry"]
+    assert {p for d in merged for p in d["parameters"]} == {"boresight_phi_rad", "boresight_omega_rad",
+                                                             "boresight_kappa_rad"}
+    assert all("IMU" in d["action"] and d["reason"] for d in merged)
+    # GNSS shift and drift per strip against the truth
+    for c, name in enumerate("xyz"):
+        v, sg, st = _values(res, f"gnss_shift_{name}_m")
+        assert set(st) == {"estimated"}
+        _assert_within_3_sigma(v, sg, t.gnss_shift_m[:, c], f"gnss shift {name}")
+        v, sg, _ = _values(res, f"gnss_drift_{name}_m_s")
+        _assert_within_3_sigma(v, sg, t.gnss_drift_m_s[:, c], f"gnss drift {name}")
+    # IMU shift and drift: the truth plus what the merged boresight adds to each strip's line
+    groups = pos_groups(sim.block.pos, "strip")
+    R = rotation_from_angles(*t.angles_rad.T)
+    delta = wrap_angle(imu_angles(R, t.boresight_rad) - imu_angles(R, np.zeros(3)))
+    da, db = _fit_groups(delta, groups)
+    for c, name in enumerate(("phi", "omega", "kappa")):
+        v, sg, _ = _values(res, f"imu_shift_{name}_rad")
+        _assert_within_3_sigma(v, sg, t.imu_shift_rad[:, c] + da[:, c], f"imu shift {name}")
+        v, sg, _ = _values(res, f"imu_drift_{name}_rad_s")
+        _assert_within_3_sigma(v, sg, t.imu_drift_rad_s[:, c] + db[:, c], f"imu drift {name}")
+    # check points: practical accuracy consistent with the theoretical one (survey sigma included)
+    for k in ("x", "y", "z"):
+        assert s[f"check_rmse_{k}_m"] <= 1.3 * s[f"check_expected_{k}_m"], k
+    json.dumps(s, allow_nan=False)
+
+
+def test_noise_only_block_pos_model_estimates_lever_arm_and_boresight():
+    """Block-level POS errors, alternating strips: lever x/y and boresight phi/omega are estimable; the vertical
+    lever arm and the boresight kappa are merged into the GNSS Z / IMU kappa shifts, and named."""
+    p = replace(SMALL, n_strips=4, images_per_strip=8, seed=5, gnss_shift_sigma_m=0.0, gnss_drift_sigma_m_s=0.0,
+                imu_shift_sigma_deg=0.0, imu_drift_sigma_deg_s=0.0)
+    sim = simulate_block(p)
+    t = sim.truth
+    lever_guess = (0.0, 0.0, 1.5)  # measured roughly: w is 0.53 m off the truth
+    res = adjust(sim.block, AdjustmentOptions(
+        control_plan="corners4", gnss_shift="block", gnss_drift="block", imu_shift="block", imu_drift="block",
+        estimate_lever_arm=True, lever_arm_m=lever_guess))
+    s = res.summary()
+    assert abs(s["sigma0_um"] / p.image_sigma_um - 1) < 0.05
+    status = dict(zip(res.global_names, res.global_status))
+    assert status["lever_arm_w_m"] == "merged" and status["boresight_kappa_rad"] == "merged"
+    assert status["lever_arm_u_m"] == status["boresight_phi_rad"] == "estimated"
+    reasons = " ".join(d["reason"] for d in res.diagnosis if d["kind"] == "geometry")
+    assert "vertical lever arm" in reasons and "boresight kappa" in reasons
+    for name, c in (("u", 0), ("v", 1)):
+        v, sg = res.parameter(f"lever_arm_{name}_m")
+        _assert_within_3_sigma(np.array([v]), np.array([sg]), t.lever_arm_m[c], f"lever {name}")
+    for name, c in (("phi", 0), ("omega", 1)):
+        v, sg = res.parameter(f"boresight_{name}_rad")
+        _assert_within_3_sigma(np.array([v]), np.array([sg]), t.boresight_rad[c], f"boresight {name}")
+    # what the merged parameters put into the shifts: R (L_true - L_fixed) and the boresight kappa rotation
+    groups = pos_groups(sim.block.pos, "block")
+    R = rotation_from_angles(*t.angles_rad.T)
+    L_fixed = np.array([res.parameter(f"lever_arm_{c}_m")[0] for c in "uvw"])
+    da, db = _fit_groups(R @ (t.lever_arm_m - L_fixed), groups)
+    b_fixed = np.array([res.parameter(f"boresight_{c}_rad")[0] for c in ("phi", "omega", "kappa")])
+    di, dib = _fit_groups(wrap_angle(imu_angles(R, t.boresight_rad) - imu_angles(R, b_fixed)), groups)
+    for c, name in enumerate("xyz"):
+        v, sg, _ = _values(res, f"gnss_shift_{name}_m")
+        _assert_within_3_sigma(v, sg, da[:, c], f"gnss shift {name}")
+    v, sg, _ = _values(res, "imu_shift_kappa_rad")
+    _assert_within_3_sigma(v, sg, di[:, 2], "imu kappa shift")
+    for k in ("x", "y", "z"):
+        assert s[f"check_rmse_{k}_m"] <= 1.3 * s[f"check_expected_{k}_m"], k
+
+
+def test_no_ground_control_drops_the_gnss_shift_and_says_why(test1):
+    sim = test1
+    opts = dict(control_plan="none", lever_arm_m=tuple(sim.truth.lever_arm_m))
+    res = adjust(sim.block, AdjustmentOptions(**opts))
+    dropped = [d for d in res.diagnosis if d["kind"] == "observations"]
+    assert len(dropped) == 1
+    names = set(dropped[0]["parameters"])
+    assert names == {f"gnss_shift_{c}_m[strip {k}]" for c in "xyz" for k in range(9)}
+    assert "add ground control" in dropped[0]["remedy"]
+    assert all(st == "dropped" for n, st in zip(res.global_names, res.global_status) if n in names)
+    with pytest.raises(RankDefectError, match=r"gnss_shift_x_m\[strip 0-8\].*add ground control"):
+        adjust(sim.block, AdjustmentOptions(on_rank_defect="raise", **opts))
+    # without any POS and without control there is no datum at all
+    with pytest.raises(RankDefectError, match="datum defect"):
+        adjust(sim.block, AdjustmentOptions(control_plan="none", pos_mode="none"))
+
+
+def test_strip_without_ties_to_control_is_diagnosed():
+    """Cut every tie between the middle strip and the others: its POS parameters cannot be determined."""
+    sim = simulate_block(SMALL)
+    b = sim.block
+    obs = b.observations
+    strip_of_image = b.pos.strip
+    s_obs = strip_of_image[obs.image_index]
+    in_mid = np.bincount(obs.point_index, weights=(s_obs == 1), minlength=len(b.point_ids)) > 0
+    in_other = np.bincount(obs.point_index, weights=(s_obs != 1), minlength=len(b.point_ids)) > 0
+    shared = in_mid & in_other
+    keep = ~(shared[obs.point_index] & (s_obs != 1))  # shared points keep only their middle-strip rays
+    new_obs = replace(obs, image_index=obs.image_index[keep], point_index=obs.point_index[keep],
+                      xy_film_mm=obs.xy_film_mm[keep], sigma_mm=obs.sigma_mm[keep])
+    blk = replace(b, observations=new_obs)
+    res = adjust(blk, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(sim.truth.lever_arm_m)))
+    dropped = {p for d in res.diagnosis if d["kind"] == "observations" for p in d["parameters"]}
+    assert dropped, "a strip without ties must be diagnosed"
+    assert all(p.endswith("[strip 1]") for p in dropped), dropped
+    assert any(p.startswith("gnss_shift") for p in dropped)
+    # the block still adjusts: sigma0 near the simulated noise
+    assert abs(res.summary()["sigma0_um"] / SMALL.image_sigma_um - 1) < 0.06
+
+
+def test_omega_phi_kappa_option_gives_the_same_adjustment():
+    sim = simulate_block(SMALL)
+    base = dict(control_plan="corners4", lever_arm_m=tuple(sim.truth.lever_arm_m))
+    a = adjust(sim.block, AdjustmentOptions(**base))
+    b = adjust(sim.block, AdjustmentOptions(angle_convention="omega_phi_kappa", **base))
+    assert b.convention == "omega_phi_kappa"
+    np.testing.assert_allclose(a.centers_m, b.centers_m, atol=1e-6)
+    Ra = rotation_from_angles(*a.angles_rad.T, conv="phi_omega_kappa")
+    Rb = rotation_from_angles(*b.angles_rad.T, conv="omega_phi_kappa")
+    np.testing.assert_allclose(Ra, Rb, atol=1e-9)
+    assert abs(a.sigma0 - b.sigma0) < 1e-9 * a.sigma0
+    np.testing.assert_allclose(a.sigma_centers_m, b.sigma_centers_m, rtol=1e-5)
+
+
+def test_large_system_path_gives_the_dense_covariances():
+    """Chunked solves of the reduced system (large blocks) give the same sigmas as the dense inverse."""
+    sim = simulate_block(SMALL)
+    base = dict(control_plan="corners4", lever_arm_m=tuple(sim.truth.lever_arm_m), additional_parameters=("bauer",))
+    a = adjust(sim.block, AdjustmentOptions(**base))
+    b = adjust(sim.block, AdjustmentOptions(dense_inverse_limit=0, **base))
+    np.testing.assert_allclose(a.eo_covariance, b.eo_covariance, rtol=1e-6, atol=1e-14)
+    ok = np.isfinite(a.sigma_points_m)
+    np.testing.assert_allclose(a.sigma_points_m[ok], b.sigma_points_m[ok], rtol=1e-6)
+    np.testing.assert_allclose(a.global_sigmas, b.global_sigmas, rtol=1e-6)
+    np.testing.assert_allclose(a.check_sigma_m, b.check_sigma_m, rtol=1e-6)
+
+
+def _add_bauer(sim, s_um):
+    from adjustment.additional import ap_correction_mm, ap_set
+    from adjustment.intersection import ideal_from_film_full
+
+    b = sim.block
+    aps = ap_set(("bauer",), b.camera.format_mm)
+    ideal = ideal_from_film_full(b.observations.xy_film_mm, b.camera)
+    xy = b.observations.xy_film_mm + ap_correction_mm(aps, np.asarray(s_um), ideal)
+    return replace(b, observations=replace(b.observations, xy_film_mm=xy))
+
+
+def test_bauer_parameters_recover_a_simulated_image_deformation():
+    sim = simulate_block(replace(SMALL, n_strips=4, images_per_strip=8))
+    truth = np.array([16.0, -12.0, 20.0])  # um at the format edge
+    blk = _add_bauer(sim, truth)
+    base = dict(control_plan="corners4", lever_arm_m=tuple(sim.truth.lever_arm_m))
+    without = adjust(blk, AdjustmentOptions(**base))
+    res = adjust(blk, AdjustmentOptions(additional_parameters=("bauer",), ap_sigma_um=20.0, **base))
+    assert without.summary()["sigma0_um"] > 1.05 * sim.params.image_sigma_um  # > 3 x the sd of sigma0
+    assert abs(res.summary()["sigma0_um"] / sim.params.image_sigma_um - 1) < 0.05
+    v, sg, st = _values(res, "bauer_")
+    _assert_within_3_sigma(v, sg, truth, "bauer")
+    # correlations of the APs and POS parameters are reported, unit diagonal
+    assert res.global_correlation.shape == (len(res.global_free_names),) * 2
+    np.testing.assert_allclose(np.diag(res.global_correlation), 1.0, atol=1e-12)
+
+
+def test_interior_orientation_self_calibration_recovers_a_focal_length_error():
+    sim = simulate_block(replace(SMALL, n_strips=4, images_per_strip=8, terrain_relief_m=150.0,
+                                 gnss_shift_sigma_m=0.0, gnss_drift_sigma_m_s=0.0))
+    df_mm = 0.030
+    blk = replace(sim.block, camera=replace(sim.block.camera, focal_mm=sim.block.camera.focal_mm - df_mm))
+    t = sim.truth
+    res = adjust(blk, AdjustmentOptions(control_plan="all", additional_parameters=("interior",),
+                                        interior_sigma_um=100.0, lever_arm_m=tuple(t.lever_arm_m),
+                                        gnss_shift="none", gnss_drift="none"))
+    v, sg = res.parameter("interior_df_um")
+    _assert_within_3_sigma(np.array([v]), np.array([sg]), 1e3 * df_mm, "df")
+    assert sg < 10.0
+    assert abs(res.summary()["sigma0_um"] / sim.params.image_sigma_um - 1) < 0.05
+
+
+def test_check_rays_as_tie_points_and_fixed_control():
+    sim = simulate_block(SMALL)
+    base = dict(control_plan="corners4", lever_arm_m=tuple(sim.truth.lever_arm_m))
+    a = adjust(sim.block, AdjustmentOptions(**base))
+    b = adjust(sim.block, AdjustmentOptions(check_rays="tie", gcp_mode="fixed", **base))
+    # tie-point check rays add observations and unknowns; fixed control removes the GCP pseudo-observations
+    assert b.n_observations - a.n_observations == 2 * int(np.sum(np.isin(
+        sim.block.observations.point_index, [sim.block.point_ids.index(c) for c in a.check_ids]))) - 12
+    fixed = b.point_status == "fixed"
+    assert fixed.sum() == 4 and np.all(b.sigma_points_m[fixed] == 0.0)
+    np.testing.assert_allclose(a.check_delta_m, b.check_delta_m, atol=4 * np.nanmax(a.check_sigma_m))
+
+
+def test_input_errors_name_the_input_and_the_fix():
+    sim = simulate_block(SMALL)
+    with pytest.raises(AdjustmentInputError, match="control_plan.*corners4"):
+        AdjustmentOptions(control_plan="corner")
+    with pytest.raises(AdjustmentInputError, match="unknown model"):
+        AdjustmentOptions(additional_parameters=("bauer", "grun"))
+    with pytest.raises(AdjustmentInputError, match="pos_calibration"):
+        AdjustmentOptions(pos_mode="calibrated")
+    bad = replace(sim.block, observations=replace(sim.block.observations, sigma_mm=np.zeros(len(
+        sim.block.observations))))
+    with pytest.raises(AdjustmentInputError, match="sigma_mm must be positive"):
+        adjust(bad)
+    nopos = replace(sim.block, pos=None, ground=replace(sim.block.ground, is_check=np.ones_like(
+        sim.block.ground.is_check)))
+    with pytest.raises(AdjustmentInputError, match="approx_centers_m"):
+        adjust(nopos, AdjustmentOptions(pos_mode="none"))
