@@ -310,3 +310,23 @@ def dg_comparison(block: Block, orientations: dict[str, tuple[np.ndarray, np.nda
     table = {name: summarize_models(evaluate_models(block, c, R, strips)) for name, (c, R) in orientations.items()}
     models = [f"{block.image_ids[a]}+{block.image_ids[b]}" for a, b in model_pairs(strips)]
     return {"models": models, "orientations": table}
+
+
+def intersection_sigma_m(xyz_m, centers_m, R, camera: Camera, sigma_mm: float, step_m: float = 0.01
+                         ) -> np.ndarray:
+    """Standard deviations (n, 3) m of points (n, 3) intersected from the images (k of them, centres (k, 3),
+    rotations (k, 3, 3)) with film coordinates of sigma_mm each: sqrt(diag((A^T A)^-1)) sigma (seed eq. 9)."""
+    from .camera import project
+
+    p = np.asarray(xyz_m, float)
+    c, Rm = np.asarray(centers_m, float), np.asarray(R, float)
+    n = np.zeros((p.shape[0], 3, 3))
+    for k in range(c.shape[0]):
+        jac = np.empty((p.shape[0], 2, 3))
+        for a in range(3):
+            dp = np.zeros(3)
+            dp[a] = step_m
+            jac[:, :, a] = (project(p + dp, c[k], Rm[k], camera) - project(p - dp, c[k], Rm[k], camera)) / (2 * step_m)
+        n += np.einsum("nia,nib->nab", jac, jac)
+    cov = np.linalg.inv(n) * sigma_mm**2
+    return np.sqrt(np.einsum("nii->ni", cov))

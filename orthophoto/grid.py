@@ -127,41 +127,43 @@ class Surface:
     def sample_xy(self, x, y) -> np.ndarray:
         """Bilinear heights (float32, NaN outside or next to a hole) at map positions of any shape."""
         c, r = self.grid.colrow_of_xy(x, y)
-        shape = np.broadcast_shapes(np.shape(c), np.shape(r))
-        c = np.broadcast_to(c, shape).astype(np.float32).reshape(1, -1) if c.size else np.zeros((1, 0), np.float32)
-        r = np.broadcast_to(r, shape).astype(np.float32).reshape(1, -1) if r.size else np.zeros((1, 0), np.float32)
-        if c.size == 0:
-            return np.zeros(shape, np.float32)
-        return _remap_chunked(self.heights_m, c, r).reshape(shape)
+        c, r = np.broadcast_arrays(c, r)
+        c0, tc, okc = _weights(c.ravel(), self.grid.width)
+        r0, tr, okr = _weights(r.ravel(), self.grid.height)
+        h = self.heights_m
+        top = h[r0, c0] * (1 - tc) + h[r0, c0 + 1] * tc
+        bot = h[r0 + 1, c0] * (1 - tc) + h[r0 + 1, c0 + 1] * tc
+        out = (top * (1 - tr) + bot * tr).astype(np.float32)
+        out[~(okc & okr)] = np.nan
+        return out.reshape(c.shape)
 
     def sample_grid(self, grid: Grid) -> np.ndarray:
-        """Bilinear heights (grid.height, grid.width) float32 at the cell centres of another grid."""
+        """Bilinear heights (grid.height, grid.width) float32 at the cell centres of another (north-up) grid."""
         s = grid.cell_m / self.grid.cell_m
         c0 = (grid.x0_m + 0.5 * grid.cell_m - self.grid.x0_m) / self.grid.cell_m - 0.5
         r0 = (self.grid.y0_m - (grid.y0_m - 0.5 * grid.cell_m)) / self.grid.cell_m - 0.5
-        cols = (c0 + s * np.arange(grid.width, dtype=np.float64)).astype(np.float32)
-        rows = (r0 + s * np.arange(grid.height, dtype=np.float64)).astype(np.float32)
-        mx = np.broadcast_to(cols[None, :], (grid.height, grid.width))
-        my = np.broadcast_to(rows[:, None], (grid.height, grid.width))
-        return _remap_chunked(self.heights_m, np.ascontiguousarray(mx), np.ascontiguousarray(my))
+        ci, tc, okc = _weights(c0 + s * np.arange(grid.width, dtype=np.float64), self.grid.width)
+        ri, tr, okr = _weights(r0 + s * np.arange(grid.height, dtype=np.float64), self.grid.height)
+        h = self.heights_m
+        # separable and exact (cv2.remap would quantise the positions to 1/32 of a DEM cell)
+        cols = h[:, ci] * (1 - tc)[None, :] + h[:, ci + 1] * tc[None, :]
+        out = cols[ri] * (1 - tr)[:, None] + cols[ri + 1] * tr[:, None]
+        out[~okr, :] = np.nan
+        out[:, ~okc] = np.nan
+        return out.astype(np.float32)
 
 
-def _remap_chunked(src: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
-    """cv2.remap (bilinear, NaN outside) of a float32 raster, in chunks below OpenCV's 32767 map limit."""
-    out = np.empty(mx.shape, np.float32)
-    step = 32000
-    flat = mx.shape[0] == 1
-    if flat:
-        for k in range(0, mx.shape[1], step):
-            out[:, k:k + step] = cv2.remap(src, mx[:, k:k + step], my[:, k:k + step], cv2.INTER_LINEAR,
-                                           borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-        return out
-    for r in range(0, mx.shape[0], step):
-        for c in range(0, mx.shape[1], step):
-            out[r:r + step, c:c + step] = cv2.remap(src, mx[r:r + step, c:c + step], my[r:r + step, c:c + step],
-                                                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                                    borderValue=float("nan"))
-    return out
+def _weights(pos: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Left index, fraction (float32) and inside-flag of fractional positions on n samples (half a cell of
+    edge extension)."""
+    pos = np.asarray(pos, np.float64)
+    ok = (pos >= -0.5) & (pos <= n - 0.5)
+    p = np.clip(pos, 0.0, max(n - 1, 0))
+    i0 = np.minimum(np.floor(p).astype(np.int64), max(n - 2, 0))
+    t = (p - i0).astype(np.float32)
+    if n == 1:
+        return np.zeros_like(i0), np.zeros_like(t), ok
+    return i0, t, ok
 
 
 def fill_holes(heights_m: np.ndarray, max_levels: int = 16) -> np.ndarray:

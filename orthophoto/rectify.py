@@ -284,13 +284,24 @@ def _ground_object_offsets(win: Grid, heights: np.ndarray, center_m: np.ndarray,
     b = frame.to_object(gx, gy, np.full_like(gx, 1000.0)) - center_m
     slope = ((b - a) / 1000.0).astype(np.float32)
     a = a.astype(np.float32)
-    # fractional lattice coordinates of every cell, for a corner-aligned bilinear interpolation
-    fx = np.interp(np.arange(w), lc, np.arange(lc.size)).astype(np.float32)
-    fy = np.interp(np.arange(h), lr, np.arange(lr.size)).astype(np.float32)
-    mx = np.ascontiguousarray(np.broadcast_to(fx[None, :], (h, w)))
-    my = np.ascontiguousarray(np.broadcast_to(fy[:, None], (h, w)))
-    a_full = cv2.remap(np.ascontiguousarray(a), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    s_full = cv2.remap(np.ascontiguousarray(slope), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # exact separable bilinear interpolation of the lattice at every cell (cv2.remap would quantise to 1/32)
+    fx = np.interp(np.arange(w), lc, np.arange(lc.size))
+    fy = np.interp(np.arange(h), lr, np.arange(lr.size))
+    jx = np.minimum(np.floor(fx).astype(int), lc.size - 2) if lc.size > 1 else np.zeros(w, int)
+    iy = np.minimum(np.floor(fy).astype(int), lr.size - 2) if lr.size > 1 else np.zeros(h, int)
+    tx = (fx - jx).astype(np.float32)[None, :, None]
+    ty = (fy - iy).astype(np.float32)[:, None, None]
+
+    def interp(v):
+        if lc.size == 1:
+            rows_v = np.repeat(v[:, :1], w, axis=1)
+        else:
+            rows_v = v[:, jx] * (1 - tx[0]) + v[:, np.minimum(jx + 1, lc.size - 1)] * tx[0]
+        if lr.size == 1:
+            return np.repeat(rows_v[:1], h, axis=0)
+        return rows_v[iy] * (1 - ty) + rows_v[np.minimum(iy + 1, lr.size - 1)] * ty
+
+    a_full, s_full = interp(a), interp(slope)
     return tuple(a_full[..., k] + heights * s_full[..., k] for k in range(3))
 
 

@@ -1,0 +1,328 @@
+"""Orthophotos, mosaics, normalised pairs and DSMs of a rendered simulated block against its known truth.
+
+The scene: a 2 x 3 image block at 1:8000 (sample_data.block), the ground texture with signalised targets at
+the surveyed points (sample_data.texture), scans rendered at 200 um (sample_data.render). The simulated
+tie points are measured to a third of a scan pixel (image_sigma_um = 200 / 3), the precision the DSM is
+held to. "Adjusted" orientations are the true EO (the bundle adjustment is tested elsewhere).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+import rasterio
+
+from adjustment.rotation import rotation_from_angles
+from adjustment.stereo import (common_points, eo_from_block_pos, intersection_sigma_m, make_model, model_pairs,
+                               space_intersection, strips_from_pos)
+from orthophoto import (NO_IMAGE, Grid, GridError, Mosaic, OrientedImage, OrthoError, Surface, as_pixel_film,
+                        fill_holes, local_ground_frame, median_fuse, orthophoto_grid, pixel_maps, rectified_tiles,
+                        rectify_image, surface_from_points)
+from orthophoto.dense import SgbmOptions, fuse_dsms, match_pair, model_dsm
+from orthophoto.epipolar import epipolar_geometry, epipolar_image
+from orthophoto.quality import chip_offsets, true_orthophoto
+from pipeline.rasters import RasterWindowReader, write_epipolar_pair, write_geotiff
+from sample_data.block import BlockParams, simulate_block
+from sample_data.render import ScanParams, render_scan, scan_geometry
+from sample_data.texture import make_texture
+
+PIXEL_UM = 200.0
+BLOCK = BlockParams(seed=7, n_strips=2, images_per_strip=3, photo_scale=8000.0, forward_overlap=0.6,
+                    side_overlap=0.3, n_check=12, points_per_footprint=6, image_sigma_um=PIXEL_UM / 3)
+FILM_BOUNDS_MM = (-110.0, -110.0, 110.0, 110.0)  # the picture, without the surround and the fiducial marks
+
+
+@dataclass
+class Scene:
+    sim: object
+    texture: object
+    scans: list
+    geometries: list
+    gsd_m: float
+    terrain: Surface
+    grid: Grid
+    reads: list  # (image, row0, col0, height, width) of every read_window call
+
+    def images(self, centers, R) -> list[OrientedImage]:
+        b = self.sim.block
+        out = []
+        for i, (scan, g) in enumerate(zip(self.scans, self.geometries)):
+            def read(r0, c0, h, w, scan=scan, i=i):
+                self.reads.append((i, r0, c0, h, w))
+                return scan[r0:r0 + h, c0:c0 + w]
+            out.append(OrientedImage(name=b.image_ids[i], read_window=read, size_px=(scan.shape[1], scan.shape[0]),
+                                     pixel_film=g.film_from_pixel, camera=b.camera, center_m=centers[i], R=R[i],
+                                     film_bounds_mm=FILM_BOUNDS_MM))
+        return out
+
+    def true_eo(self):
+        return self.sim.truth.centers_m, rotation_from_angles(*self.sim.truth.angles_rad.T)
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    sim = simulate_block(BLOCK)
+    gsd = PIXEL_UM * 1e-6 * BLOCK.photo_scale
+    b = sim.block
+    tex = make_texture(sim.extent_m, texel_m=gsd / 2, targets_xy_m=sim.truth.points_m[b.ground.point_index, :2])
+    sp = ScanParams(pixel_um=PIXEL_UM, noise_dn=1.0, n_dust=0)
+    rng = np.random.default_rng(3)
+    scans, geoms = [], []
+    for i in range(len(b.image_ids)):
+        g = scan_geometry(b.image_ids[i], rng, sp)
+        scans.append(render_scan(sim, i, tex, g, rng, params=sp))
+        geoms.append(g)
+    tg = Grid.covering(sim.extent_m, 5.0)
+    x, y = tg.centres()
+    terrain = Surface(sim.terrain.height(*np.broadcast_arrays(x, y)).astype(np.float32), tg)
+    s = Scene(sim, tex, scans, geoms, gsd, terrain, None, [])
+    s.grid = orthophoto_grid(s.images(*s.true_eo()), terrain, cell_m=gsd)
+    return s
+
+
+def _mosaic(images, grid, surface, workers=2):
+    pix = np.zeros((grid.height, grid.width), np.uint8)
+    seam = np.full((grid.height, grid.width), NO_IMAGE, np.uint16)
+    for (r0, c0, h, w), p, s in rectified_tiles(Mosaic(images, grid, surface), window_cells=512, workers=workers):
+        pix[r0:r0 + h, c0:c0 + w] = p
+        seam[r0:r0 + h, c0:c0 + w] = s
+    return pix, seam
+
+
+def _check_offsets_px(scene, pix, search=6):
+    g = scene.sim.block.ground
+    pts = scene.sim.truth.points_m[g.point_index[g.is_check]]
+    c, r = scene.grid.colrow_of_xy(pts[:, 0], pts[:, 1])
+    truth = true_orthophoto(scene.texture, scene.grid)
+    off = chip_offsets(pix.astype(np.float32), truth, np.column_stack([c, r]), half=12, search=search)
+    return off[np.all(np.isfinite(off), axis=1)]
+
+
+def test_adjusted_mosaic_check_points_within_one_ground_pixel(scene):
+    pix, seam = _mosaic(scene.images(*scene.true_eo()), scene.grid, scene.terrain)
+    off = _check_offsets_px(scene, pix)
+    assert len(off) >= 0.75 * scene.sim.block.ground.is_check.sum()
+    rmse = float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
+    # DG (POS alone, no calibration) beside it: boresight and lever arm shift the mosaic by pixels
+    b = scene.sim.block
+    pix_dg, _ = _mosaic(scene.images(*eo_from_block_pos(b)), scene.grid, scene.terrain)
+    off_dg = _check_offsets_px(scene, pix_dg, search=12)
+    rmse_dg = float(np.sqrt(np.mean(np.sum(off_dg**2, axis=1))))
+    print(f"check-point offset RMSE: adjusted {rmse:.3f} px, DG {rmse_dg:.3f} px "
+          f"(ground pixel {scene.gsd_m:.2f} m)")
+    assert rmse < 1.0, rmse
+    assert rmse_dg > 3 * rmse, (rmse, rmse_dg)
+    # seams: each cell comes from the image whose nadir is nearest among those that see it
+    assert (seam != NO_IMAGE).mean() > 0.9
+
+
+def test_seamlines_take_the_nearest_nadir_that_sees_the_cell(scene):
+    images = scene.images(*scene.true_eo())
+    grid = scene.grid.window(600, 600, 300, 300)
+    pix, seam = _mosaic(images, grid, scene.terrain, workers=1)
+    x, y = grid.centres()
+    x, y = np.broadcast_arrays(x, y)
+    heights = scene.terrain.sample_grid(grid)
+    d2 = np.full((len(images),) + x.shape, np.inf)
+    for i, im in enumerate(images):
+        _, _, valid = pixel_maps(im, grid, heights)
+        d2[i][valid] = ((x - im.center_m[0]) ** 2 + (y - im.center_m[1]) ** 2)[valid]
+    expect = np.where(np.isfinite(d2.min(axis=0)), d2.argmin(axis=0), NO_IMAGE)
+    assert (seam == expect).mean() > 0.999
+
+
+def test_windows_read_bounded_parts_of_the_scans(scene):
+    scene.reads.clear()
+    im = scene.images(*scene.true_eo())[0]
+    n = sum(1 for _ in rectify_image(im, scene.grid, scene.terrain, window_cells=256))
+    assert n > 4
+    w, h = im.size_px
+    for _, r0, c0, hh, ww in scene.reads:
+        assert 0 <= r0 and 0 <= c0 and r0 + hh <= h and c0 + ww <= w
+        assert hh * ww < 0.25 * w * h  # a 256-cell window needs ~260 x 260 scan pixels, never the scan
+
+
+def test_dsm_from_dense_matching_within_twice_the_tie_point_height_accuracy(scene):
+    b = scene.sim.block
+    centers, R = scene.true_eo()
+    images = scene.images(centers, R)
+    dgrid = Grid.covering(scene.grid.bounds, 2 * scene.gsd_m)
+    z_ref = float(np.mean(scene.terrain.heights_m))
+    heights, sig_z = [], []
+    pairs = model_pairs(strips_from_pos(b))
+    for left, right in pairs:
+        m = make_model(left, right, centers, R, b.image_ids)
+        geo = epipolar_geometry(m, images[left], images[right], z_ref)
+        lft, vl = epipolar_image(geo, images[left], "left")
+        rgt, vr = epipolar_image(geo, images[right], "right")
+        heights.append(model_dsm(geo, match_pair(lft, rgt, vl, vr, SgbmOptions(disparity_range_px=64)), dgrid))
+        pts = common_points(b, left, right)[0]
+        sig_z.append(intersection_sigma_m(scene.sim.truth.points_m[pts], centers[[left, right]], R[[left, right]],
+                                          b.camera, BLOCK.image_sigma_um * 1e-3)[:, 2])
+    fused = fuse_dsms(heights, dgrid)
+    x, y = dgrid.centres()
+    truth = scene.sim.terrain.height(*np.broadcast_arrays(x, y))
+    seen = fused.count > 0
+    rmse = float(np.sqrt(np.mean((fused.median_m[seen] - truth[seen]) ** 2)))
+    sigma_tie = float(np.sqrt(np.mean(np.concatenate(sig_z) ** 2)))
+    print(f"DSM RMSE {rmse:.3f} m over {seen.sum()} cells; tie-point height sigma {sigma_tie:.3f} m")
+    assert rmse < 2 * sigma_tie, (rmse, sigma_tie)
+    assert fused.count.max() <= len(pairs) and (fused.count >= 2).any()
+    assert np.all(np.isfinite(fused.surface.heights_m))  # holes filled
+    # the filled DSM serves the orthophoto: check points still within a ground pixel
+    pix, _ = _mosaic(images, scene.grid, fused.surface)
+    off = _check_offsets_px(scene, pix)
+    assert np.sqrt(np.mean(np.sum(off**2, axis=1))) < 1.0
+
+
+def test_tie_point_surface_serves_the_orthophoto(scene):
+    b = scene.sim.block
+    centers, R = scene.true_eo()
+    xyz, n = space_intersection(b, centers, R)
+    surf = surface_from_points(xyz[n >= 2], Grid.covering(scene.grid.bounds, 10.0))
+    x, y = surf.grid.centres()
+    err = surf.heights_m - scene.sim.terrain.height(*np.broadcast_arrays(x, y))
+    print(f"tie-point surface RMSE {np.sqrt(np.mean(err**2)):.2f} m")
+    pix, _ = _mosaic(scene.images(centers, R), scene.grid, surf)
+    off = _check_offsets_px(scene, pix)
+    assert np.sqrt(np.mean(np.sum(off**2, axis=1))) < 1.0
+
+
+def test_normalised_pair_has_no_y_parallax_and_is_written_with_its_geometry(scene, tmp_path):
+    b = scene.sim.block
+    centers, R = scene.true_eo()
+    images = scene.images(centers, R)
+    m = make_model(0, 1, centers, R, b.image_ids)
+    geo = epipolar_geometry(m, images[0], images[1], float(np.mean(scene.terrain.heights_m)))
+    lft, vl = epipolar_image(geo, images[0], "left")
+    rgt, vr = epipolar_image(geo, images[1], "right")
+    # the targets of the surveyed points in both normalised images: same row, to a small fraction of a pixel
+    g = b.ground
+    pts = scene.sim.truth.points_m[g.point_index]
+    rows = []
+    for c, x0 in ((m.center_left_m, geo.x0_left_mm), (m.center_right_m, geo.x0_right_mm)):
+        v = (pts - c) @ m.R_normal
+        xn, yn = -geo.focal_mm * v[:, 0] / v[:, 2], -geo.focal_mm * v[:, 1] / v[:, 2]
+        rows.append(((geo.y0_mm - yn) / geo.pixel_mm, (xn - x0) / geo.pixel_mm))
+    (rl, cl), (rr, cr) = rows
+    inside = (cl > 20) & (cl < geo.width - 20) & (cr > 20) & (cr < geo.width - 20) & (rl > 20) & \
+             (rl < geo.height - 20)
+    assert inside.sum() >= 2
+    off = chip_offsets(lft.astype(np.float32), rgt.astype(np.float32), np.column_stack([cl, rl])[inside],
+                       half=8, search=int(np.abs(cl - cr)[inside].max()) + 4)
+    ok = np.all(np.isfinite(off), axis=1)
+    assert ok.sum() >= 2
+    assert np.abs(off[ok, 1]).max() < 0.3  # y-parallax of the normalised pair, px
+    assert np.abs(off[ok, 0] - (cr - cl)[inside][ok]).max() < 0.5  # x-parallax as the geometry predicts
+    files = write_epipolar_pair(tmp_path, m.name, lft, rgt, geo.to_dict(b.image_ids))
+    import json
+
+    meta = json.loads(files["json"].read_text())
+    assert meta["left"] == b.image_ids[0] and meta["width_px"] == geo.width
+    assert np.allclose(meta["R_normal_to_object"], m.R_normal)
+    with rasterio.open(files["left"]) as ds:
+        assert np.array_equal(ds.read(1), lft)
+
+
+def test_mosaic_written_as_cloud_optimized_geotiff(scene, tmp_path):
+    images = scene.images(*scene.true_eo())
+    grid = scene.grid
+    path = write_geotiff(tmp_path / "mosaic.tif", grid, "EPSG:32632",
+                         ((w, p, s != NO_IMAGE) for w, p, s in rectified_tiles(Mosaic(images, grid, scene.terrain))),
+                         count=1, dtype="uint8", nodata=0)
+    with rasterio.open(path) as ds:
+        assert ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT") == "COG"
+        assert ds.crs.to_epsg() == 32632 and ds.nodata == 0
+        assert ds.block_shapes[0] == (512, 512) and ds.compression.name.lower() == "deflate"
+        assert len(ds.overviews(1)) >= 1
+        assert Grid.from_transform(ds.transform, ds.width, ds.height) == grid
+        a = ds.read(1)
+    pix, seam = _mosaic(images, grid, scene.terrain)
+    seen = seam != NO_IMAGE
+    assert np.array_equal(a[seen], np.maximum(pix[seen], 1)) and np.all(a[~seen] == 0)
+    # windowed reading of what was written
+    rd = RasterWindowReader(path)
+    assert np.array_equal(rd(100, 200, 30, 40), a[100:130, 200:240])
+    with pytest.raises(ValueError, match="outside"):
+        rd(grid.height - 5, 0, 10, 10)
+
+
+def test_local_ground_frame_maps_equal_direct_projection():
+    from adjustment.camera import Camera, project
+    from adjustment.frames import LocalFrame
+
+    frame = LocalFrame.from_projected_block("EPSG:32632", [500000.0, 503000.0], [5400000.0, 5403000.0])
+    cam = Camera(focal_mm=153.0)
+    center = np.array([300.0, -200.0, 1500.0])
+    R = rotation_from_angles(0.01, -0.02, 0.3)
+    affine = np.array([[0.02, 0.0, -115.0], [0.0, -0.02, 115.0]])
+    im = OrientedImage(name="t", read_window=lambda *a: None, size_px=(11500, 11500), pixel_film=affine, camera=cam,
+                       center_m=center, R=R)
+    gf = local_ground_frame(frame)
+    e0, n0, _ = frame.projected_from_local(np.array([[300.0, -200.0, 0.0]]))
+    grid = Grid.covering((e0[0] - 400, n0[0] - 300, e0[0] + 400, n0[0] + 300), 2.0)
+    x, y = grid.centres()
+    x, y = np.broadcast_arrays(x, y)
+    h = (40.0 + 10 * np.sin(x / 50.0) * np.cos(y / 70.0)).astype(np.float32)
+    col, row, valid = pixel_maps(im, grid, h, gf)
+    xyz = frame.local_from_projected(x.ravel(), y.ravel(), h.ravel().astype(float))
+    cr = as_pixel_film(affine).pixel_from_film(project(xyz, center, R, cam)).reshape(x.shape + (2,))
+    assert valid.all()
+    assert np.abs(col - cr[..., 0]).max() < 0.02 and np.abs(row - cr[..., 1]).max() < 0.02
+
+
+def test_callable_pixel_film_equals_affine_path():
+    from adjustment.camera import Camera
+
+    affine = np.array([[0.0201, 0.0003, -114.0], [0.0002, -0.0199, 116.0]])
+    exact = as_pixel_film(affine)
+    curve = 1e-13  # a bilinear term too small to matter (< 0.001 px), large enough to leave the affine path
+
+    def f(cr):
+        cr = np.asarray(cr, float)
+        return exact.film_from_pixel(cr) + curve * (cr[..., :1] * cr[..., 1:2])
+
+    def g(xy):  # the inverse by fixed-point iteration
+        xy = np.asarray(xy, float)
+        cr = exact.pixel_from_film(xy)
+        for _ in range(4):
+            cr = exact.pixel_from_film(xy - curve * (cr[..., :1] * cr[..., 1:2]))
+        return cr
+
+    pf = as_pixel_film((f, g), (11400, 11600))
+    assert pf.affine is None and exact.affine is not None
+    cam = Camera(focal_mm=153.0, radial_k=(-2e-9, 1e-13, 0.0))
+    kw = dict(name="t", read_window=lambda *a: None, size_px=(11400, 11600), camera=cam,
+              center_m=np.array([0.0, 0.0, 1500.0]), R=rotation_from_angles(0.01, 0.02, 0.1))
+    grid = Grid.covering((-500, -500, 500, 500), 5.0)
+    h = np.full((grid.height, grid.width), 20.0, np.float32)
+    a = pixel_maps(OrientedImage(pixel_film=affine, **kw), grid, h)
+    b = pixel_maps(OrientedImage(pixel_film=(f, g), **kw), grid, h)
+    assert np.abs(a[0] - b[0]).max() < 0.01 and np.abs(a[1] - b[1]).max() < 0.01
+
+
+def test_grid_surface_and_fusion_helpers():
+    g = Grid.covering((10.2, 20.0, 30.0, 41.0), 2.0)
+    assert (g.x0_m, g.y0_m, g.width, g.height) == (10.0, 42.0, 10, 11)
+    c, r = g.colrow_of_xy(g.x_of_col(3), g.y_of_row(5))
+    assert abs(c - 3) < 1e-12 and abs(r - 5) < 1e-12
+    s = Surface(np.arange(110, dtype=np.float32).reshape(11, 10), g)
+    assert abs(float(s.sample_xy(g.x_of_col(2.5), g.y_of_row(4))) - (4 * 10 + 2.5)) < 1e-4
+    holes = s.heights_m.copy()
+    holes[3:6, 2:5] = np.nan
+    filled = fill_holes(holes)
+    assert np.all(np.isfinite(filled)) and np.array_equal(filled[~np.isnan(holes)], holes[~np.isnan(holes)])
+    assert np.abs(filled[3:6, 2:5] - s.heights_m[3:6, 2:5]).max() < 15  # smooth, from the surroundings
+    med, count = median_fuse([np.array([[1.0, np.nan]]), np.array([[3.0, np.nan]]), np.array([[2.0, 5.0]])])
+    assert med[0, 0] == 2.0 and med[0, 1] == 5.0 and count.tolist() == [[3, 1]]
+    with pytest.raises(GridError, match="empty"):
+        Grid.covering((0, 0, 0, 1), 1.0)
+    with pytest.raises(GridError, match="north-up"):
+        Grid.from_transform((1.0, 0.2, 0.0, 0.0, -1.0, 0.0), 5, 5)
+    with pytest.raises(OrthoError, match="rotation"):
+        from adjustment.camera import Camera
+
+        OrientedImage(name="bad", read_window=lambda *a: None, size_px=(10, 10), pixel_film=np.eye(2, 3),
+                      camera=Camera(focal_mm=100.0), center_m=np.zeros(3), R=2 * np.eye(3))
