@@ -290,8 +290,11 @@ def _run(name: str, sim: SimBlock, block, options, to_sim, frame: dict) -> Frame
                     frame=frame)
 
 
+RUNS = ("flat", "topocentric", "projected")
+
+
 def compare_frames(sim: SimBlock, folder: Path, options, placement: EarthPlacement = EarthPlacement(),
-                   pos_format: str = "geodetic") -> dict[str, FrameRun]:
+                   pos_format: str = "geodetic", runs: tuple[str, ...] = RUNS) -> dict[str, FrameRun]:
     """Adjust one simulated block three ways and measure every check point against the truth (sim frame, m):
 
     * "flat": the SimBlock in its own flat frame, no export at all;
@@ -299,16 +302,23 @@ def compare_frames(sim: SimBlock, folder: Path, options, placement: EarthPlaceme
       with local_frame = "topocentric" and the geoid declared;
     * "projected": the naive run, exported with a UTM POS and grid angles, imported with local_frame =
       "projected" and the orthometric GCP heights taken as they are.
+
+    `runs` selects some of them (names above), `options` are the AdjustmentOptions of all of them.
     """
+    unknown = sorted(set(runs) - set(RUNS))
+    if unknown:
+        raise ValueError(f"unknown run(s) {unknown}; choose from {list(RUNS)}")
     folder = Path(folder)
-    runs = {"flat": _run("flat", sim, sim.block, options, lambda xyz: xyz, {})}
-    topo, frame = import_project(write_geodetic_project(folder / "topocentric", sim, placement,
-                                                        pos_format=pos_format, local_frame="topocentric"))
-    runs["topocentric"] = _run("topocentric", sim, topo, options,
-                               lambda xyz: sim_from_import(frame, placement, xyz), frame)
-    naive, nframe = import_project(write_geodetic_project(folder / "projected", sim, placement,
-                                                          pos_format="projected", local_frame="projected",
-                                                          apply_geoid=False))
-    runs["projected"] = _run("projected", sim, naive, options,
-                             lambda xyz: sim_from_import(nframe, placement, xyz), nframe)
-    return runs
+    out: dict[str, FrameRun] = {}
+    for name in RUNS:
+        if name not in runs:
+            continue
+        if name == "flat":
+            out[name] = _run(name, sim, sim.block, options, lambda xyz: xyz, {})
+            continue
+        project = write_geodetic_project(folder / name, sim, placement,
+                                         pos_format=pos_format if name == "topocentric" else "projected",
+                                         local_frame=name, apply_geoid=name == "topocentric")
+        block, frame = import_project(project)
+        out[name] = _run(name, sim, block, options, lambda xyz, f=frame: sim_from_import(f, placement, xyz), frame)
+    return out

@@ -11,16 +11,18 @@ import numpy as np
 import pyproj
 import pytest
 
+from adjustment.frames import LocalFrame
+from adjustment.options import AdjustmentOptions
 from adjustment.rotation import rotation_from_angles
 from sample_data.block import TEST2, simulate_block
-from sample_data.geodetic import (EarthPlacement, MapFrame, export_block, import_project, transfer_angles,
-                                  transfer_points, write_geodetic_project)
-from adjustment.frames import LocalFrame
+from sample_data.geodetic import (EarthPlacement, MapFrame, compare_frames, export_block, import_project,
+                                  transfer_angles, transfer_points, write_geodetic_project)
 
 PLACEMENT = EarthPlacement()
 # exported coordinates carry full float precision; 1 mm and 1e-7 rad are the brief's bounds
 TOL_M = 1e-3
 TOL_RAD = 1e-7
+EARTH_RADIUS_M = 6371e3
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +125,76 @@ def test_naive_projected_import_is_the_map_plane(sim, tmp_path):
     assert 0.5 * math.pi / 180 < np.median(dk) < 2.0 * math.pi / 180
     R = rotation_from_angles(*block.pos.angles_rad.T)
     assert np.all(R[:, 2, 2] > 0.99)  # still near-nadir cameras
+
+
+# ------------------------------------------------------------------------------------------- adjustment
+
+
+@pytest.fixture(scope="module")
+def runs(sim, tmp_path_factory):
+    """Flat, topocentric and naive projected adjustments of TEST2: POS uncalibrated (lever arm known; boresight
+    and per-strip GNSS/IMU shifts and drifts self-calibrated), 4 corner GCPs (seed Table 2)."""
+    options = AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(float(v) for v in sim.truth.lever_arm_m))
+    return compare_frames(sim, tmp_path_factory.mktemp("frames"), options, PLACEMENT)
+
+
+def test_topocentric_adjustment_equals_the_flat_one(runs):
+    """The earth-placed block imported into the topocentric frame is the flat block up to a rigid motion: its
+    check-point RMSE against the truth (carried back through geodetic coordinates) and its reported RMSE
+    equal the flat run's within 5 %."""
+    flat, topo = runs["flat"], runs["topocentric"]
+    assert topo.check_ids == flat.check_ids and len(flat.check_ids) >= 25
+    assert flat.summary["n_control"] == topo.summary["n_control"] == 4
+    np.testing.assert_allclose(topo.rmse_m, flat.rmse_m, rtol=0.05)
+    for k in ("x", "y", "z"):
+        assert topo.summary[f"check_rmse_{k}_m"] == pytest.approx(flat.summary[f"check_rmse_{k}_m"], rel=0.05)
+    assert topo.summary["sigma0_um"] == pytest.approx(flat.summary["sigma0_um"], rel=0.01)
+    # and the flat run is at noise level: within its own expected check-point accuracy (seed eqs. 9-10)
+    for k in ("x", "y", "z"):
+        assert flat.summary[f"check_rmse_{k}_m"] < 1.5 * flat.summary[f"check_expected_{k}_m"]
+
+
+def test_naive_projected_adjustment_is_clearly_worse(runs, sim):
+    """The map plane with heights as is bends the block: a straight ray in the map frame is a curve, by up to
+    the earth-curvature sagitta W^2 / 8R over the block's short side W (43 m for TEST2). With four corner
+    GCPs and the GNSS heights pulling, a large part of it stays in the check-point heights: at least 10 % of
+    the sagitta, and at least 5 times the expected (noise-level) height accuracy of the flat run."""
+    flat, naive = runs["flat"], runs["projected"]
+    assert naive.check_ids == flat.check_ids
+    x0, y0, x1, y1 = sim.extent_m
+    sagitta_m = min(x1 - x0, y1 - y0) ** 2 / (8.0 * EARTH_RADIUS_M)
+    margin_m = max(0.1 * sagitta_m, 5.0 * flat.summary["check_expected_z_m"])
+    assert naive.rmse_m[2] > margin_m, (naive.rmse_m, margin_m)
+    assert naive.summary["check_rmse_z_m"] > margin_m
+    # the heights, not the planimetry, carry it; the constant 47.3 m datum offset between GNSS and GCP
+    # heights is absorbed by the per-strip GNSS shifts and is not the cause
+    assert naive.rmse_xy_m < 3.0 * flat.rmse_xy_m
+    assert naive.summary["sigma0_um"] > flat.summary["sigma0_um"]
+
+
+def test_radial_self_calibration_absorbs_the_curvature(runs, sim, tmp_path):
+    """Why the naive error needs a frame and not only more parameters to explain it: in the map plane the earth
+    curvature moves every image point towards the nadir by dr = r^3 H / (2 R f^2) (H the flying height above
+    the ground, R the earth radius), which is Brown's radial k1 term. Self-calibrating Brown's APs, the naive
+    run's radial curve minus the flat run's equals dr within 20 % of its value at the edge of the measured
+    format, and the naive height error collapses. (Control fixed: the weighted-GCP adjustment with APs does
+    not converge yet.)"""
+    options = AdjustmentOptions(control_plan="corners4", gcp_mode="fixed", additional_parameters=("brown",),
+                                lever_arm_m=tuple(float(v) for v in sim.truth.lever_arm_m))
+    ap = compare_frames(sim, tmp_path, options, PLACEMENT, runs=("flat", "projected"))
+    p = sim.params
+    s_mm = 0.5 * p.format_mm  # Brown's normalising length (adjustment/additional.py)
+    rho = np.linspace(0.2, (0.5 * p.format_mm - p.frame_margin_mm) / s_mm, 30)
+
+    def radial_um(run):
+        k = [run.summary["parameters"][f"brown_k{i}_um"]["value"] for i in (1, 2, 3)]
+        return k[0] * rho**3 + k[1] * rho**5 + k[2] * rho**7
+
+    frame = PLACEMENT.sim_frame()
+    m, n = frame.ellipsoid.radii_m(frame.lat0_rad)
+    radius_m = math.sqrt(float(m) * float(n))
+    flying_height_m = p.focal_mm * 1e-3 * p.photo_scale
+    expected_um = -1e3 * (rho * s_mm) ** 3 * flying_height_m / (2.0 * radius_m * p.focal_mm**2)  # towards nadir
+    fitted_um = radial_um(ap["projected"]) - radial_um(ap["flat"])
+    assert np.abs(fitted_um - expected_um).max() < 0.2 * abs(expected_um[-1]), (fitted_um, expected_um)
+    assert ap["projected"].rmse_m[2] < 0.2 * runs["projected"].rmse_m[2]
