@@ -145,9 +145,24 @@ def load_normalized(folder: Path) -> Normalized:
                       image_points_px=opt("image_points_px.csv"), fiducials_manual=opt("fiducials_manual.csv"))
 
 
-def block_from_film_points(norm: Normalized, extra_observations: list[dict] | None = None) -> Block:
+def load_geoid(norm: Normalized):
+    """The geoid the import stage used (none, constant or its grid)."""
+    from adjustment.frames import Geoid
+
+    p = norm.folder / "geoid.npz"
+    if p.is_file():
+        z = np.load(p)
+        return Geoid.from_grid(z["grid_m"], tuple(z["affine"]), str(z["name"]))
+    g = norm.frame.get("geoid", "")
+    if g.startswith("constant"):
+        return Geoid.constant(float(g.split("=")[1].split()[0]))
+    return Geoid.none()
+
+
+def block_from_film_points(norm: Normalized, extra_observations: list[dict] | None = None,
+                           film: bool = True) -> Block:
     """The adjustment's Block from film-mm observations (plus optional extra rows with the same columns)."""
-    rows = list(norm.film_points or []) + list(extra_observations or [])
+    rows = (list(norm.film_points or []) if film else []) + list(extra_observations or [])
     image_ids = [r["image"] for r in norm.images]
     img_index = {im: i for i, im in enumerate(image_ids)}
     point_ids = list(dict.fromkeys([r["point"] for r in rows] + [g["id"] for g in (norm.gcps or [])]))

@@ -466,3 +466,53 @@ def read_manual_fiducials(path: Path, fiducial_ids: tuple[str, ...]) -> Fiducial
                              t.line_of(i))
     return FiducialTable(path=t.path, lines=t.lines, image_ids=imgs, fiducial_ids=fids,
                          colrow_px=np.column_stack([t.numbers("col_px"), t.numbers("row_px")]))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# known POS calibration (for the adjustment's "calibrated" mode)
+
+POS_CALIBRATION_KEYS = {"lever_arm_m", "boresight_deg", "grouping", "gnss_shift_m", "gnss_drift_m_s",
+                        "imu_shift_deg", "imu_drift_deg_s"}
+
+
+def read_pos_calibration(path: Path, n_groups: int | None = None):
+    """A known POS calibration (TOML): lever arm, boresight and per-strip (or block) shifts and drifts."""
+    from adjustment.posmodel import Grouping, PosCalibration
+
+    from .config import line_of_key
+
+    path = Path(path)
+    d, text = _toml(path)
+    for k in d:
+        if k not in POS_CALIBRATION_KEYS:
+            raise InputError(f"unknown key {k!r}; known: {', '.join(sorted(POS_CALIBRATION_KEYS))}", path,
+                             line_of_key(text, None, k))
+    try:
+        grouping = Grouping(d.get("grouping", "strip"))
+    except ValueError:
+        raise InputError(f"grouping must be strip, block or none, got {d.get('grouping')!r}", path,
+                         line_of_key(text, None, "grouping")) from None
+
+    def vec(key, scale=1.0):
+        v = d.get(key, [0.0, 0.0, 0.0])
+        if not isinstance(v, list) or len(v) != 3:
+            raise InputError(f"{key} must be three numbers", path, line_of_key(text, None, key))
+        return tuple(float(x) * scale for x in v)
+
+    def rows(key, scale=1.0):
+        if key not in d:
+            return None
+        try:
+            a = np.array(d[key], float) * scale
+        except (TypeError, ValueError):
+            raise InputError(f"{key} must be a list of [x, y, z] rows", path, line_of_key(text, None, key)) from None
+        if a.ndim != 2 or a.shape[1] != 3 or (n_groups is not None and a.shape[0] != n_groups):
+            raise InputError(f"{key} needs one [x, y, z] row per {grouping.value} group"
+                             f"{f' ({n_groups})' if n_groups is not None else ''}, got shape {a.shape}", path,
+                             line_of_key(text, None, key))
+        return a
+
+    deg = math.pi / 180.0
+    return PosCalibration(lever_arm_m=vec("lever_arm_m"), boresight_rad=vec("boresight_deg", deg), grouping=grouping,
+                          gnss_shift_m=rows("gnss_shift_m"), gnss_drift_m_s=rows("gnss_drift_m_s"),
+                          imu_shift_rad=rows("imu_shift_deg", deg), imu_drift_rad_s=rows("imu_drift_deg_s", deg))

@@ -1,0 +1,45 @@
+"""Which image observations the adjustment uses: the film-mm file, scan-pixel measurements converted to film
+mm through each image's inner orientation, and (once it exists) the tie points of the matching stage."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+
+def image_observations(ctx, norm, mode: str) -> tuple[list[dict], dict]:
+    """Extra observation rows (point, image, x_mm, y_mm, sigma_mm) beyond the film file, and a report."""
+    film_pairs = {(r["point"], r["image"]) for r in (norm.film_points or [])} if mode != "scans" else set()
+    report = {"mode": mode, "film_file": len(norm.film_points or []) if mode != "scans" else 0,
+              "scan_pixel_measurements": 0, "scan_pixel_skipped_in_film_file": 0, "scan_pixel_unused": 0}
+    rows: list[dict] = []
+    px = norm.image_points_px or []
+    if mode == "film" or not px:
+        report["scan_pixel_unused"] = len(px) if mode == "film" else 0
+        return rows, report
+    if "inner_orientation" not in ctx.upstream:
+        report["scan_pixel_unused"] = len(px)
+        report["note"] = "scan-pixel measurements need the inner_orientation stage"
+        return rows, report
+    io_dir = ctx.upstream_dir("inner_orientation")
+    transforms = json.loads((io_dir / "transforms.json").read_text())
+    from adjustment.interior import InteriorOrientation
+
+    for r in px:
+        key = (r["point"], r["image"])
+        if key in film_pairs:
+            report["scan_pixel_skipped_in_film_file"] += 1
+            continue
+        t = transforms.get(r["image"])
+        if t is None:
+            report["scan_pixel_unused"] += 1
+            continue
+        io = InteriorOrientation.from_dict(t) if hasattr(InteriorOrientation, "from_dict") else None
+        colrow = np.array([float(r["col_px"]), float(r["row_px"])])
+        xy = io.film_from_pixel(colrow)
+        scale = np.mean(io.scale_um_per_px) * 1e-3  # mm per px
+        rows.append({"point": r["point"], "image": r["image"], "x_mm": float(xy[0]), "y_mm": float(xy[1]),
+                     "sigma_mm": float(r["sigma_px"]) * scale})
+        report["scan_pixel_measurements"] += 1
+    return rows, report
