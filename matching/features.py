@@ -252,7 +252,7 @@ def extract_features(read_window: ReadWindow, shape_px: tuple[int, int], pixel_t
     for r0, h in row_tiles:
         for c0, w in col_tiles:
             share = inside[r0 // 16:(r0 + h) // 16 + 1, c0 // 16:(c0 + w) // 16 + 1].sum() / total_in
-            budget = int(np.ceil(options.max_features * share * 1.1))
+            budget = int(np.ceil(options.max_features * share * 1.4))  # duplicates are removed below
             if budget == 0:
                 continue
             er0, ec0 = r0 - m, c0 - m
@@ -289,6 +289,12 @@ def extract_features(read_window: ReadWindow, shape_px: tuple[int, int], pixel_t
             desc_all.append(desc[keep])
     kp = np.vstack(kp_all) if kp_all else np.zeros((0, 5))
     desc = np.vstack(desc_all) if desc_all else np.zeros((0, 128), np.float32)
+    # SIFT repeats a keypoint for every dominant orientation: keep the strongest one per position
+    if len(kp):
+        by_strength = np.argsort(-kp[:, 4], kind="stable")
+        _, first = np.unique(np.round(kp[by_strength, :2] * 100.0).astype(np.int64), axis=0, return_index=True)
+        keep = np.sort(by_strength[first])
+        kp, desc = kp[keep], desc[keep]
     if len(kp) > options.max_features:
         best = np.argsort(-kp[:, 4], kind="stable")[:options.max_features]
         kp, desc = kp[best], desc[best]

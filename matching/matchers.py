@@ -6,7 +6,9 @@ Prediction: the ray of a film point of image a (``adjustment.camera.ray_from_fil
 EO) is cut with the planes ``Z = z_min_m`` and ``Z = z_max_m`` (the terrain's height range) and the two
 ground points are projected into image b (seed eq. 1); the match must lie within ``tolerance_mm`` of that
 segment (a piece of the epipolar line). The tolerance comes from the POS accuracy
-(``tolerance_from_pos``); the relief is in the segment's length.
+(``tolerance_from_pos``); the relief is in the segment's length. After RANSAC, the prediction's own error
+is fitted (``corrected_segment_distance``) and matches off the corrected segment by more than the RANSAC
+threshold are rejected: those that slide along the epipolar line to a height outside the terrain's range.
 """
 
 from __future__ import annotations
@@ -200,6 +202,57 @@ def _two_nn_guided(da, xa, db, xb, pred: PairPrediction, cell_mm: float):
     return best, d1, d2
 
 
+def _window_offset(t: np.ndarray) -> float:
+    """Offset d closest to 0 such that [d, d + 1] holds as many of the values t as any unit window."""
+    ts = np.sort(t)
+    if ts.size == 0:
+        return 0.0
+    count = np.searchsorted(ts, ts + 1.0, side="right") - np.arange(ts.size)
+    best = count.max()
+    starts = np.flatnonzero(count == best)
+    lo = ts[starts + best - 1] - 1.0  # every offset in [lo, hi] keeps the same points inside
+    hi = ts[starts]
+    cand = np.clip(0.0, lo, hi)
+    return float(cand[np.argmin(np.abs(cand))])
+
+
+def corrected_segment_distance(s0: np.ndarray, s1: np.ndarray, xy_b_mm: np.ndarray, iterations: int = 6
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (k,) mm of matches from their predicted segments after correcting the prediction's error.
+
+    The POS prediction is wrong by a smooth map (EO errors): a homography T, fitted robustly to the feet
+    of the matches on their (infinite) predicted lines, removes its part across the lines. Along the lines
+    it is confounded with the terrain height, so only a common offset of the segments is estimated: the
+    one, nearest zero, that puts the most matches between z_min and z_max. What is left is the distance
+    from the corrected segment: a match sliding along its epipolar line to a height outside the terrain's
+    range is far from it. The along-line part of a rotation error (a tilt of the apparent terrain) is not
+    corrected: give z_min/z_max a margin for it. Returns (distances, T).
+    """
+    T = np.eye(3)
+    xy = np.asarray(xy_b_mm, np.float64)
+    use = np.ones(len(xy), bool)
+    for it in range(iterations):
+        t0 = cv2.perspectiveTransform(s0[None].astype(np.float64), T)[0]
+        t1 = cv2.perspectiveTransform(s1[None].astype(np.float64), T)[0]
+        ab = t1 - t0
+        length = np.linalg.norm(ab, axis=1)
+        t = np.sum((xy - t0) * ab, axis=1) / np.maximum(length**2, 1e-18)
+        perp = np.linalg.norm(t0 + t[:, None] * ab - xy, axis=1)
+        if it == iterations - 1:
+            break
+        if it:
+            use = perp <= max(3.0 * 1.4826 * float(np.median(perp)), 1e-4)
+        if use.sum() < 8:
+            break
+        T_new, _ = cv2.findHomography((s0 + t[:, None] * (s1 - s0))[use], xy[use], 0)
+        if T_new is None:
+            break
+        T = T_new
+    offset = _window_offset(t[use])
+    excess = np.maximum(0.0, np.maximum(offset - t, t - 1.0 - offset)) * length
+    return np.hypot(perp, excess), T
+
+
 def _ratio_pass(best, d1, d2, ratio):
     """Mask of rows with a best neighbour passing the ratio test (a lone candidate passes)."""
     return (best >= 0) & (d1 < ratio * d2)
@@ -277,8 +330,19 @@ def match_pair(feat_a: Features, feat_b: Features, options: MatchOptions = Match
     px_mm = 0.5 * (feat_a.pixel_mm * (1 << feat_a.level) + feat_b.pixel_mm * (1 << feat_b.level))
     threshold_mm = options.ransac_threshold_px * px_mm
     inl, kind, model = verify_geometry(xa[ia], xb[ib], threshold_mm, options, seed=image_a * 7919 + image_b)
+    n_ransac = int(inl.sum())
+    n_height_rejected = 0
+    if prediction is not None and n_ransac >= 2 * options.min_inliers:
+        # matches that slide along the epipolar line (periodic texture) leave the terrain's height range
+        r = np.flatnonzero(inl)
+        s0, s1 = predict_segments(prediction, xa[ia[r]])
+        d, _ = corrected_segment_distance(s0, s1, xb[ib[r]])
+        off = d > threshold_mm
+        inl[r[off]] = False
+        n_height_rejected = int(off.sum())
     stats = {"n_a": len(feat_a), "n_b": len(feat_b), "n_putative": n_putative,
-             "n_prediction_rejected": n_pred_rejected, "n_inliers": int(inl.sum()), "guided": guided,
+             "n_prediction_rejected": n_pred_rejected, "n_ransac_inliers": n_ransac,
+             "n_height_rejected": n_height_rejected, "n_inliers": int(inl.sum()), "guided": guided,
              "threshold_mm": threshold_mm}
     if inl.sum() < options.min_inliers:
         inl[:] = False

@@ -172,3 +172,25 @@ def test_prediction_segment_contains_the_true_point():
     assert np.median(np.linalg.norm(s1 - s0, axis=1)) == pytest.approx(380 * 153 * 60 / 1000**2, rel=0.2)
     tol = tolerance_from_pos(cam, 1000.0, 0.05, np.radians(0.005))
     assert 0.03 < tol < 0.15  # 3 sigma of two images: mostly the attitude, ~13 um x 2.1 at the corner
+
+
+def test_corrected_segment_distance_catches_matches_outside_the_height_range():
+    """Predictions wrong by a similarity (EO errors) are corrected; a match slid along its epipolar line
+    beyond the height range stands out, one within it does not. The along-line part of a rotation error is
+    confounded with a tilt of the terrain: the height range carries a margin for it (here 15 % each side)."""
+    from matching.matchers import corrected_segment_distance
+
+    rng = np.random.default_rng(3)
+    s0 = rng.uniform(-100, 100, (200, 2))
+    s1 = s0 + [6.0, 0.3]  # z_min -> z_max: 6 mm of x-parallax
+    t = rng.uniform(0.15, 0.85, 200)  # the terrain's heights, inside the range with its margin
+    a = np.radians(0.25)  # a boresight kappa error
+    S = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) * 1.004
+    true = (s0 + t[:, None] * (s1 - s0)) @ S.T + [1.5, -0.8]  # the prediction is off by 1.7 mm
+    obs = true + rng.normal(0, 0.005, true.shape)
+    obs[:5] += [9.0, 0.0]  # slid along the epipolar line, 9 mm: far outside the height range
+    obs[5:10] -= (s1 - s0)[5:10] * (t[5:10, None] - 0.5)  # slid within the range: a different height
+    d, T = corrected_segment_distance(s0, s1, obs)
+    assert (d[:5] > 2.0).all()
+    assert d[5:].max() < 0.03
+    assert segment_distance(obs[10:], s0[10:], s1[10:]).max() > 0.5  # uncorrected, they are off
