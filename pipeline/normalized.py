@@ -38,7 +38,8 @@ def write_normalized(ctx, data: dict, conf) -> dict:
         "fiducials_mm": cam.fiducials_mm.tolist(), "pixel_pitch_um": cam.pixel_pitch_um,
         "sensor_px": list(cam.sensor_px) if cam.sensor_px else None, "mark": cam_file.mark,
         "template_path": str(cam_file.template_path) if cam_file.template_path else None,
-        "template_pixel_um": cam_file.template_pixel_um})
+        "template_pixel_um": cam_file.template_pixel_um,
+        "data_strip_mm": list(cam_file.data_strip_mm) if cam_file.data_strip_mm else None})
 
     strip_of = {}
     time_of = {}

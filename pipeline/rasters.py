@@ -215,3 +215,32 @@ def write_epipolar_pair(folder: str | Path, name: str, left: np.ndarray, right: 
     tmp.write_text(json.dumps(g, indent=1))
     os.replace(tmp, jp)
     return {"left": lp, "right": rp, "json": jp}
+
+
+def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "cubic", frame=None,
+                      nodata: int = 0, window_cells: int = 512, cog: bool = True) -> list[Path]:
+    """Orthorectify and write several images at once: jobs of (OrientedImage, Grid, Surface, path).
+
+    Up to ``workers`` images are processed concurrently (threads; each rectifies and writes its own file),
+    so that the compression of one file overlaps the rectification of another. Memory: ``workers`` windows
+    and their scan windows, plus GDAL's write buffers.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from orthophoto.rectify import IDENTITY, rectify_image
+
+    frame = IDENTITY if frame is None else frame
+
+    def one(job):
+        image, grid, surface, path = job
+        probe = np.asarray(image.read_window(0, 0, 1, 1))
+        bands = 1 if probe.ndim == 2 else probe.shape[2]
+        tiles = rectify_image(image, grid, surface, interp=interp, frame=frame, window_cells=window_cells,
+                              nodata=nodata)
+        return write_geotiff(path, grid, crs, tiles, count=bands, dtype=probe.dtype, nodata=nodata, cog=cog,
+                             block=window_cells)
+
+    if workers <= 1:
+        return [one(j) for j in jobs]
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        return list(ex.map(one, jobs))

@@ -140,6 +140,7 @@ class CameraFile:
     template_path: Path | None = None
     template_pixel_um: float | None = None
     ppa_mm: tuple[float, float] = (0.0, 0.0)
+    data_strip_mm: tuple[float, float, float, float] | None = None  # film-mm rectangle of the data strip
 
 
 def _toml(path: Path) -> tuple[dict, str]:
@@ -225,6 +226,7 @@ def read_camera(path: Path) -> CameraFile:
     fid_ids: tuple[str, ...] = ()
     fid_xy = np.zeros((0, 2))
     mark: dict = {}
+    data_strip = None
     template_path = None
     template_um = None
     pitch = None
@@ -233,7 +235,7 @@ def read_camera(path: Path) -> CameraFile:
         fids = d.get("fiducials")
         if not isinstance(fids, dict):
             raise InputError("a film camera needs a [fiducials] table with ids and xy_mm", path)
-        known = {"ids", "xy_mm", "template", "template_pixel_um", "mark"}
+        known = {"ids", "xy_mm", "template", "template_pixel_um", "mark", "data_strip_mm"}
         for k in fids:
             if k not in known:
                 raise InputError(f"[fiducials] unknown key {k!r}; known: {', '.join(sorted(known))}", path,
@@ -252,6 +254,12 @@ def read_camera(path: Path) -> CameraFile:
         if len(set(fid_ids)) != len(fid_ids):
             raise InputError("[fiducials] ids has duplicates", path, line_of_key(text, "fiducials", "ids"))
         mark = dict(fids.get("mark", {}))
+        if "data_strip_mm" in fids:
+            ds = fids["data_strip_mm"]
+            if not isinstance(ds, list) or len(ds) != 4 or not all(isinstance(v, (int, float)) for v in ds):
+                raise InputError("[fiducials] data_strip_mm must be [x_min, x_max, y_min, y_max] in film mm", path,
+                                 line_of_key(text, "fiducials", "data_strip_mm"))
+            data_strip = tuple(float(v) for v in ds)
         if "template" in fids:
             template_path = (path.parent / fids["template"]).resolve()
             if not template_path.is_file():
@@ -277,7 +285,7 @@ def read_camera(path: Path) -> CameraFile:
                     decentering_p=dec, format_mm=fmt, fiducial_ids=fid_ids, fiducials_mm=fid_xy,
                     pixel_pitch_um=pitch, sensor_px=sensor)
     return CameraFile(camera=camera, kind=kind, mark=mark, template_path=template_path,
-                      template_pixel_um=template_um, ppa_mm=ppa)
+                      template_pixel_um=template_um, ppa_mm=ppa, data_strip_mm=data_strip)
 
 
 # ----------------------------------------------------------------------------------------------------------

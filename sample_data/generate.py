@@ -148,6 +148,12 @@ def _write_toml(path: Path, tables: dict[str, dict], header: str = "") -> None:
     path.write_text("\n".join(lines))
 
 
+def _write_toml_flat(path: Path, values: dict, header: str = "") -> None:
+    lines = [f"# {h}" for h in header.splitlines()] + ([""] if header else [])
+    lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+
+
 def _write_csv(path: Path, header: list[str], rows, comment: str = "") -> None:
     with open(path, "w", newline="") as f:
         if comment:
@@ -194,13 +200,14 @@ def ground_extent_m(sim: SimBlock, margin_mm: float = 2.0) -> tuple[float, float
 def _camera_toml(sim: SimBlock, gen: GenerateParams, film: FilmStyle) -> dict:
     cam = sim.block.camera
     mark = gen.mark or {"shape": "dot_ring", "diameter_mm": film.mark_diameter_mm, "line_mm": film.mark_line_mm,
-                        "polarity": "bright"}
+                        "dot_mm": 2.0 * film.mark_line_mm, "polarity": "bright"}
     return {
         "camera": {"name": cam.name, "kind": "film", "focal_length_mm": cam.focal_mm, "ppa_mm": list(cam.pp_mm),
                    "ppbs_mm": list(cam.pp_mm), "format_mm": list(cam.format_mm)},
         "distortion": {"radial_k": list(cam.radial_k), "decentering_p": list(cam.decentering_p)},
         "fiducials": {"ids": list(cam.fiducial_ids), "xy_mm": [list(map(float, r)) for r in cam.fiducials_mm],
-                      "mark": mark},
+                      "mark": mark,
+                      "data_strip_mm": [*map(float, film.data_strip_x_mm), *map(float, film.data_strip_y_mm)]},
     }
 
 
@@ -284,10 +291,25 @@ def _write_all(d: Path, sim: SimBlock, cfg: Config, *, name: str, scans: bool, w
                                      "inputs": inputs,
                                      # simulated in a flat map plane: the naive projected frame is exact here
                                      "import": {"pos_angles": "phi_omega_kappa", "local_frame": "projected",
-                                                "gcp_heights": "ellipsoidal"}},
+                                                "gcp_heights": "ellipsoidal"},
+                                     # the antenna offset as surveyed on installation; boresight, shifts and
+                                     # drifts are self-calibrated (pos_calibration.toml holds their truth for
+                                     # pos_mode = "calibrated")
+                                     **({"inner_orientation": {"scan_pixel_um": float(cfg.scan.pixel_um)}}
+                                        if scans else {}),
+                                     "adjustment": {"lever_arm_m": [float(v) for v in sim.truth.lever_arm_m]}},
                 header="Simulated sample project written by sample_data/generate.py; the truth is in truth/.")
     _write_toml(d / "camera.toml", _camera_toml(sim, gen, cfg.film),
                 header="Simulated RC-30-like metric camera (sample_data/block.py make_camera).")
+
+    # the known POS calibration (here the simulated truth), for the adjustment's pos_mode = "calibrated"
+    deg = np.rad2deg
+    _write_toml_flat(d / "pos_calibration.toml", {
+        "lever_arm_m": [float(v) for v in tr.lever_arm_m], "boresight_deg": [float(v) for v in deg(tr.boresight_rad)],
+        "grouping": "strip", "gnss_shift_m": tr.gnss_shift_m.tolist(), "gnss_drift_m_s": tr.gnss_drift_m_s.tolist(),
+        "imu_shift_deg": deg(tr.imu_shift_rad).tolist(), "imu_drift_deg_s": deg(tr.imu_drift_rad_s).tolist()},
+        header="Known POS calibration of the simulated block (its truth), one row per strip in strip order; "
+               "used with [adjustment] pos_mode = \"calibrated\" and calibration = \"pos_calibration.toml\".")
 
     # POS: observed antenna positions and IMU attitudes
     ant = bk.pos.antenna_xyz_m + off

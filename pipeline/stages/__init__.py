@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from ..runner import Stage
-from . import adjustment_stage, import_stage
+from . import adjustment_stage, import_stage, inner_orientation
 
 ORDER = ("import", "inner_orientation", "matching", "adjustment", "dg", "orthophoto", "report")
 
 
 def registered() -> list[Stage]:
     """Every stage that exists, in pipeline order."""
-    stages = [import_stage.STAGE, adjustment_stage.STAGE]
+    stages = [import_stage.STAGE, inner_orientation.STAGE, adjustment_stage.STAGE]
     return sorted(stages, key=lambda s: ORDER.index(s.name))
 
 

@@ -140,5 +140,5 @@ def write_result(ctx: StageContext, r: AdjustmentResult, norm, block) -> None:
                                         "correlation": np.round(r.global_correlation, 6).tolist()})
 
 
-STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import",), run=run, inputs=_inputs,
+STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation"), run=run, inputs=_inputs,
               version="1", description="POS-supported self-calibrating bundle block adjustment")

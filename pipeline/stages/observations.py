@@ -24,8 +24,9 @@ def image_observations(ctx, norm, mode: str) -> tuple[list[dict], dict]:
         return rows, report
     io_dir = ctx.upstream_dir("inner_orientation")
     transforms = json.loads((io_dir / "transforms.json").read_text())
-    from adjustment.interior import InteriorOrientation
+    from .inner_orientation import io_from_json
 
+    cache = {}
     for r in px:
         key = (r["point"], r["image"])
         if key in film_pairs:
@@ -35,7 +36,7 @@ def image_observations(ctx, norm, mode: str) -> tuple[list[dict], dict]:
         if t is None:
             report["scan_pixel_unused"] += 1
             continue
-        io = InteriorOrientation.from_dict(t) if hasattr(InteriorOrientation, "from_dict") else None
+        io = cache.get(r["image"]) or cache.setdefault(r["image"], io_from_json(t))
         colrow = np.array([float(r["col_px"]), float(r["row_px"])])
         xy = io.film_from_pixel(colrow)
         scale = np.mean(io.scale_um_per_px) * 1e-3  # mm per px
