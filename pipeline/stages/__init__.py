@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 from ..runner import Stage
-from . import adjustment_stage, import_stage, inner_orientation
+from . import adjustment_stage, import_stage, inner_orientation, report_stage
 
 ORDER = ("import", "inner_orientation", "matching", "adjustment", "dg", "orthophoto", "report")
 
 
 def registered() -> list[Stage]:
     """Every stage that exists, in pipeline order."""
-    stages = [import_stage.STAGE, inner_orientation.STAGE, adjustment_stage.STAGE]
-    return sorted(stages, key=lambda s: ORDER.index(s.name))
+    stages = sorted([import_stage.STAGE, inner_orientation.STAGE, adjustment_stage.STAGE],
+                    key=lambda s: ORDER.index(s.name))
+    return stages + [report_stage.make_stage(tuple(s.name for s in stages))]
 
 
 def stage_configs() -> dict[str, type]:

@@ -1,0 +1,304 @@
+"""The report a photogrammetrist reads: one self-contained HTML file (plots embedded as PNG, no network) and
+report/summary.json gathering every stage's figures. Plots are drawn with matplotlib (Agg)."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from adjustment.camera import ray_from_film
+from adjustment.rotation import AngleConvention, rotation_from_angles
+
+from .normalized import load_normalized
+
+
+def _rows(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _json(path: Path):
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _img(b64: str, alt: str) -> str:
+    return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}"><figcaption>' \
+           f'{html.escape(alt)}</figcaption></figure>'
+
+
+def _fmt(v, digits=3) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "&ndash;"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return html.escape(str(v))
+
+
+def _table(header: list[str], rows: list[list], cls: str = "") -> str:
+    h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f"<td>{c if isinstance(c, str) and c.startswith('&') else _fmt(c)}</td>"
+                                    for c in r) + "</tr>" for r in rows)
+    return f'<table class="{cls}"><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>'
+
+
+# ------------------------------------------------------------------------------------------------ plots
+
+
+def footprints(norm, centers_m: np.ndarray, angles_rad: np.ndarray, conv: str, height_m: float) -> np.ndarray:
+    """Ground footprints (n_images, 4, 2) of the film format on a horizontal plane at height_m (local frame)."""
+    cam = norm.camera
+    hx, hy = 0.5 * cam.format_mm[0], 0.5 * cam.format_mm[1]
+    corners = np.array([[-hx, hy], [hx, hy], [hx, -hy], [-hx, -hy]])
+    R = rotation_from_angles(angles_rad[:, 0], angles_rad[:, 1], angles_rad[:, 2], AngleConvention(conv))
+    out = np.zeros((len(centers_m), 4, 2))
+    for k in range(4):
+        d = ray_from_film(np.repeat(corners[k:k + 1], len(centers_m), 0), R, cam)
+        t = (height_m - centers_m[:, 2]) / d[:, 2]
+        out[:, k] = centers_m[:, :2] + t[:, None] * d[:, :2]
+    return out
+
+
+def plot_coverage(fp: np.ndarray, strips: list, gcp_xy: np.ndarray, chk_xy: np.ndarray, names: list[str]) -> str:
+    """Image coverage chart: footprints by strip, GCPs and check points."""
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    fig, ax = plt.subplots(figsize=(8, 6))
+    uniq = sorted(set(strips))
+    colours = plt.cm.tab10(np.linspace(0, 1, max(len(uniq), 1)))
+    for i, poly in enumerate(fp):
+        c = colours[uniq.index(strips[i]) % len(colours)]
+        ax.add_patch(Polygon(poly, closed=True, fill=False, edgecolor=c, lw=0.8))
+        ax.text(*poly.mean(axis=0), names[i], fontsize=5, ha="center", va="center", color=c)
+    if len(gcp_xy):
+        ax.plot(gcp_xy[:, 0], gcp_xy[:, 1], "r^", ms=7, label="control")
+    if len(chk_xy):
+        ax.plot(chk_xy[:, 0], chk_xy[:, 1], "bo", ms=4, mfc="none", label="check")
+    for s, c in zip(uniq, colours):
+        ax.plot([], [], color=c, label=f"strip {s}")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_xlabel("local X (m)")
+    ax.set_ylabel("local Y (m)")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title("Image coverage")
+    return _png(fig)
+
+
+def _scale_bar(ax, length_plot: float, label: str) -> None:
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    x = x0 + 0.05 * (x1 - x0)
+    y = y0 + 0.05 * (y1 - y0)
+    ax.plot([x, x + length_plot], [y, y], "k-", lw=3)
+    ax.text(x + 0.5 * length_plot, y + 0.02 * (y1 - y0), label, ha="center", fontsize=8)
+
+
+def _nice(v: float) -> float:
+    if not v > 0:
+        return 1.0
+    e = 10 ** np.floor(np.log10(v))
+    return float(min((m * e for m in (1, 2, 5, 10) if m * e >= v), default=10 * e))
+
+
+def plot_residual_sketch(xy: np.ndarray, d: np.ndarray, kind: list[str], title: str) -> tuple[str, str]:
+    """The seed's Fig. 6: planimetric residual vectors and height residual bars with scale bars."""
+    import matplotlib.pyplot as plt
+
+    span = float(max(np.ptp(xy[:, 0]), np.ptp(xy[:, 1]), 1.0))
+    dmax = float(np.nanmax(np.abs(d))) if np.isfinite(d).any() else 1.0
+    ref = _nice(dmax)
+    k = 0.08 * span / ref  # plot units per metre of residual
+    out = []
+    for comp in ("xy", "z"):
+        fig, ax = plt.subplots(figsize=(6.5, 5))
+        for i in range(len(xy)):
+            c = "r" if kind[i] == "control" else "b"
+            if comp == "xy":
+                ax.annotate("", xy=(xy[i, 0] + k * d[i, 0], xy[i, 1] + k * d[i, 1]), xytext=(xy[i, 0], xy[i, 1]),
+                            arrowprops=dict(arrowstyle="->", color=c, lw=1))
+            else:
+                ax.plot([xy[i, 0], xy[i, 0]], [xy[i, 1], xy[i, 1] + k * d[i, 2]], color=c, lw=3)
+            ax.plot(xy[i, 0], xy[i, 1], "^" if kind[i] == "control" else "o", color=c, ms=4)
+        pad = 0.12 * span
+        ax.set_xlim(xy[:, 0].min() - pad, xy[:, 0].max() + pad)
+        ax.set_ylim(xy[:, 1].min() - pad, xy[:, 1].max() + pad)
+        ax.set_aspect("equal")
+        _scale_bar(ax, k * ref, f"{ref * 100:g} cm")
+        ax.set_title(f"{title}: {'planimetric residual vectors' if comp == 'xy' else 'height residuals'}")
+        ax.set_xlabel("local X (m)")
+        ax.set_ylabel("local Y (m)")
+        out.append(_png(fig))
+    return out[0], out[1]
+
+
+def plot_io(images: list[dict]) -> str:
+    """Inner-orientation RMS residual per image."""
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in images if r.get("rms_um") not in ("", None)]
+    fig, ax = plt.subplots(figsize=(8, 3))
+    names = [r["image"] for r in ok]
+    ax.bar(range(len(ok)), [float(r["rms_um"]) for r in ok],
+           color=["tab:green" if r["status"] == "ok" else "tab:red" for r in ok])
+    ax.set_xticks(range(len(ok)), names, rotation=90, fontsize=6)
+    ax.set_ylabel("fiducial RMS (um)")
+    ax.set_title("Inner orientation residuals")
+    return _png(fig)
+
+
+# ------------------------------------------------------------------------------------------------ report
+
+
+CSS = """body{font-family:sans-serif;margin:2em;max-width:1100px;color:#222}
+table{border-collapse:collapse;margin:0.5em 0 1.5em;font-size:0.85em}
+td,th{border:1px solid #bbb;padding:2px 6px;text-align:right}th{background:#eee}
+td:first-child{text-align:left}figure{display:inline-block;margin:0.5em}img{max-width:100%}
+h2{border-bottom:2px solid #468;padding-bottom:2px}.warn{color:#a40}"""
+
+
+def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict]) -> tuple[str, dict]:
+    """HTML text and the gathered summary of every stage present."""
+    summaries = {s: _json(d / "summary.json") for s, d in stage_dirs.items()}
+    parts = [f"<h1>Aerial triangulation report: {html.escape(project.name)}</h1>",
+             f"<p>Project file {html.escape(str(project.path))}; CRS {html.escape(project.crs)}.</p>"]
+    norm = load_normalized(stage_dirs["import"]) if "import" in stage_dirs else None
+    adj = summaries.get("adjustment")
+
+    # block overview
+    if norm is not None:
+        parts.append("<h2>Block overview</h2>")
+        imp = summaries["import"]
+        parts.append(_table(["images", "scans", "POS", "strips", "control", "check", "frame", "geoid"],
+                            [[imp["n_images"], imp["n_scans"], imp["n_pos"], imp["n_strips"], imp["n_control"],
+                              imp["n_check"], imp["frame"]["kind"], imp.get("geoid", "")]]))
+        eo = _rows(stage_dirs.get("adjustment", Path("/nonexistent")) / "orientations.csv")
+        strips = {r["image"]: r["strip"] for r in norm.images}
+        if eo:
+            centers = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in eo])
+            angles = np.radians([[float(r[k]) for k in ("phi_deg", "omega_deg", "kappa_deg")] for r in eo])
+            names = [r["image"] for r in eo]
+            conv = adj.get("angle_convention") or norm.frame.get("angles", "phi_omega_kappa")
+        elif norm.pos:
+            centers = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in norm.pos])
+            angles = np.array([[float(r[k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for r in norm.pos])
+            names = [r["image"] for r in norm.pos]
+            conv = norm.frame.get("angles", "phi_omega_kappa")
+        else:
+            centers = None
+        g = norm.gcps or []
+        gxyz = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in g]).reshape(-1, 3)
+        is_chk = np.array([r["role"] == "check" for r in g], bool)
+        if centers is not None:
+            h = float(np.mean(gxyz[:, 2])) if len(gxyz) else float(np.mean(centers[:, 2]) - 1000.0)
+            fp = footprints(norm, centers, angles, conv, h)
+            parts.append(_img(plot_coverage(fp, [strips.get(n, "") for n in names], gxyz[~is_chk, :2],
+                                            gxyz[is_chk, :2], names), "Image coverage by strip; control "
+                                                                       "(triangles) and check points (circles)"))
+
+    # inner orientation
+    if "inner_orientation" in stage_dirs and summaries.get("inner_orientation"):
+        s = summaries["inner_orientation"]
+        parts.append("<h2>Inner orientation</h2>")
+        parts.append(f"<p>{s['n_ok']} of {s['n_images']} scans oriented; block RMS {_fmt(s.get('rms_um'), 2)} um "
+                     f"({html.escape(str(s.get('model', '')))} model).</p>")
+        if s.get("failed"):
+            parts.append('<p class="warn">Excluded scans:</p>' + _table(
+                ["image", "reason"], [[k, v] for k, v in s["failed"].items()]))
+        rows = _rows(stage_dirs["inner_orientation"] / "images.csv")
+        if rows:
+            parts.append(_img(plot_io(rows), "Fiducial RMS residual per scan (green ok, red rejected)"))
+            parts.append(_table(["image", "status", "orientation", "RMS um", "scale x um/px", "scale y um/px",
+                                 "shear deg", "rejected"],
+                                [[r["image"], r["status"], r["orientation"], _f(r["rms_um"]),
+                                  _f(r["scale_x_um_per_px"]), _f(r["scale_y_um_per_px"]), _f(r["shear_deg"], 5),
+                                  r["rejected"]] for r in rows]))
+
+    # adjustment
+    if adj:
+        parts.append("<h2>Bundle block adjustment</h2>")
+        parts.append("<p>The seed's Table 2 for this run (sigma0 in um; residuals and precisions in m).</p>")
+        parts.append(_table(
+            ["GCPs", "sigma0 um", "check points", "max X", "max Y", "max XY", "max height", "RMSE X", "RMSE Y",
+             "RMSE XY", "RMSE height", "theor. X", "theor. Y", "theor. XY", "theor. height"],
+            [[adj["n_control"], adj["sigma0_um"], adj["n_check"], adj["check_max_x_m"], adj["check_max_y_m"],
+              adj["check_max_xy_m"], adj["check_max_z_m"], adj["check_rmse_x_m"], adj["check_rmse_y_m"],
+              adj["check_rmse_xy_m"], adj["check_rmse_z_m"], adj["theoretical_x_m"], adj["theoretical_y_m"],
+              adj["theoretical_xy_m"], adj["theoretical_z_m"]]]))
+        parts.append(f"<p>{adj['iterations']} iterations, converged: {adj['converged']}; "
+                     f"{adj['n_observations']} observations, {adj['n_unknowns']} unknowns, redundancy "
+                     f"{adj['redundancy']}.</p>")
+        prm = adj.get("parameters", {})
+        if prm:
+            parts.append("<h3>Systematic parameters (POS and additional parameters)</h3>")
+            parts.append(_table(["parameter", "value", "sigma", "|value| / sigma", "status"],
+                                [[n, p["value"], p["sigma"],
+                                  abs(p["value"]) / p["sigma"] if p["sigma"] > 0 else None, p["status"]]
+                                 for n, p in prm.items()]))
+        for d in adj.get("diagnosis", []):
+            parts.append(f'<p class="warn">{html.escape(", ".join(d.get("parameters", [])))}: '
+                         f'{html.escape(d.get("reason", d.get("message", "")))} &rarr; '
+                         f'{html.escape(d.get("action", ""))}</p>')
+        for key in ("variance_components", "blunders"):
+            if adj.get(key):
+                parts.append(f"<h3>{key.replace('_', ' ')}</h3><pre>{html.escape(json.dumps(adj[key], indent=1))}"
+                             f"</pre>")
+        # residual sketches of the control and check points (the seed's Fig. 6)
+        pts = {r["point"]: r for r in _rows(stage_dirs["adjustment"] / "points.csv")}
+        chk = _rows(stage_dirs["adjustment"] / "check_points.csv")
+        xy, dd, kind = [], [], []
+        for r in chk:
+            if r["point"] in pts and r["dx_m"] not in ("nan", ""):
+                p = pts[r["point"]]
+                xy.append([float(p["x_m"]), float(p["y_m"])])
+                dd.append([float(r["dx_m"]), float(r["dy_m"]), float(r["dz_m"])])
+                kind.append("check")
+        if norm is not None:
+            for gr in norm.gcps or []:
+                p = pts.get(gr["id"])
+                if gr["role"] == "control" and p is not None and p["status"] in ("control", "fixed"):
+                    xy.append([float(gr["x_m"]), float(gr["y_m"])])
+                    dd.append([float(p[k]) - float(gr[k]) for k in ("x_m", "y_m", "z_m")])
+                    kind.append("control")
+        if xy:
+            a, b = plot_residual_sketch(np.array(xy), np.array(dd), kind, "Check (blue) and control (red) points")
+            parts.append(_img(a, "Planimetric residual vectors (adjusted minus surveyed)"))
+            parts.append(_img(b, "Height residuals (bars up: adjusted above surveyed)"))
+
+    if summaries.get("dg"):
+        parts.append("<h2>Direct georeferencing versus adjustment</h2>")
+        parts.append(f"<pre>{html.escape(json.dumps(summaries['dg'].get('comparison', summaries['dg']), indent=1))}"
+                     f"</pre>")
+
+    # timings
+    parts.append("<h2>Stages</h2>")
+    parts.append(_table(["stage", "seconds", "key"],
+                        [[s, m.get("seconds"), m.get("key", "")[:12]] for s, m in manifests.items()]))
+    body = "\n".join(parts)
+    doc = f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{html.escape(project.name)} report</title>" \
+          f"<style>{CSS}</style></head><body>{body}</body></html>"
+    return doc, {"stages": summaries, "timings_s": {s: m.get("seconds") for s, m in manifests.items()}}
+
+
+def _f(v: str, d: int = 3):
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return v

@@ -1,0 +1,35 @@
+"""Stage `report`: the self-contained HTML report and report/summary.json (every stage's figures)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..project import Project
+from ..report import build_report
+from ..runner import MANIFEST, Stage, StageContext
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReportConf:
+    """The report has no options yet (a table is still accepted so that users can add them later)."""
+
+
+def run(ctx: StageContext) -> dict:
+    """Write report.html and return the gathered summary."""
+    dirs = {u: ctx.upstream_dir(u) for u in ctx.stage.upstream}
+    manifests = {u: json.loads((d / MANIFEST).read_text()) for u, d in dirs.items() if (d / MANIFEST).is_file()}
+    doc, summary = build_report(ctx.project, dirs, manifests)
+    ctx.write_text("report.html", doc)
+    return summary
+
+
+def _inputs(project: Project, conf: ReportConf) -> dict[str, Path]:
+    return {}
+
+
+def make_stage(upstream: tuple[str, ...]) -> Stage:
+    """The report stage depending on every other registered stage."""
+    return Stage(name="report", config=ReportConf, upstream=upstream, run=run, inputs=_inputs, version="1",
+                 description="HTML report and gathered summary")
