@@ -5,34 +5,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from .solver import Factor, Normals, Reduced, selected_inverse
-
-
-def _pairs_within(group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All ordered pairs (a, b), a and b indices into ``group``, with group[a] == group[b] (a == b included)."""
-    group = np.asarray(group, int)
-    n = group.size
-    if n == 0:
-        return np.zeros(0, int), np.zeros(0, int)
-    order = np.argsort(group, kind="stable")
-    g = group[order]
-    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
-    counts = np.diff(np.r_[starts, n])
-    size = np.repeat(counts, counts)  # group size of each sorted element
-    a = np.repeat(np.arange(n), size)
-    first = np.repeat(np.repeat(starts, counts), size)
-    offs = np.arange(a.size) - np.repeat(np.cumsum(size) - size, size)
-    return order[a], order[first + offs]
+from .solver import Factor, Normals, Reduced, pairs_within, selected_inverse
 
 
 def _point_terms(obs_pt, Nep, Pinv):
     Yb = Nep @ Pinv[obs_pt]
-    pa, pb = _pairs_within(obs_pt)
+    pa, pb = pairs_within(obs_pt)
     return Yb, pa, pb
 
 
 def point_covariances(ne: Normals, red: Reduced, fac: Factor, chk: tuple[np.ndarray, Normals] | None,
-                      dense_limit: int = 6000):
+                      method: str = "banded"):
     """Cofactor blocks (3 x 3) of every unknown point, Q_pp = N_pp^-1 + Z^T Q_rr Z with Z = N_rp N_pp^-1,
     without inverting the full normal matrix; likewise for check points whose rays stayed out of the
     adjustment (their normals in ``chk``). Also returns the EO cofactor blocks and Q_gg of the globals."""
@@ -52,8 +35,7 @@ def point_covariances(ne: Normals, red: Reduced, fac: Factor, chk: tuple[np.ndar
         keys.append(oi[pa] * n_img + oi[pb])
     allkeys = np.concatenate(keys)
     uniq, inv = np.unique(allkeys, return_inverse=True)
-    Qee_u, eo_diag, Qeg, Qgg = selected_inverse(fac, red.S, n_img, uniq // n_img, uniq % n_img,
-                                                dense_limit=dense_limit)
+    Qee_u, eo_diag, Qeg, Qgg = selected_inverse(fac, red.S, n_img, uniq // n_img, uniq % n_img, method=method)
     out = []
     start = 0
     for (oi, op, Nep, Pinv, PgY, n), (Yb, pa, pb) in zip(sets, terms):

@@ -444,8 +444,12 @@ def adjust(block: Block, options: AdjustmentOptions | None = None) -> Adjustment
 
     # rank-defect diagnosis at the approximate values
     ne, res, _ = _linearize(P, state)
-    diagnosis += _diagnose(P, ne, options)
-    ne, res, _ = _linearize(P, state)
+    n_free = layout.n_free
+    found, red0 = _diagnose(P, ne, options)
+    diagnosis += found
+    if layout.n_free != n_free:
+        ne, res, _ = _linearize(P, state)
+        red0 = None
 
     # Gauss-Newton with Levenberg-Marquardt fallback
     log: list[dict] = []
@@ -458,9 +462,12 @@ def adjust(block: Block, options: AdjustmentOptions | None = None) -> Adjustment
     lam = 0.0
     converged = False
     it = 0
+    plan = red0.plan if red0 is not None else None
     for it in range(1, options.max_iterations + 1):
         while True:
-            red = reduce(ne, lam)
+            red = red0 if (red0 is not None and lam == 0.0) else reduce(ne, lam, plan)
+            red0 = None
+            plan = red.plan
             fac = Factor(red.S)
             dr = fac.solve(red.rhs)
             dp = back_substitute(ne, red, dr)
@@ -496,7 +503,7 @@ def adjust(block: Block, options: AdjustmentOptions | None = None) -> Adjustment
     sigma0 = float(np.sqrt(ne.cost / redundancy))
     s2 = sigma0**2 if options.posterior_scaling else 1.0
     result = _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2,
-                      sigma_mm, n_obs, n_unk, it, converged, log, diagnosis)
+                      sigma_mm, n_obs, n_unk, it, converged, log, diagnosis, plan)
     t_end = time.perf_counter()
     result.timing_s = {"setup": t_setup - t_start, "iterations": t_solve - t_setup,
                        "covariance": t_end - t_solve, "total": t_end - t_start}
@@ -571,13 +578,16 @@ def _approximate_eo(block: Block, conv: AngleConvention, pos, lever0, bore0, cam
     return C0, A0
 
 
-def _diagnose(P: _Problem, ne, options: AdjustmentOptions) -> list[dict]:
-    """Numerical rank-defect diagnosis of the global parameters; drops (fixes) or raises per the options."""
+def _diagnose(P: _Problem, ne, options: AdjustmentOptions):
+    """Numerical rank-defect diagnosis of the global parameters; drops (fixes) or raises per the options.
+
+    Returns the diagnosis entries and the reduced system it analysed (reusable when nothing was dropped).
+    """
     L = P.layout
-    if L.n_free == 0:
-        global_schur(reduce(ne).S, P.n_img)  # raises on an EO datum defect
-        return []
     red = reduce(ne)
+    if L.n_free == 0:
+        global_schur(red.S, P.n_img)  # raises on an EO datum defect
+        return [], red
     G, _ = global_schur(red.S, P.n_img)
     free_idx = np.flatnonzero(L.free)
     drops = null_space_drops(G, np.diag(red.S[6 * P.n_img:, 6 * P.n_img:].toarray()), options.rank_tolerance)
@@ -609,11 +619,11 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions) -> list[dict]:
                               f"independent parameters",
                     "remedy": "; ".join(f"{k}: {REMEDY[k]}" for k in kinds) + "; or give them a-priori sigmas",
                     "message": f"weakly determined: {describe(names)} (eigenvalue {ev:.1e})"})
-    return out
+    return out, red
 
 
 def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2, sigma_mm,
-             n_obs, n_unk, iterations, converged, log, diagnosis) -> AdjustmentResult:
+             n_obs, n_unk, iterations, converged, log, diagnosis, plan=None) -> AdjustmentResult:
     L = P.layout
     n_img, n_pts = P.n_img, len(block.point_ids)
     obs = block.observations
@@ -655,10 +665,10 @@ def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_
     g_sig = np.zeros(len(L))
     chk_sig = np.full((chk.size, 3), np.nan)
     if options.covariance:
-        red = reduce(ne)
+        red = reduce(ne, 0.0, plan)
         fac = Factor(red.S)
         chk_ne = _check_normals(P, state, chk_rows, block, sigma_mm, points, n_pts) if chk_rows.size else None
-        cov_pts, cov_chk, eo_blocks, Qgg = point_covariances(ne, red, fac, chk_ne, options.dense_inverse_limit)
+        cov_pts, cov_chk, eo_blocks, Qgg = point_covariances(ne, red, fac, chk_ne, options.covariance_method)
         eo_cov = s2 * eo_blocks
         sig_pts[P.unknown_points] = np.sqrt(s2 * np.einsum("nii->ni", cov_pts))
         if cov_chk is not None:

@@ -10,6 +10,7 @@ from .camera import Camera, distortion_mm
 from .errors import AdjustmentInputError
 from .jacobians import image_model
 from .rotation import AngleConvention, rotation_derivatives, rotation_from_angles
+from .solver import aggregator, segment_sum, tmm, tmv
 
 
 def ideal_from_film_full(xy_film_mm: np.ndarray, camera: Camera, aps: APSet | None = None,
@@ -33,7 +34,7 @@ def intersect_points(image_index: np.ndarray, point_index: np.ndarray, xy_film_m
                      sigma_mm: np.ndarray, n_points: int, centers_m: np.ndarray, angles_rad: np.ndarray,
                      conv: AngleConvention | str, camera: Camera, aps: APSet | None = None,
                      ap_um: np.ndarray | None = None, interior_um: np.ndarray | None = None,
-                     refine_iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                     refine_iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Multi-ray space intersection of object points (m) from image measurements and fixed orientations.
 
     A linear least-squares ray intersection, refined by Gauss-Newton on the collinearity equations
@@ -53,10 +54,9 @@ def intersect_points(image_index: np.ndarray, point_index: np.ndarray, xy_film_m
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     w = 1.0 / np.asarray(sigma_mm, float) ** 2
     P = (np.eye(3)[None] - d[:, :, None] * d[:, None, :]) * w[:, None, None]
-    A = np.zeros((n_points, 3, 3))
-    b = np.zeros((n_points, 3))
-    np.add.at(A, pp, P)
-    np.add.at(b, pp, np.einsum("nij,nj->ni", P, centers_m[ii]))
+    agg = aggregator(pp, n_points)
+    A = segment_sum(agg, P)
+    b = segment_sum(agg, (P @ centers_m[ii][:, :, None])[:, :, 0])
     rays = np.bincount(pp, minlength=n_points)
     ok = rays >= 2
     # a degenerate intersection (near-parallel rays) has a tiny smallest eigenvalue relative to the largest
@@ -68,14 +68,15 @@ def intersect_points(image_index: np.ndarray, point_index: np.ndarray, xy_film_m
     dR = rotation_derivatives(*np.asarray(angles_rad, float).T, conv=conv)
     use = good[pp]
     iu, pu = ii[use], pp[use]
+    agg_u = aggregator(pu, n_points)
+    wu = w[use][:, None, None]
+    Ru, dRu, Cu = R[iu], tuple(x[iu] for x in dR), centers_m[iu]
     for _ in range(refine_iterations):
-        J = image_model(camera, aps, ap_um, interior_um, centers_m[iu], R[iu], tuple(x[iu] for x in dR), X[pu])
+        J = image_model(camera, aps, ap_um, interior_um, Cu, Ru, dRu, X[pu])
         r = np.asarray(xy_film_mm, float)[use] - J.xy_film_mm
-        wu = w[use]
-        N = np.zeros((n_points, 3, 3))
-        g = np.zeros((n_points, 3))
-        np.add.at(N, pu, np.einsum("nai,naj->nij", J.point, J.point) * wu[:, None, None])
-        np.add.at(g, pu, np.einsum("nai,na->ni", J.point, r) * wu[:, None])
+        Jw = J.point * wu
+        N = segment_sum(agg_u, tmm(Jw, J.point))
+        g = segment_sum(agg_u, tmv(Jw, r))
         X[good] += np.linalg.solve(N[good], g[good][..., None])[..., 0]
     return X, rays
 

@@ -85,14 +85,14 @@ class AdjustmentOptions:
     imu_drift: Grouping = Grouping.STRIP  # seed eq. 8 b_phi, b_omega, b_kappa
     imu_drift_sigma_rad_s: float | None = None
     max_iterations: int = 30
-    tolerance_sigma: float = 1e-3  # converged when every correction < this many of its conditional sigma
+    tolerance_sigma: float = 1e-2  # converged when every correction < this many of its conditional sigma
     on_rank_defect: OnRankDefect = OnRankDefect.DROP
     rank_tolerance: float = 1e-9  # smallest eigenvalue of the unit-diagonal global normal matrix
     weak_tolerance: float = 1e-4  # eigenvalues below this are reported as weakly determined (kept)
     nadir_tilt_deg: float = 10.0  # below this tilt a block is "nadir" for the geometric confounding rules
     covariance: bool = True  # compute Qxx blocks, point and check-point accuracies
     posterior_scaling: bool = True  # sigmas = sigma0 * sqrt(Qxx) (seed eq. 9); False: a-priori
-    dense_inverse_limit: int = 6000  # reduced systems up to this size are inverted densely
+    covariance_method: str = "banded"  # Qxx blocks: "banded" (Takahashi), "dense" or "solves" (for checks)
 
     def __post_init__(self):
         for name, enum in (("angle_convention", AngleConvention), ("control_plan", ControlPlan),
@@ -132,5 +132,8 @@ class AdjustmentOptions:
         if self.pos_mode == PosMode.CALIBRATED and self.pos_calibration is None:
             raise AdjustmentInputError("pos_mode='calibrated' needs pos_calibration=PosCalibration(...) with the "
                                        "known lever arm, boresight, shifts and drifts; or use 'uncalibrated'")
+        if self.covariance_method not in ("banded", "dense", "solves"):
+            raise AdjustmentInputError(f"AdjustmentOptions.covariance_method={self.covariance_method!r} is not "
+                                       f"one of ['banded', 'dense', 'solves']")
         if self.max_iterations < 1:
             raise AdjustmentInputError(f"AdjustmentOptions.max_iterations must be >= 1, got {self.max_iterations}")

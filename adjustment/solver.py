@@ -180,6 +180,83 @@ class Factor:
         return s * self.lu.solve(np.ascontiguousarray(s * b))
 
 
+def pairs_within(group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All ordered pairs (a, b) of indices into ``group`` with group[a] == group[b] (a == b included)."""
+    group = np.asarray(group, int)
+    n = group.size
+    if n == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    order = np.argsort(group, kind="stable")
+    g = group[order]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    counts = np.diff(np.r_[starts, n])
+    size = np.repeat(counts, counts)  # group size of each sorted element
+    a = np.repeat(np.arange(n), size)
+    first = np.repeat(np.repeat(starts, counts), size)
+    offs = np.arange(a.size) - np.repeat(np.cumsum(size) - size, size)
+    return order[a], order[first + offs]
+
+
+@dataclass
+class ReducePlan:
+    """The fixed sparsity structure of the reduced matrix S and where every block lands in its CSC data."""
+
+    n_img: int
+    n_pt: int
+    n_g: int
+    pa: np.ndarray  # observation pairs of a point, sorted by image pair
+    pb: np.ndarray
+    starts: np.ndarray  # first pair of every image pair
+    block_of_upair: np.ndarray  # (n_upairs,) index of the image pair's 6 x 6 block
+    block_of_diag: np.ndarray  # (n_img,)
+    pos_block: np.ndarray  # (n_blocks, 36) positions in S.data
+    eg_mask: np.ndarray  # (n_img, n_g) images coupled to globals (all 6 EO rows are kept)
+    pos_eg: np.ndarray
+    pos_ge: np.ndarray
+    pos_gg: np.ndarray  # (n_g * n_g,)
+    indptr: np.ndarray
+    indices: np.ndarray
+    nnz: int
+
+
+def make_plan(ne: Normals, eg_mask: np.ndarray | None = None) -> ReducePlan:
+    """Sparsity structure of S for the observation layout of ``ne`` (constant over the iterations)."""
+    n_img, n_pt, n_g = ne.n_img, ne.n_pt, ne.n_g
+    n_e = 6 * n_img
+    pa, pb = pairs_within(ne.obs_pt)
+    key = ne.obs_img[pa] * n_img + ne.obs_img[pb]
+    order = np.argsort(key, kind="stable")
+    pa, pb, key = pa[order], pb[order], key[order]
+    ukey, starts = np.unique(key, return_index=True)
+    blocks, inv = np.unique(np.r_[ukey, np.arange(n_img) * (n_img + 1)], return_inverse=True)
+    bi, bj = blocks // n_img, blocks % n_img
+    r6 = np.arange(6)
+    rows = [((6 * bi)[:, None, None] + r6[None, :, None] + np.zeros((1, 1, 6), int)).ravel()]
+    cols = [((6 * bj)[:, None, None] + r6[None, None, :] + np.zeros((1, 6, 1), int)).ravel()]
+    if eg_mask is None:
+        eg_mask = np.any(ne.Neg != 0, axis=1)  # (n_img, n_g): image i coupled to global k
+        if ne.pg_cols.size:
+            eg_mask[:, ne.pg_cols] = True
+    er, ec = np.nonzero(np.repeat(eg_mask, 6, axis=0))
+    rows += [er, n_e + ec]
+    cols += [n_e + ec, er]
+    gr, gc = np.meshgrid(np.arange(n_g), np.arange(n_g), indexing="ij")
+    rows.append(n_e + gr.ravel())
+    cols.append(n_e + gc.ravel())
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    n = n_e + n_g
+    ids = np.arange(rows.size, dtype=float) + 1.0
+    M = sp.csc_matrix((ids, (rows, cols)), shape=(n, n))
+    M.sort_indices()
+    pos = np.empty(rows.size, int)
+    pos[M.data.astype(np.int64) - 1] = np.arange(M.nnz)
+    nb = blocks.size * 36
+    ne_ = er.size
+    return ReducePlan(n_img, n_pt, n_g, pa, pb, starts, inv[:ukey.size], inv[ukey.size:],
+                      pos[:nb].reshape(-1, 36), eg_mask, pos[nb:nb + ne_], pos[nb + ne_:nb + 2 * ne_],
+                      pos[nb + 2 * ne_:], M.indptr.copy(), M.indices.copy(), M.nnz)
+
+
 @dataclass
 class Reduced:
     """The reduced system S (e, g) after eliminating the points, with what back-substitution needs."""
@@ -187,22 +264,21 @@ class Reduced:
     S: sp.csc_matrix
     rhs: np.ndarray
     Pinv: np.ndarray  # (n_pt, 3, 3)
-    Y: sp.csr_matrix  # (6 n_img, 3 n_pt) = N_ep Pinv
-    Nep: sp.csr_matrix  # (6 n_img, 3 n_pt)
+    Yb: np.ndarray  # (n_o, 6, 3) = N_ep Pinv per observation
     PgY: np.ndarray  # (n_pt, 3, k) = Pinv N_pg
+    plan: ReducePlan
 
 
-def _block_sparse(rows_blk: np.ndarray, cols_blk: np.ndarray, blocks: np.ndarray, shape) -> sp.csr_matrix:
-    """Sparse matrix from (n, a, b) blocks placed at block-row rows_blk and block-column cols_blk."""
-    n, a, b = blocks.shape
-    r = (rows_blk[:, None, None] * a + np.arange(a)[None, :, None]) + np.zeros((1, 1, b), int)
-    c = (cols_blk[:, None, None] * b + np.arange(b)[None, None, :]) + np.zeros((1, a, 1), int)
-    return sp.csr_matrix((blocks.ravel(), (r.ravel(), c.ravel())), shape=shape)
+def reduce(ne: Normals, damping: float = 0.0, plan: ReducePlan | None = None, chunk: int = 400_000) -> Reduced:
+    """Eliminate the object points: S = N_rr - N_rp N_pp^-1 N_pr, rhs = b_r - N_rp N_pp^-1 b_p.
 
-
-def reduce(ne: Normals, damping: float = 0.0) -> Reduced:
-    """Eliminate the object points: S = N_rr - N_rp N_pp^-1 N_pr, rhs = b_r - N_rp N_pp^-1 b_p."""
+    The 6 x 6 image-pair blocks are accumulated from per-observation products (no sparse matrix product), in
+    the fixed CSC structure of ``plan`` (built on first use, rebuilt when the structure changed).
+    """
     n_img, n_pt, n_g = ne.n_img, ne.n_pt, ne.n_g
+    n_e = 6 * n_img
+    if plan is None or plan.n_g != n_g or plan.n_img != n_img or plan.n_pt != n_pt:
+        plan = make_plan(ne)
     Nee, Npp, Ngg = ne.Nee, ne.Npp, ne.Ngg
     if damping:
         Nee = Nee + damping * np.einsum("nii->ni", Nee)[:, :, None] * np.eye(6)
@@ -210,44 +286,61 @@ def reduce(ne: Normals, damping: float = 0.0) -> Reduced:
         Ngg = Ngg + damping * np.diag(np.diag(Ngg))
     Pinv = np.linalg.inv(Npp) if n_pt else np.zeros((0, 3, 3))
     Yb = ne.Nep @ Pinv[ne.obs_pt]
-    shape = (6 * n_img, 3 * n_pt)
-    Y = _block_sparse(ne.obs_img, ne.obs_pt, Yb, shape)
-    Nep = _block_sparse(ne.obs_img, ne.obs_pt, ne.Nep, shape)
-    diag = _block_sparse(np.arange(n_img), np.arange(n_img), Nee, (6 * n_img, 6 * n_img))
-    See = (diag - Y @ Nep.T).tocsr()
-    rhs_e = ne.be.ravel() - Y @ ne.bp.ravel()
-    Seg = ne.Neg.reshape(6 * n_img, n_g).copy()
+    Seg = ne.Neg.reshape(n_e, n_g).copy()
+    k = ne.pg_cols.size
+    agg_i = aggregator(ne.obs_img, n_img)
+    PgY = Pinv @ ne.Npg if k else np.zeros((n_pt, 3, 0))
     Sgg = Ngg.copy()
     rhs_g = ne.bg.copy()
-    k = ne.pg_cols.size
-    PgY = Pinv @ ne.Npg if k else np.zeros((n_pt, 3, 0))
     if k:
         cols = ne.pg_cols
-        Seg[:, cols] -= Y @ ne.Npg.reshape(3 * n_pt, k)
+        Seg[:, cols] -= segment_sum(agg_i, Yb @ ne.Npg[ne.obs_pt]).reshape(n_e, k)
         Sgg[np.ix_(cols, cols)] -= ne.Npg.reshape(-1, k).T @ PgY.reshape(-1, k)
         rhs_g[cols] -= PgY.reshape(-1, k).T @ ne.bp.ravel()
-    Seg_s = sp.csr_matrix(Seg)
-    S = sp.bmat([[See, Seg_s], [Seg_s.T, sp.csr_matrix(Sgg)]], format="csc")
-    return Reduced(S, np.concatenate([rhs_e, rhs_g]), Pinv, Y, Nep, PgY)
+    if n_g:
+        coupled = np.any(Seg.reshape(n_img, 6, n_g) != 0, axis=1)
+        if np.any(coupled & ~plan.eg_mask):
+            plan = make_plan(ne, plan.eg_mask | coupled)
+    blocks = np.zeros((plan.pos_block.shape[0], 36))
+    blocks[plan.block_of_diag] += Nee.reshape(n_img, 36)
+    NepT = ne.Nep.transpose(0, 2, 1)
+    step = max(1, chunk // 8)
+    for c0 in range(0, plan.starts.size, step):
+        c1 = min(plan.starts.size, c0 + step)
+        p0 = plan.starts[c0]
+        p1 = plan.starts[c1] if c1 < plan.starts.size else plan.pa.size
+        contrib = (Yb[plan.pa[p0:p1]] @ NepT[plan.pb[p0:p1]]).reshape(-1, 36)
+        blocks[plan.block_of_upair[c0:c1]] -= np.add.reduceat(contrib, plan.starts[c0:c1] - p0, axis=0)
+    data = np.empty(plan.nnz)
+    data[plan.pos_block.ravel()] = blocks.ravel()
+    if n_g:
+        v = Seg[np.repeat(plan.eg_mask, 6, axis=0)]
+        data[plan.pos_eg] = v
+        data[plan.pos_ge] = v
+        data[plan.pos_gg] = Sgg.ravel()
+    S = sp.csc_matrix((data, plan.indices, plan.indptr), shape=(n_e + n_g, n_e + n_g))
+    rhs_e = ne.be - segment_sum(agg_i, (Yb @ ne.bp[ne.obs_pt][:, :, None])[:, :, 0])
+    return Reduced(S, np.concatenate([rhs_e.ravel(), rhs_g]), Pinv, Yb, PgY, plan)
 
 
 def back_substitute(ne: Normals, red: Reduced, dr: np.ndarray) -> np.ndarray:
     """Point corrections dp = N_pp^-1 (b_p - N_pe de - N_pg dg), (n_pt, 3)."""
-    de = dr[: 6 * ne.n_img]
-    t = ne.bp.ravel() - red.Nep.T @ de
+    de = dr[: 6 * ne.n_img].reshape(-1, 6)
+    t = ne.bp - segment_sum(aggregator(ne.obs_pt, ne.n_pt), tmv(ne.Nep, de[ne.obs_img]))
     if ne.pg_cols.size:
-        t = t - (ne.Npg @ dr[6 * ne.n_img:][ne.pg_cols]).ravel()
-    return np.einsum("pij,pj->pi", red.Pinv, t.reshape(-1, 3))
+        t = t - ne.Npg @ dr[6 * ne.n_img:][ne.pg_cols]
+    return (red.Pinv @ t[:, :, None])[:, :, 0]
 
 
 def selected_inverse(factor: Factor, S: sp.csc_matrix, n_img: int, pair_i: np.ndarray, pair_j: np.ndarray,
-                     dense_limit: int = 6000, chunk: int = 600) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                                          np.ndarray]:
-    """Blocks of Q = S^-1 without forming it when S is large.
+                     method: str = "banded", chunk: int = 600, image_pairs=None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Blocks of Q = S^-1 without forming it.
 
     Returns the EO blocks Q_ee(i, j) (n_pairs, 6, 6) for the image pairs (pair_i, pair_j), the diagonal EO
     blocks (n_img, 6, 6), the EO-global blocks Q_eg (n_img, 6, n_g) and the global block Q_gg (n_g, n_g).
-    Small systems are inverted densely (Cholesky); large ones by solving for chunks of unit columns.
+    Methods: "banded" (Takahashi recurrences on a banded Cholesky, O(n bw^2), the default), "dense"
+    (Cholesky inverse, for checks) and "solves" (chunks of unit columns through the sparse factor).
     """
     n = S.shape[0]
     n_e = 6 * n_img
@@ -255,7 +348,11 @@ def selected_inverse(factor: Factor, S: sp.csc_matrix, n_img: int, pair_i: np.nd
     pair_i = np.asarray(pair_i, int)
     pair_j = np.asarray(pair_j, int)
     r6 = np.arange(6)
-    if n <= dense_limit:
+    if method == "banded":
+        if image_pairs is None:
+            image_pairs = (pair_i, pair_j)
+        return selected_inverse_banded(S, n_img, image_pairs, pair_i, pair_j)
+    if method == "dense":
         d = factor.scale
         Sd = (S.multiply(d[:, None]).multiply(d[None, :])).toarray()
         c, info = scipy.linalg.lapack.dpotrf(Sd, lower=1, clean=0, overwrite_a=1)
@@ -298,4 +395,123 @@ def selected_inverse(factor: Factor, S: sp.csc_matrix, n_img: int, pair_i: np.nd
         imgs = np.arange(j0, j1)
         diag[imgs] = X[(6 * imgs)[:, None, None] + r6[None, :, None],
                        (6 * (imgs - j0))[:, None, None] + r6[None, None, :]]
+    return Qee, diag, Qeg, Qgg
+
+
+def _banded_lower(A: sp.spmatrix, bw: int) -> np.ndarray:
+    """LAPACK lower band storage ab[d, j] = A[j + d, j] of a symmetric sparse matrix with half-bandwidth bw."""
+    C = sp.tril(A).tocoo()
+    ab = np.zeros((bw + 1, A.shape[0]))
+    ab[C.row - C.col, C.col] = C.data
+    return ab
+
+
+def _gather_band(Zb: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Entries Z[a, b] of a symmetric matrix held in lower band storage (a, b broadcast)."""
+    hi, lo = np.maximum(a, b), np.minimum(a, b)
+    return Zb[hi - lo, lo]
+
+
+def banded_inverse_band(ab_chol: np.ndarray, block: int = 64) -> np.ndarray:
+    """Entries of A^-1 inside the band of A, from A's banded Cholesky factor (Takahashi recurrences).
+
+    With A = L L^T: L^T Z = L^-1, so for a block of columns J and the next bw rows K,
+    Z_JK = -L_JJ^-T L_KJ^T Z_KK and Z_JJ = L_JJ^-T (L_JJ^-1 - L_KJ^T Z_KJ); O(n bw^2) work.
+    Returns Z in the same lower band storage.
+    """
+    bw = ab_chol.shape[0] - 1
+    n = ab_chol.shape[1]
+    Zb = np.zeros_like(ab_chol)
+    for j1 in range(n, 0, -block):
+        j0 = max(0, j1 - block)
+        J = np.arange(j0, j1)
+        K = np.arange(j1, min(n, j1 + bw))
+        k = J.size
+        # L_JJ (lower triangular) and L_KJ from the band
+        dJ = J[:, None] - J[None, :]
+        LJJ = np.where((dJ >= 0) & (dJ <= bw), ab_chol[np.clip(dJ, 0, bw), J[None, :]], 0.0)
+        LJJinv = scipy.linalg.solve_triangular(LJJ, np.eye(k), lower=True, check_finite=False)
+        if K.size:
+            dK = K[:, None] - J[None, :]
+            LKJ = np.where(dK <= bw, ab_chol[np.clip(dK, 0, bw), J[None, :]], 0.0)
+            ZKK = _gather_band(Zb, K[:, None], K[None, :])
+            ZJK = -LJJinv.T @ (LKJ.T @ ZKK)
+            ZJJ = LJJinv.T @ (LJJinv - LKJ.T @ ZJK.T)
+        else:
+            ZJK = np.zeros((k, 0))
+            ZJJ = LJJinv.T @ LJJinv
+        # store the column block J: rows J (lower part) and rows K, within the band
+        C = np.vstack([ZJJ, ZJK.T])  # rows j0 .. j0 + k + |K| - 1, columns J
+        d = np.arange(bw + 1)[:, None]
+        rows = J[None, :] + d  # (bw + 1, k) absolute rows of Zb[:, J]
+        local = rows - j0
+        ok = rows < min(n, j1 + bw)
+        Zb[:, J] = np.where(ok, C[np.clip(local, 0, C.shape[0] - 1), np.arange(k)[None, :]], 0.0)
+    return Zb
+
+
+def selected_inverse_banded(S: sp.csc_matrix, n_img: int, image_pairs: tuple[np.ndarray, np.ndarray],
+                            pair_i: np.ndarray, pair_j: np.ndarray):
+    """Blocks of Q = S^-1 for S = [[S_ee, S_eg], [S_ge, S_gg]] via a banded Cholesky of S_ee.
+
+    The images are renumbered by reverse Cuthill-McKee so that S_ee is banded; the globals are handled by
+    their Schur complement G = S_gg - S_ge S_ee^-1 S_eg: Q_gg = G^-1, Q_eg = -S_ee^-1 S_eg G^-1 and
+    Q_ee = Z + H G^-1 H^T with H = S_ee^-1 S_eg and Z = S_ee^-1 known inside the band (Takahashi).
+    """
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    n = S.shape[0]
+    n_e = 6 * n_img
+    n_g = n - n_e
+    S = sp.csc_matrix(S)
+    d = 1.0 / np.sqrt(S.diagonal())
+    Ss = sp.csc_matrix(S.multiply(d[:, None]).multiply(d[None, :]))
+    gi, gj = image_pairs
+    graph = sp.csr_matrix((np.ones(gi.size), (gi, gj)), shape=(n_img, n_img))
+    order = np.asarray(reverse_cuthill_mckee(graph + graph.T + sp.eye(n_img, format="csr"), symmetric_mode=True))
+    where = np.empty(n_img, int)
+    where[order] = np.arange(n_img)
+    p = (6 * order[:, None] + np.arange(6)[None, :]).ravel()
+    See = Ss[p][:, p]
+    Cc = See.tocoo()
+    bw = int(np.abs(Cc.row - Cc.col).max()) if Cc.nnz else 0
+    if np.size(pair_i):  # the band must also hold every requested block (e.g. images sharing a check point)
+        bw = max(bw, int(6 * np.abs(where[np.asarray(pair_i)] - where[np.asarray(pair_j)]).max()) + 5)
+    ab = _banded_lower(See, bw)
+    try:
+        cb = scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        raise RankDefectError("the reduced normal matrix of the orientations is not positive definite; "
+                              "the adjustment has an undiagnosed rank defect") from None
+    Zb = banded_inverse_band(cb)
+    if n_g:
+        Seg = Ss[:n_e, n_e:].toarray()[p]
+        H = scipy.linalg.cho_solve_banded((cb, True), Seg, check_finite=False)
+        G = Ss[n_e:, n_e:].toarray() - Seg.T @ H
+        Ginv = np.linalg.inv(0.5 * (G + G.T))
+        Ginv = 0.5 * (Ginv + Ginv.T)
+        HG = H @ Ginv
+    else:
+        H = np.zeros((n_e, 0))
+        HG = H
+        Ginv = np.zeros((0, 0))
+    r6 = np.arange(6)
+    de = d[:n_e].reshape(n_img, 6)
+    dg = d[n_e:]
+
+    def eo_blocks(ii, jj):
+        a = (6 * where[ii])[:, None, None] + r6[None, :, None]
+        b = (6 * where[jj])[:, None, None] + r6[None, None, :]
+        Q = _gather_band(Zb, a, b)
+        if n_g:
+            Ha = H.reshape(n_img, 6, n_g)[where[ii]]
+            HGb = HG.reshape(n_img, 6, n_g)[where[jj]]
+            Q = Q + Ha @ HGb.transpose(0, 2, 1)
+        return Q * de[ii][:, :, None] * de[jj][:, None, :]
+
+    pair_i, pair_j = np.asarray(pair_i, int), np.asarray(pair_j, int)
+    Qee = eo_blocks(pair_i, pair_j)
+    diag = eo_blocks(np.arange(n_img), np.arange(n_img))
+    Qeg = (-HG.reshape(n_img, 6, n_g)[where]) * de[:, :, None] * dg[None, None, :]
+    Qgg = Ginv * dg[:, None] * dg[None, :]
     return Qee, diag, Qeg, Qgg

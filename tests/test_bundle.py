@@ -183,12 +183,13 @@ def test_omega_phi_kappa_option_gives_the_same_adjustment():
     np.testing.assert_allclose(a.sigma_centers_m, b.sigma_centers_m, rtol=1e-5)
 
 
-def test_large_system_path_gives_the_dense_covariances():
-    """Chunked solves of the reduced system (large blocks) give the same sigmas as the dense inverse."""
+@pytest.mark.parametrize("method", ["dense", "solves"])
+def test_banded_covariances_equal_the_dense_and_solved_ones(method):
+    """The banded Takahashi blocks of Qxx (the default) equal a dense inverse and sparse unit solves."""
     sim = simulate_block(SMALL)
     base = dict(control_plan="corners4", lever_arm_m=tuple(sim.truth.lever_arm_m), additional_parameters=("bauer",))
     a = adjust(sim.block, AdjustmentOptions(**base))
-    b = adjust(sim.block, AdjustmentOptions(dense_inverse_limit=0, **base))
+    b = adjust(sim.block, AdjustmentOptions(covariance_method=method, **base))
     np.testing.assert_allclose(a.eo_covariance, b.eo_covariance, rtol=1e-6, atol=1e-14)
     ok = np.isfinite(a.sigma_points_m)
     np.testing.assert_allclose(a.sigma_points_m[ok], b.sigma_points_m[ok], rtol=1e-6)

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from adjustment.accuracy import _pairs_within, check_statistics, point_covariances, theoretical_accuracy
-from adjustment.solver import Factor, ImageBlocks, RowBlocks, assemble, back_substitute, reduce, selected_inverse
+from adjustment.accuracy import check_statistics, point_covariances, theoretical_accuracy
+from adjustment.solver import (Factor, ImageBlocks, RowBlocks, assemble, back_substitute, pairs_within, reduce,
+                               selected_inverse)
 
 
 def _random_problem(seed=0, n_img=6, n_pt=40, k_img=3, n_g=8):
@@ -77,8 +78,8 @@ def test_reduced_solve_and_back_substitution_equal_the_dense_solution(seed):
     np.testing.assert_allclose(dp.ravel(), x[nr:], atol=1e-9 * scale)
 
 
-@pytest.mark.parametrize("dense_limit", [10_000, 0])
-def test_point_covariances_equal_the_blocks_of_the_dense_inverse(dense_limit):
+@pytest.mark.parametrize("method", ["banded", "dense", "solves"])
+def test_point_covariances_equal_the_blocks_of_the_dense_inverse(method):
     ne = _random_problem(3)
     N, _ = _dense(ne)
     Q = np.linalg.inv(N)
@@ -92,7 +93,7 @@ def test_point_covariances_equal_the_blocks_of_the_dense_inverse(dense_limit):
                      rng.normal(size=(15, 2, 3)), rng.normal(size=(15, 2, ne.pg_cols.size)), ne.pg_cols)
     cne = assemble(ne.n_img, n_c, ne.n_g, ib, [], np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)),
                    np.zeros(0, int), np.zeros(0), np.zeros(0))
-    cov, (chk_pts, cov_c), eo_diag, Qgg = point_covariances(ne, red, fac, (np.arange(n_c), cne), dense_limit)
+    cov, (chk_pts, cov_c), eo_diag, Qgg = point_covariances(ne, red, fac, (np.arange(n_c), cne), method)
     Qrr = np.linalg.inv(red.S.toarray())
     Nc, _ = _dense(cne)
     ncr = 6 * ne.n_img + ne.n_g
@@ -110,19 +111,44 @@ def test_point_covariances_equal_the_blocks_of_the_dense_inverse(dense_limit):
     np.testing.assert_allclose(Qgg, Q[6 * ne.n_img:nr, 6 * ne.n_img:nr], rtol=1e-7, atol=1e-12)
 
 
-def test_selected_inverse_pairs_in_chunks():
+@pytest.mark.parametrize("method", ["banded", "solves"])
+def test_selected_inverse_blocks(method):
     ne = _random_problem(4, n_img=9)
     red = reduce(ne)
     fac = Factor(red.S)
     Q = np.linalg.inv(red.S.toarray())
     pi, pj = np.array([0, 3, 8, 2, 5]), np.array([1, 3, 0, 7, 5])
-    Qee, diag, Qeg, Qgg = selected_inverse(fac, red.S, ne.n_img, pi, pj, dense_limit=0, chunk=12)
+    Qee, diag, Qeg, Qgg = selected_inverse(fac, red.S, ne.n_img, pi, pj, method=method, chunk=12)
     for k, (i, j) in enumerate(zip(pi, pj)):
         np.testing.assert_allclose(Qee[k], Q[6 * i:6 * i + 6, 6 * j:6 * j + 6], rtol=1e-7, atol=1e-12)
+    n_e = 6 * ne.n_img
+    np.testing.assert_allclose(Qeg.reshape(n_e, -1), Q[:n_e, n_e:], rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(Qgg, Q[n_e:, n_e:], rtol=1e-7, atol=1e-12)
+
+
+def test_takahashi_band_of_the_inverse():
+    """Band entries of A^-1 from the banded Cholesky, for several block sizes, against numpy."""
+    from adjustment.solver import _banded_lower, banded_inverse_band
+
+    rng = np.random.default_rng(2)
+    n, bw = 57, 7
+    A = np.zeros((n, n))
+    for d in range(bw + 1):
+        v = rng.normal(size=n - d) * (0.3 if d else 0.0)
+        A += np.diag(v, -d) + (np.diag(v, d) if d else 0)
+    A += np.eye(n) * (bw + 2.0)
+    import scipy.linalg
+    import scipy.sparse as sps
+    cb = scipy.linalg.cholesky_banded(_banded_lower(sps.csc_matrix(A), bw), lower=True)
+    Q = np.linalg.inv(A)
+    for block in (1, 5, 64):
+        Zb = banded_inverse_band(cb, block=block)
+        for d in range(bw + 1):
+            np.testing.assert_allclose(Zb[d, :n - d], np.diag(Q, -d), rtol=1e-10, atol=1e-14)
 
 
 def test_pairs_within_groups():
-    a, b = _pairs_within(np.array([2, 0, 2, 1, 2]))
+    a, b = pairs_within(np.array([2, 0, 2, 1, 2]))
     pairs = set(zip(a.tolist(), b.tolist()))
     expect = {(i, j) for i in (0, 2, 4) for j in (0, 2, 4)} | {(1, 1), (3, 3)}
     assert pairs == expect and len(a) == len(expect)
