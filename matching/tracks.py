@@ -314,9 +314,13 @@ def collect_tie_points(plan: RefinementPlan, results: dict, pixel_to_film: Seque
     keep = ok & track_ok[t.obs_track]
     # reference sigma: the median of the track's refined observations
     med = np.full(t.n_tracks, np.nan)
-    srows = keep & ~is_ref
-    for k in np.unique(t.obs_track[srows]):
-        med[k] = np.median(sigma[srows & (t.obs_track == k)])
+    srows = np.flatnonzero(keep & ~is_ref)
+    if srows.size:
+        o = np.lexsort((sigma[srows], t.obs_track[srows]))
+        tk, sg = t.obs_track[srows][o], sigma[srows][o]
+        first = np.flatnonzero(np.r_[True, tk[1:] != tk[:-1]])
+        cnt = np.diff(np.r_[first, tk.size])
+        med[tk[first]] = 0.5 * (sg[first + (cnt - 1) // 2] + sg[first + cnt // 2])
     sigma[is_ref] = med[t.obs_track[is_ref]]
     new_index = np.cumsum(track_ok) - 1
     xy = np.empty((m, 2))

@@ -137,3 +137,49 @@ def test_two_ray_tracks_are_capped_per_region():
                        ThinningOptions(grid=(3, 3), per_region=4, per_region_two_rays=2))
     # the 3-ray track first, then 2-ray tracks only while the region holds fewer than 2 points
     np.testing.assert_array_equal(keep, [True, False, False, False, False, True])
+
+
+def test_plan_and_collect_tie_points():
+    """References are the observations nearest the principal point; failed LSM observations are dropped,
+    and a track left with one observation goes; film positions come from each image's transformation."""
+    from matching.features import Features
+    from matching.lsm import DIVERGED, OK, LsmResult
+    from matching.tracks import collect_tie_points, plan_refinement
+
+    def feats(xy, angle):
+        xy = np.asarray(xy, float)
+        return Features(image_id="", colrow_px=(xy - [-115.0, 115.0]) / [0.1, -0.1], xy_film_mm=xy,
+                        size_px=np.full(len(xy), 4.0), angle_deg=np.full(len(xy), angle), response=np.ones(len(xy)),
+                        descriptors=np.zeros((len(xy), 128), np.uint8), level=0, pixel_mm=0.1, shape_px=(2300, 2300))
+
+    f = [feats([[-80.0, 0.0], [-70.0, 50.0]], 0.0), feats([[10.0, 5.0], [20.0, 55.0]], 90.0),
+         feats([[90.0, 0.0], [100.0, 50.0]], 0.0)]
+    matches = [_m(0, 1, [0, 1], [0, 1], [0.9, 0.9]), _m(1, 2, [0, 1], [0, 1], [0.8, 0.8])]
+    tr = build_tracks([2, 2, 2], matches)
+    plan = plan_refinement(tr, f)
+    assert set(tr.obs_image[plan.reference_row].tolist()) == {1}  # image 1 is nearest the centre
+    np.testing.assert_allclose(plan.affine_init[tr.obs_image == 0][0], [[0.0, 1.0], [-1.0, 0.0]], atol=1e-12)
+    ids, at = plan.reference_positions(1)
+    patches = {int(k): np.zeros((21, 21), np.float32) for k in ids}
+    results = {}
+    for i in (0, 2):
+        jobs = plan.search_jobs(i, patches)
+        k = len(jobs.obs_rows)
+        status = np.full(k, OK)
+        if i == 2:
+            status[jobs.ref_patches.shape[0] - 1] = DIVERGED  # track 1 loses its image-2 observation
+        results[i] = (jobs, LsmResult(colrow_px=jobs.colrow_init_px + 0.25, affine=jobs.affine_init,
+                                      radiometry=np.zeros((k, 2)), sigma_px=np.array([0.02, 0.04])[:k],
+                                      sigma_colrow_px=np.zeros((k, 2)), sigma0_dn=np.ones(k), correlation=np.ones(k),
+                                      iterations=np.ones(k, int), status=status))
+    M = np.array([[0.1, 0.0, -115.0], [0.0, -0.1, 115.0]])
+    tie = collect_tie_points(plan, results, [M, M, M])
+    assert tie.n_tracks == 2 and len(tie.obs_track) == 5
+    assert tie.stats["lsm_rejected"] == {"did not converge": 1}
+    moved = ~tie.is_reference
+    np.testing.assert_allclose(tie.xy_film_mm[moved] - plan.xy_film_mm[np.flatnonzero(
+        np.isin(np.arange(len(tr.obs_track)), np.r_[results[0][0].obs_rows, results[2][0].obs_rows[:1]]))],
+        [[0.025, -0.025]] * int(moved.sum()), atol=1e-9)
+    ref_sigma = tie.sigma_px[tie.is_reference]
+    assert ref_sigma[0] == pytest.approx(0.02)  # median of 0.02 and 0.02 (images 0 and 2)
+    np.testing.assert_allclose(tie.sigma_mm, tie.sigma_px * 0.1)
