@@ -37,6 +37,7 @@ from orthority.ortho import Ortho
 spec = json.load(open(sys.argv[1]))
 out = []
 t_all = time.perf_counter()
+ru0 = resource.getrusage(resource.RUSAGE_SELF)
 for im in spec["images"]:
     cam = FrameCamera(tuple(im["size_px"]), spec["focal_mm"], tuple(spec["sensor_mm"]), 0.0, 0.0,
                       xyz=tuple(im["xyz"]), opk=tuple(im["opk_rad"]))
@@ -46,8 +47,10 @@ for im in spec["images"]:
         dem_interp="bilinear", compress="deflate", write_mask=False, build_ovw=True, overwrite=True,
         driver=spec["driver"])
     out.append(time.perf_counter() - t0)
+ru = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"seconds": out, "total_seconds": time.perf_counter() - t_all,
-                  "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "cpu_seconds": ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime,
+                  "maxrss_mb": ru.ru_maxrss / 1024}))
 """
 
 
@@ -120,19 +123,12 @@ def filmtri_orthos(out_dir: Path, grids: list, interp: str = "cubic", data: Path
     """Orthorectify every NGI frame with filmtri onto the given grids (one per frame), as COG files."""
     import rasterio
 
-    from orthophoto import rectify_image
-    from pipeline.rasters import read_surface, write_geotiff
+    from pipeline.rasters import read_surface, write_orthophotos
 
     crs = rasterio.crs.CRS.from_string(ngi_crs(data))
-    paths = []
-    for im, grid in zip(ngi_images(data), grids):
-        surface, _ = read_surface(data / "ngi" / "dem.tif", grid.bounds)
-        bands = 3
-        tiles = rectify_image(im, grid, surface, interp=interp, workers=workers)
-        paths.append(write_geotiff(out_dir / f"{im.name}_filmtri.tif", grid, crs, tiles, count=bands,
-                                   dtype="uint8", nodata=0, cog=True))
-        im.read_window.close()
-    return paths
+    jobs = [(im, grid, read_surface(data / "ngi" / "dem.tif", grid.bounds)[0], out_dir / f"{im.name}_filmtri.tif")
+            for im, grid in zip(ngi_images(data), grids)]
+    return write_orthophotos(jobs, crs, workers=workers, interp=interp)
 
 
 def _filmtri_worker(spec_path: str) -> None:
@@ -142,9 +138,12 @@ def _filmtri_worker(spec_path: str) -> None:
     spec = json.loads(Path(spec_path).read_text())
     grids = [Grid(*g) for g in spec["grids"]]
     t0 = time.perf_counter()
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
     filmtri_orthos(Path(spec["out_dir"]), grids, spec["interp"], Path(spec["data"]))
+    ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"total_seconds": time.perf_counter() - t0,
-                      "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                      "cpu_seconds": ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime,
+                      "maxrss_mb": ru.ru_maxrss / 1024}))
 
 
 def grids_of(paths) -> list:
@@ -183,24 +182,27 @@ def main() -> None:
               ".venv-orthority/bin/pip install orthority)")
         return
     gsd = 5.64  # the frames' ground pixel (m), as orthority's auto resolution finds it
-    print(f"{'resolution':>10} {'tool':>9} {'output MP':>10} {'seconds':>8} {'MP/s':>7} {'peak MB':>8}")
+    print("same inputs, same output grids and settings (cubic image, bilinear DEM, deflate, overviews); "
+          "best wall time of 3 runs; CPU = user + system seconds of the run")
+    print(f"{'res m':>6} {'tool':>16} {'MP':>6} {'wall s':>7} {'MP/s':>6} {'CPU s':>6} {'MP/CPU s':>8} "
+          f"{'peak MB':>7}")
     for res in (gsd, gsd / 4):
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
-            best_o, best_f = None, None
-            for _ in range(2):  # best of two: the machine is shared
-                o = run_orthority(tmp / "orthority", res)
-                best_o = o if best_o is None or o["total_seconds"] < best_o["total_seconds"] else best_o
-            grids = grids_of(best_o["outputs"])
+            rows = {}
+            for driver in ("gtiff", "cog"):
+                runs = [run_orthority(tmp / f"orthority_{driver}", res, driver=driver) for _ in range(3)]
+                rows[f"orthority {driver}"] = min(runs, key=lambda r: r["total_seconds"])
+            grids = grids_of(rows["orthority cog"]["outputs"])
             mp = sum(g.width * g.height for g in grids) / 1e6
-            for _ in range(2):
-                f = run_filmtri(tmp / "filmtri", grids)
-                best_f = f if best_f is None or f["total_seconds"] < best_f["total_seconds"] else best_f
-            for name, r in (("orthority", best_o), ("filmtri", best_f)):
-                print(f"{res:10.2f} {name:>9} {mp:10.2f} {r['total_seconds']:8.2f} "
-                      f"{mp / r['total_seconds']:7.2f} {r['maxrss_mb']:8.0f}")
-            print(f"{'':10} speed-up {best_o['total_seconds'] / best_f['total_seconds']:.2f} x")
-
+            rows["filmtri cog"] = min((run_filmtri(tmp / "filmtri", grids) for _ in range(3)),
+                                      key=lambda r: r["total_seconds"])
+            for name, r in rows.items():
+                print(f"{res:6.2f} {name:>16} {mp:6.2f} {r['total_seconds']:7.2f} {mp / r['total_seconds']:6.2f} "
+                      f"{r['cpu_seconds']:6.2f} {mp / r['cpu_seconds']:8.2f} {r['maxrss_mb']:7.0f}")
+            for ref in ("orthority gtiff", "orthority cog"):
+                print(f"{'':6} speed-up over {ref}: {rows[ref]['total_seconds'] / rows['filmtri cog']['total_seconds']:.2f}"
+                      f" x wall, {rows[ref]['cpu_seconds'] / rows['filmtri cog']['cpu_seconds']:.2f} x CPU")
 
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--worker":

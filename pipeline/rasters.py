@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 from typing import Iterable
 
+import cv2
 import numpy as np
 import rasterio
 import rasterio.shutil
@@ -118,26 +119,153 @@ def _profile(grid: Grid, crs, count: int, dtype, nodata, block: int, compress: s
     return p
 
 
+def _overview_factors(grid: Grid, block: int) -> list[int]:
+    """Decimation factors 2, 4, ... of the overviews, down to one smaller than a block (GDAL COG's AUTO)."""
+    f, out = 2, []
+    while max(grid.width, grid.height) / (f // 2) > block:
+        out.append(f)
+        f *= 2
+    return out
+
+
+class _Overviews:
+    """Nodata-aware 2x2 averaging of written tiles into one temporary GeoTIFF per overview level."""
+
+    def __init__(self, path: Path, grid: Grid, factors: list[int], count: int, dtype, nodata, crs, block: int):
+        self.factors, self.dtype, self.nodata, self.files, self.ds = factors, np.dtype(dtype), nodata, [], []
+        self.streamed = [f for f in factors if f <= block]  # coarser levels: from the coarsest streamed one
+        for f in factors:
+            g = Grid(grid.x0_m, grid.y0_m, grid.cell_m * f, -(-grid.width // f), -(-grid.height // f))
+            p = path.with_name(f"{path.name}.ovr{f}.tif")
+            prof = _profile(g, crs, count, dtype, nodata, 256, "none")
+            prof.pop("compress")
+            self.files.append((p, g))
+            self.ds.append(rasterio.open(p, "w+", sparse_ok=True, **prof))
+
+    def finish(self) -> None:
+        """Levels coarser than a tile, each from the level before it (small rasters, read whole)."""
+        for k in range(len(self.streamed), len(self.factors)):
+            prev = self.ds[k - 1]
+            a = np.moveaxis(prev.read(), 0, -1)
+            valid = np.any(a != self.nodata, axis=2) if self.nodata is not None else np.ones(a.shape[:2], bool)
+            self._reduce(self.ds[k], 0, 0, a.astype(np.float32) * valid[..., None], valid.astype(np.float32))
+
+
+    def _reduce(self, ds, r0: int, c0: int, v: np.ndarray, wgt: np.ndarray | None):
+        """Write the 2x2 mean of v (weighted by wgt; None: all valid, v in the raster's type) at (r0, c0) of
+        ds; return the level's (v, wgt) for the next level."""
+        h, w = v.shape[:2]
+        if h % 2 or w % 2:
+            if wgt is None:
+                v, wgt = v.astype(np.float32), np.ones((h, w), np.float32)
+            v = np.pad(v, ((0, h % 2), (0, w % 2), (0, 0)))
+            wgt = np.pad(wgt, ((0, h % 2), (0, w % 2)))
+            h, w = wgt.shape
+        size = (w // 2, h // 2)
+        if wgt is None:  # every pixel valid: OpenCV's exact 2x2 area mean in the raster's type
+            out = cv2.resize(v, size, interpolation=cv2.INTER_AREA).reshape(h // 2, w // 2, -1)
+            ds.write(np.moveaxis(out, -1, 0), window=Window(c0, r0, out.shape[1], out.shape[0]))
+            return out, None
+        v = cv2.resize(v, size, interpolation=cv2.INTER_AREA).reshape(h // 2, w // 2, -1)
+        wgt = cv2.resize(wgt, size, interpolation=cv2.INTER_AREA)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = v / np.maximum(wgt, 1e-12)[..., None]
+        if self.dtype.kind in "ui":
+            info = np.iinfo(self.dtype)
+            mean = np.clip(np.rint(mean), info.min, info.max)
+        out = mean.astype(self.dtype)
+        if self.nodata is not None:
+            _bump(out, wgt > 0, self.nodata, self.dtype)
+            out[wgt == 0] = self.nodata
+        ds.write(np.moveaxis(out, -1, 0), window=Window(c0, r0, out.shape[1], out.shape[0]))
+        return v, wgt
+
+    def add(self, r0: int, c0: int, a: np.ndarray, valid: np.ndarray) -> None:
+        """Average a level-0 tile (h, w, bands) with its validity into every streamed level."""
+        if valid.all() and a.dtype.kind in "uif" and a.shape[2] <= 4:
+            v, wgt = a, None
+        else:
+            v, wgt = a.astype(np.float32) * valid[..., None], valid.astype(np.float32)
+        for f, ds in zip(self.streamed, self.ds):
+            v, wgt = self._reduce(ds, r0 // f, c0 // f, v, wgt)
+
+    def close(self) -> None:
+        for ds in self.ds:
+            ds.close()
+
+    def remove(self) -> None:
+        for p, _ in self.files:
+            if p.exists():
+                p.unlink()
+
+
+def _bump(a: np.ndarray, valid: np.ndarray, nodata, dt: np.dtype) -> None:
+    """Valid pixels equal to nodata move one step away from it (in place), so nodata means "no image"."""
+    if nodata is None or (isinstance(nodata, float) and np.isnan(nodata)):
+        return
+    top = np.iinfo(dt).max if dt.kind in "ui" else np.inf
+    bump = nodata + 1 if nodata < top else nodata - 1
+    clash = (a == nodata)
+    if valid is not None:
+        clash &= valid[..., None] if a.ndim == 3 else valid
+    if clash.any():
+        a[clash] = bump
+
+
+def _vrt(path: Path, base: Path, levels, grid: Grid, crs, count: int, dtype, nodata) -> None:
+    """A VRT of the base raster with the overview files as its explicit overviews (for the COG copy)."""
+    from rasterio.dtypes import _gdal_typename
+
+    nd = f"<NoDataValue>{nodata}</NoDataValue>" if nodata is not None else ""
+    bands = []
+    for b in range(1, count + 1):
+        ovr = "".join(f'<Overview><SourceFilename relativeToVRT="0">{p}</SourceFilename>'
+                      f"<SourceBand>{b}</SourceBand></Overview>" for p, _ in levels)
+        bands.append(f'<VRTRasterBand dataType="{_gdal_typename(np.dtype(dtype).name)}" band="{b}">{nd}'
+                     f'<SimpleSource><SourceFilename relativeToVRT="0">{base}</SourceFilename>'
+                     f"<SourceBand>{b}</SourceBand></SimpleSource>{ovr}</VRTRasterBand>")
+    t = grid.transform
+    srs = rasterio.crs.CRS.from_user_input(crs).to_wkt() if crs is not None else ""
+    from xml.sax.saxutils import escape
+
+    path.write_text(f'<VRTDataset rasterXSize="{grid.width}" rasterYSize="{grid.height}">'
+                    f"<SRS>{escape(srs)}</SRS><GeoTransform>{t[2]!r},{t[0]!r},{t[1]!r},{t[5]!r},{t[3]!r},{t[4]!r}"
+                    f"</GeoTransform>{''.join(bands)}</VRTDataset>")
+
+
 def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int, dtype, nodata=None,
                   cog: bool = True, compress: str = "deflate", block: int = 512, overviews: bool = True,
-                  overview_resampling: str = "average", tags: dict | None = None) -> Path:
+                  level: int | None = None, tags: dict | None = None) -> Path:
     """Write ((row0, col0, h, w), array[, valid]) tiles into a tiled, compressed GeoTIFF; COG layout if cog.
 
     Cells outside every tile are nodata. Where a ``valid`` mask is given, valid pixels that equal nodata are
-    nudged by one (uint8 0 -> 1) so that nodata means "no image". Written to a temporary file and renamed.
+    nudged by one (uint8 0 -> 1) so that nodata means "no image". Overviews (2x2 averages of the valid
+    pixels) are computed from the tiles as they stream past when tiles are aligned to the block grid;
+    otherwise GDAL computes them. Written to temporary files and renamed; memory is one tile per level.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if block % 16:
-        raise RasterError(f"block size {block} must be a multiple of 16", path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.tif")
-    final_tmp = path.with_name(f".{path.name}.{os.getpid()}.cog.tif")
+    if block % 16 or (cog and block < 128):
+        raise RasterError(f"block size {block} must be a multiple of 16 (at least 128 for a COG)", path)
+    stem = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}")
+    tmp = stem.with_name(stem.name + ".tmp.tif")
+    final_tmp = stem.with_name(stem.name + ".cog.tif")
+    vrt = stem.with_name(stem.name + ".vrt")
     dt = np.dtype(dtype)
+    factors = _overview_factors(grid, block) if overviews else []
+    ovr = None
+    streamed = True
     try:
-        with rasterio.Env(GDAL_NUM_THREADS="2"):
+        with rasterio.Env(GDAL_NUM_THREADS="2", GDAL_PAM_ENABLED="NO"):
             prof = _profile(grid, crs, count, dt, nodata, block, compress)
-            if cog:  # a fast intermediate: the COG copy compresses once
-                prof.update(compress="zstd", zstd_level=1, predictor=1)
+            if cog:  # a fast intermediate (uncompressed up to 2 GB): the COG copy compresses once
+                if grid.width * grid.height * count * dt.itemsize < 2 << 30:
+                    prof.pop("compress")
+                    prof.pop("predictor", None)
+                else:
+                    prof.update(compress="zstd", zstd_level=1, predictor=1)
+                if factors:
+                    ovr = _Overviews(stem, grid, factors, count, dt, nodata, crs, block)
             # blocks that no tile touches stay unallocated and read as nodata
             with rasterio.open(tmp, "w", sparse_ok=True, **prof) as ds:
                 for item in tiles:
@@ -146,41 +274,50 @@ def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int
                     a = arr.reshape(h, w, -1) if arr.ndim == 3 else arr.reshape(h, w, 1)
                     if a.shape[2] != count:
                         raise RasterError(f"tile has {a.shape[2]} bands, the raster {count}", path)
-                    a = a.astype(dt, copy=False)
-                    if valid is not None and nodata is not None and not np.isnan(nodata):
-                        clash = valid[..., None] & (a == nodata)
-                        if clash.any():
-                            a = a.copy()
-                            top = np.iinfo(dt).max if dt.kind in "ui" else np.inf
-                            bump = nodata + 1 if nodata < top else nodata - 1
-                            a[clash] = bump
+                    a = a.astype(dt, copy=True)
+                    _bump(a, valid, nodata, dt)
                     ds.write(np.moveaxis(a, -1, 0), window=Window(c0, r0, w, h))
+                    if ovr is not None:
+                        if r0 % (block) or c0 % (block) or (h % block and r0 + h != grid.height) or \
+                                (w % block and c0 + w != grid.width):
+                            streamed = False
+                        elif streamed:
+                            v = valid if valid is not None else (
+                                np.any(a != nodata, axis=2) if nodata is not None else np.ones((h, w), bool))
+                            ovr.add(r0, c0, a, v)
                 if tags:
                     ds.update_tags(**{k: str(v) for k, v in tags.items()})
-                if overviews and not cog:
-                    ds.build_overviews(_overview_factors(grid, block), Resampling[overview_resampling])
+                if factors and not cog:
+                    ds.build_overviews(factors, Resampling.average)
             if cog:
-                rasterio.shutil.copy(tmp, final_tmp, driver="COG", compress=compress.upper(), BLOCKSIZE=block,
-                                     OVERVIEWS="AUTO" if overviews else "NONE",
-                                     OVERVIEW_RESAMPLING=overview_resampling.upper(), BIGTIFF="IF_SAFER",
-                                     NUM_THREADS="2")
+                opts = dict(driver="COG", compress=compress.upper(), BLOCKSIZE=block, BIGTIFF="IF_SAFER",
+                            NUM_THREADS="2")
+                if level is not None:
+                    opts["LEVEL"] = level
+                source = tmp
+                if ovr is not None:
+                    if streamed:
+                        ovr.finish()
+                    ovr.close()
+                    if streamed:
+                        _vrt(vrt, tmp, ovr.files, grid, crs, count, dt, nodata)
+                        source, opts["OVERVIEWS"] = vrt, "FORCE_USE_EXISTING"
+                    else:
+                        opts.update(OVERVIEWS="AUTO", OVERVIEW_RESAMPLING="AVERAGE")
+                else:
+                    opts["OVERVIEWS"] = "NONE"
+                rasterio.shutil.copy(source, final_tmp, **opts)
                 os.replace(final_tmp, path)
-                tmp.unlink()
             else:
                 os.replace(tmp, path)
     finally:
-        for t in (tmp, final_tmp):
+        if ovr is not None:
+            ovr.close()
+            ovr.remove()
+        for t in (tmp, final_tmp, vrt):
             if t.exists():
                 t.unlink()
     return path
-
-
-def _overview_factors(grid: Grid, block: int) -> list[int]:
-    f, out = 2, []
-    while max(grid.width, grid.height) / f >= block / 2:
-        out.append(f)
-        f *= 2
-    return out or [2]
 
 
 def write_image(path: str | Path, array: np.ndarray, compress: str = "deflate", block: int = 256) -> Path:
@@ -244,3 +381,19 @@ def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "c
         return [one(j) for j in jobs]
     with ThreadPoolExecutor(max_workers=workers) as ex:
         return list(ex.map(one, jobs))
+
+
+def write_dsm(folder: str | Path, name: str, fused, crs, cog: bool = True) -> dict[str, Path]:
+    """Write a fused DSM (orthophoto.dense.FusedDsm) as <name>.tif (float32 m, holes filled) and
+    <name>_count.tif (uint16 models per cell, 0 where filled), both on the DSM's grid in the project CRS."""
+    folder = Path(folder)
+    g = fused.surface.grid
+    h = fused.surface.heights_m
+    cnt = fused.count.astype(np.uint16)
+    dsm = write_geotiff(folder / f"{name}.tif", g, crs, ((w, h[w[0]:w[0] + w[2], w[1]:w[1] + w[3]])
+                                                          for w in g.windows(512)),
+                        count=1, dtype="float32", nodata=float("nan"), cog=cog)
+    count = write_geotiff(folder / f"{name}_count.tif", g, crs, ((w, cnt[w[0]:w[0] + w[2], w[1]:w[1] + w[3]])
+                                                                  for w in g.windows(512)),
+                          count=1, dtype="uint16", nodata=None, cog=cog)
+    return {"dsm": dsm, "count": count}

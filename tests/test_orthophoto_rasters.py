@@ -1,0 +1,80 @@
+"""GeoTIFF/COG writing and windowed reading (pipeline/rasters.py) on synthetic rasters with known content."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import rasterio
+
+from orthophoto import Grid, Surface
+from orthophoto.dense import FusedDsm
+from pipeline.rasters import RasterError, RasterWindowReader, read_surface, write_dsm, write_geotiff
+
+
+def _tiles(a, valid, size):
+    h, w = a.shape[:2]
+    for r in range(0, h, size):
+        for c in range(0, w, size):
+            yield (r, c, min(size, h - r), min(size, w - c)), a[r:r + size, c:c + size], valid[r:r + size, c:c + size]
+
+
+def _mean2(a, valid):
+    """Reference: nodata-aware 2x2 mean (rounded), 0 where no valid pixel."""
+    h, w = valid.shape
+    a = np.pad(a.astype(float), ((0, h % 2), (0, w % 2), (0, 0)))
+    v = np.pad(valid.astype(float), ((0, h % 2), (0, w % 2)))
+    s = (a * v[..., None]).reshape(a.shape[0] // 2, 2, a.shape[1] // 2, 2, -1).sum(axis=(1, 3))
+    n = v.reshape(v.shape[0] // 2, 2, v.shape[1] // 2, 2).sum(axis=(1, 3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m = np.where(n[..., None] > 0, np.rint(s / np.maximum(n, 1)[..., None]), 0)
+    return m, n > 0
+
+
+@pytest.mark.parametrize("block,aligned", [(128, True), (128, False)])
+def test_cog_overviews_are_nodata_aware_means(tmp_path, block, aligned):
+    rng = np.random.default_rng(5)
+    grid = Grid(1000.0, 2000.0, 0.5, 601, 427)
+    a = rng.integers(1, 256, (grid.height, grid.width, 2)).astype(np.uint8)
+    yy, xx = np.mgrid[:grid.height, :grid.width]
+    valid = (xx - 300) ** 2 + (yy - 210) ** 2 < 240 ** 2
+    a[~valid] = 0
+    a[5:7, 150:152] = 0  # valid zeros: nudged to 1
+    valid[5:7, 150:152] = True
+    path = write_geotiff(tmp_path / "t.tif", grid, "EPSG:32633", _tiles(a, valid, block if aligned else 50),
+                         count=2, dtype="uint8", nodata=0, block=block)
+    expect = np.where(valid[..., None], np.maximum(a, 1), 0)
+    with rasterio.open(path) as ds:
+        assert ds.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
+        assert np.array_equal(np.moveaxis(ds.read(), 0, -1), expect)
+        assert ds.overviews(1)[0] == 2
+        ov = np.moveaxis(ds.read(out_shape=(2, -(-grid.height // 2), -(-grid.width // 2))), 0, -1)
+        n_levels = len(ds.overviews(1))
+    m, has = _mean2(expect, valid)
+    if aligned:  # streamed: exact nodata-aware means (GDAL's own AVERAGE differs by rounding otherwise)
+        assert np.abs(ov[has].astype(int) - m[has]).max() <= 1
+        assert np.all(ov[~has] == 0)
+    else:  # GDAL's own overviews (its sizes are floor(n / 2)): the same mean brightness
+        assert abs(float(ov[ov > 0].mean()) - float(expect[valid].mean())) < 2.0
+    assert max(grid.width, grid.height) / 2 ** (n_levels - 1) > block  # down to one below a block
+
+
+def test_window_reader_and_surface_reader(tmp_path):
+    grid = Grid(500.0, 800.0, 2.0, 40, 30)
+    h = np.add.outer(np.arange(30.0), np.arange(40.0)).astype(np.float32)
+    h[3, 4] = np.nan
+    fused = FusedDsm(Surface(h, grid), np.ones((30, 40), np.uint16), h)
+    files = write_dsm(tmp_path, "dsm", fused, "EPSG:32633")
+    s, crs = read_surface(files["dsm"], (520.0, 760.0, 540.0, 780.0))
+    assert crs.to_epsg() == 32633
+    assert s.grid.cell_m == 2.0 and s.grid.width < 40 and s.grid.height < 30  # only the window asked for
+    x, y = s.grid.centres()
+    c, r = grid.colrow_of_xy(x, y)
+    assert np.allclose(s.heights_m, (c + r).astype(np.float32)) or np.isnan(s.heights_m).sum() == 1
+    rd = RasterWindowReader(files["count"])
+    assert rd(2, 3, 4, 5).shape == (4, 5) and rd.size_px == (40, 30)
+    with pytest.raises(RasterError, match="outside"):
+        rd(0, 38, 1, 5)
+    with pytest.raises(RasterError, match="cover"):
+        read_surface(files["dsm"], (0.0, 0.0, 10.0, 10.0))
+    with pytest.raises(RasterError, match="open"):
+        RasterWindowReader(tmp_path / "missing.tif")
