@@ -103,3 +103,14 @@ gcp_heights = "ellipsoidal"
 def sim_project(tmp_path, small_sim) -> Path:
     """A fresh film-mm project of the small simulated block in tmp_path."""
     return write_project(tmp_path / "proj", small_sim)
+
+
+@pytest.fixture(scope="session")
+def sample_project(tmp_path_factory) -> Path:
+    """The sample project with rendered scans (sample_data/sample.toml), generated once per test session."""
+    from sample_data.generate import load_config, write_project as generate
+
+    root = tmp_path_factory.mktemp("sample")
+    cfg = load_config(Path(__file__).resolve().parents[1] / "sample_data" / "sample.toml")
+    generate(root / "sample", cfg, work_dir=root / "work")
+    return root / "sample" / "project.toml"

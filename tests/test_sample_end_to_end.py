@@ -1,0 +1,65 @@
+"""The sample block end to end through the CLI, as `make run` runs it: every registered stage writes a
+manifest, a second run reuses every stage, and the results agree with the simulator's truth."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args):
+    p = subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return [r for r in csv.reader(f) if r and not r[0].startswith("#")]
+
+
+def test_sample_runs_then_reuses_everything(sample_project):
+    first = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    names = [s["stage"] for s in first["stages"]]
+    assert names[0] == "import" and names[-1] == "report" and "adjustment" in names
+    work = Path(first["work_dir"])
+    for n in names:
+        assert (work / n / "manifest.json").is_file(), n
+    second = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    assert [s["ran"] for s in second["stages"]] == [False] * len(names)
+    status = _cli("status", str(sample_project)).stdout
+    assert all(line.split()[1] == "fresh" for line in status.strip().splitlines()), status
+
+    # inner orientation recovers the simulated scan geometry: fiducial RMS below half a pixel on every scan
+    io = first["stages"][names.index("inner_orientation")]["summary"]
+    assert io["n_failed"] == 0, io["failed"]
+    truth = {r[0]: r for r in _rows(sample_project.parent / "truth" / "truth_scans.csv")[1:]}
+    header = _rows(sample_project.parent / "truth" / "truth_scans.csv")[0]
+    transforms = json.loads((work / "inner_orientation" / "transforms.json").read_text())
+    from pipeline.stages.inner_orientation import io_from_json
+    worst = 0.0
+    for image, t in transforms.items():
+        row = dict(zip(header, truth[image]))
+        a = {k: float(row[k]) for k in ("x0_mm", "x_col_mm", "x_row_mm", "y0_mm", "y_col_mm", "y_row_mm")}
+        io = io_from_json(t)
+        cr = np.array([[500.0, 400.0], [2500.0, 2600.0], [1500.0, 1500.0]])
+        xy_true = np.column_stack([a["x0_mm"] + a["x_col_mm"] * cr[:, 0] + a["x_row_mm"] * cr[:, 1],
+                                   a["y0_mm"] + a["y_col_mm"] * cr[:, 0] + a["y_row_mm"] * cr[:, 1]])
+        worst = max(worst, float(np.abs(io.film_from_pixel(cr) - xy_true).max()))
+    pixel_mm = float(json.loads((sample_project.parent / "truth" / "truth.json").read_text())
+                     ["scan_params"]["pixel_um"]) * 1e-3
+    assert worst < 0.2 * pixel_mm, worst
+
+    # the adjustment uses the GCP and check-point measurements of the scans
+    adj = first["stages"][names.index("adjustment")]["summary"]
+    assert adj["n_check"] == 12 and adj["n_control"] == 5
+    assert adj["observations"]["scan_pixel_measurements"] > 0
+    assert abs(adj["sigma0_um"] / 6.0 - 1) < 0.3, adj["sigma0_um"]
