@@ -12,13 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from adjustment.camera import distortion_mm, ideal_from_film
 from adjustment.stereo import StereoModel
 
-from .rectify import OrientedImage, OrthoError, _CV_INTERP, _PAD, Interp
+from .rectify import Interp, OrientedImage, OrthoError, sample_scan
 
 
 @dataclass(frozen=True)
@@ -120,24 +119,14 @@ def epipolar_image(geom: EpipolarGeometry, image: OrientedImage, side: str, inte
     """The normalised image (height, width[, bands]) of one side and its validity, resampled in row bands."""
     interp = Interp(interp)
     out, valid_all = None, np.zeros((geom.height, geom.width), bool)
-    w, h = image.size_px
     for r0 in range(0, geom.height, band_rows):
         hh = min(band_rows, geom.height - r0)
         col, row, valid = epipolar_maps(geom, image, side, r0, hh)
         if not valid.any():
             continue
-        pad = _PAD[interp]
-        c0 = max(int(np.floor(col[valid].min())) - pad, 0)
-        q0 = max(int(np.floor(row[valid].min())) - pad, 0)
-        c1 = min(int(np.ceil(col[valid].max())) + pad + 1, w)
-        q1 = min(int(np.ceil(row[valid].max())) + pad + 1, h)
-        src = np.asarray(image.read_window(q0, c0, q1 - q0, c1 - c0))
-        mx = np.where(valid, col - np.float32(c0), np.float32(-10))
-        my = np.where(valid, row - np.float32(q0), np.float32(-10))
-        band = cv2.remap(src, mx, my, _CV_INTERP[interp], borderMode=cv2.BORDER_REPLICATE)
+        band = sample_scan(image, col, row, valid, interp, nodata)
         if out is None:
             out = np.full((geom.height, geom.width) + band.shape[2:], nodata, band.dtype)
-        band[~valid] = nodata
         out[r0:r0 + hh] = band
         valid_all[r0:r0 + hh] = valid
     if out is None:

@@ -353,14 +353,19 @@ def pixel_maps(image: OrientedImage, win: Grid, heights: np.ndarray, frame: Grou
     return col, row, valid
 
 
-def rectify_window(image: OrientedImage, win: Grid, heights: np.ndarray, interp: Interp | str = Interp.CUBIC,
-                   frame: GroundFrame = IDENTITY, nodata: float = 0) -> tuple[np.ndarray | None, np.ndarray]:
-    """Orthorectified pixels of one grid window (h, w[, bands]) and their validity; (None, all False) if the
-    image does not see the window. Only the scan window the maps need is read."""
+MAX_SOURCE_PX = 4096 * 4096  # largest scan window one resampling call reads; larger needs are split
+
+
+def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: np.ndarray,
+                interp: Interp | str = Interp.CUBIC, nodata: float = 0, max_source_px: int = MAX_SOURCE_PX
+                ) -> np.ndarray:
+    """Scan pixels at float32 (col, row) maps (h, w) where valid, nodata elsewhere: (h, w[, bands]).
+
+    Reads only the scan window the valid maps need; a window above ``max_source_px`` is split. Where the
+    maps step by k >= 2 scan pixels per output cell, the window is first averaged down by k (INTER_AREA), so
+    that a coarse product from a fine scan is not aliased.
+    """
     interp = Interp(interp)
-    col, row, valid = pixel_maps(image, win, heights, frame)
-    if not valid.any():
-        return None, valid
     pad = _PAD[interp]
     w, h = image.size_px
     cv, rv = col[valid], row[valid]
@@ -368,24 +373,71 @@ def rectify_window(image: OrientedImage, win: Grid, heights: np.ndarray, interp:
     r0 = max(int(np.floor(rv.min())) - pad, 0)
     c1 = min(int(np.ceil(cv.max())) + pad + 1, w)
     r1 = min(int(np.ceil(rv.max())) + pad + 1, h)
-    if c1 - c0 >= 32767 or r1 - r0 >= 32767:
+    # scan pixels per output cell along the map's rows and columns (median over the valid cells)
+    step = 1.0
+    if col.shape[1] > 1 and col.shape[0] > 1:
+        dcol = np.hypot(np.diff(col[:, :2], axis=1), np.diff(row[:, :2], axis=1))
+        drow = np.hypot(np.diff(col[:2, :], axis=0), np.diff(row[:2, :], axis=0))
+        both = np.concatenate([dcol[np.isfinite(dcol)], drow[np.isfinite(drow)]])
+        step = float(np.median(both)) if both.size else 1.0
+    k = max(int(np.floor(step)), 1)
+    if k > 1:  # decimation blocks on a lattice common to every window: results do not depend on the split
+        c0, r0 = (c0 // k) * k, (r0 // k) * k
+        c1, r1 = min(-(-c1 // k) * k, w), min(-(-r1 // k) * k, h)
+    if (c1 - c0) * (r1 - r0) > max_source_px * k * k and min(col.shape) > 8:
+        # split the output along its longer side and resample the halves separately
+        out = None
+        if col.shape[0] >= col.shape[1]:
+            halves = [(slice(0, col.shape[0] // 2), slice(None)), (slice(col.shape[0] // 2, None), slice(None))]
+        else:
+            halves = [(slice(None), slice(0, col.shape[1] // 2)), (slice(None), slice(col.shape[1] // 2, None))]
+        for sl in halves:
+            v = valid[sl]
+            if not v.any():
+                continue
+            part = sample_scan(image, col[sl], row[sl], v, interp, nodata, max_source_px)
+            if out is None:
+                out = np.full(col.shape + part.shape[2:], nodata, part.dtype)
+            out[sl] = part
+        return out
+    if c1 - c0 >= 32767 * k or r1 - r0 >= 32767 * k:
         raise OrthoError(f"image {image.name}: one output window needs {c1 - c0} x {r1 - r0} scan pixels, more "
-                         "than OpenCV's remap takes; use a smaller window or a coarser scan")
+                         "than OpenCV's remap takes; use a smaller window")
     src = np.asarray(image.read_window(r0, c0, r1 - r0, c1 - c0))
     if src.shape[:2] != (r1 - r0, c1 - c0):
         raise OrthoError(f"image {image.name}: read_window({r0}, {c0}, {r1 - r0}, {c1 - c0}) returned "
                          f"{src.shape}; it must return (height, width[, bands]) pixels")
-    if src.dtype == np.int64 or src.dtype == np.uint32 or src.dtype == bool:
+    if src.ndim == 3 and src.shape[2] > 4:
+        raise OrthoError(f"image {image.name}: {src.shape[2]} bands; at most 4 bands per read")
+    if src.dtype in (np.int64, np.uint32, np.int8, bool):
         src = src.astype(np.float32)
-    mx = np.where(valid, col - np.float32(c0), np.float32(-10.0))
-    my = np.where(valid, row - np.float32(r0), np.float32(-10.0))
+    mx = col - np.float32(c0)
+    my = row - np.float32(r0)
+    if k > 1:  # average down by k: decimated pixel i covers scan pixels k i .. k i + k - 1
+        hh, ww = (src.shape[0] // k) * k, (src.shape[1] // k) * k
+        if hh >= k and ww >= k:
+            dst = cv2.resize(src[:hh, :ww], (ww // k, hh // k), interpolation=cv2.INTER_AREA)
+            src = dst.reshape(dst.shape[:2] + src.shape[2:])
+            mx = (mx - np.float32(0.5 * (k - 1))) / np.float32(k)
+            my = (my - np.float32(0.5 * (k - 1))) / np.float32(k)
+    mx[~valid] = -10.0
+    my[~valid] = -10.0
     out = cv2.remap(src, mx, my, _CV_INTERP[interp], borderMode=cv2.BORDER_REPLICATE)
     if out.ndim == 2 and src.ndim == 3:
         out = out[..., None]
-    if src.ndim == 3 and src.shape[2] > 4:
-        raise OrthoError(f"image {image.name}: {src.shape[2]} bands; at most 4 bands per read")
-    out[~valid] = nodata
-    return out, valid
+    if not valid.all():
+        out[~valid] = nodata
+    return out
+
+
+def rectify_window(image: OrientedImage, win: Grid, heights: np.ndarray, interp: Interp | str = Interp.CUBIC,
+                   frame: GroundFrame = IDENTITY, nodata: float = 0) -> tuple[np.ndarray | None, np.ndarray]:
+    """Orthorectified pixels of one grid window (h, w[, bands]) and their validity; (None, all False) if the
+    image does not see the window. Only the scan window the maps need is read."""
+    col, row, valid = pixel_maps(image, win, heights, frame)
+    if not valid.any():
+        return None, valid
+    return sample_scan(image, col, row, valid, interp, nodata), valid
 
 
 def parallel_map(fn, items, workers: int = 1, lookahead: int = 2):

@@ -326,3 +326,33 @@ def test_grid_surface_and_fusion_helpers():
 
         OrientedImage(name="bad", read_window=lambda *a: None, size_px=(10, 10), pixel_film=np.eye(2, 3),
                       camera=Camera(focal_mm=100.0), center_m=np.zeros(3), R=2 * np.eye(3))
+
+
+def test_coarse_orthophoto_is_averaged_and_split_reads_are_identical(scene):
+    from orthophoto.rectify import sample_scan
+
+    im = scene.images(*scene.true_eo())[0]
+    k = 4
+    cx, cy = im.center_m[:2]
+    coarse = Grid.covering((cx - 300, cy - 300, cx + 300, cy + 300), k * scene.gsd_m)
+    heights = scene.terrain.sample_grid(coarse)
+    col, row, valid = pixel_maps(im, coarse, heights)
+    assert valid.all()
+    a = sample_scan(im, col, row, valid, "bilinear")
+    b = sample_scan(im, col, row, valid, "bilinear", max_source_px=64 * 64)  # many small reads
+    assert np.array_equal(a, b)
+    # against the true ground averaged over each coarse cell: averaging beats point sampling (aliasing)
+    fine = Grid(coarse.x0_m, coarse.y0_m, coarse.cell_m / k, coarse.width * k, coarse.height * k)
+    truth = true_orthophoto(scene.texture, fine).reshape(coarse.height, k, coarse.width, k).mean(axis=(1, 3))
+    import cv2
+
+    src = np.asarray(im.read_window(0, 0, im.size_px[1], im.size_px[0]))
+    point = cv2.remap(src, col, row, cv2.INTER_LINEAR)  # what a point-sampling rectifier gives
+
+    def misfit(x):  # residual RMS after the film's tone curve (a linear fit) is taken out
+        A = np.column_stack([x.ravel().astype(float), np.ones(x.size)])
+        coef, *_ = np.linalg.lstsq(A, truth.ravel(), rcond=None)
+        return float(np.sqrt(np.mean((A @ coef - truth.ravel()) ** 2)))
+
+    print(f"coarse orthophoto misfit: averaged {misfit(a):.2f} DN, point-sampled {misfit(point):.2f} DN")
+    assert misfit(a) < 0.8 * misfit(point)
