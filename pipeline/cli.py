@@ -73,6 +73,28 @@ def cmd_clean(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    runner = _runner(args.project, args.quiet)
+    runner.run(until="report")
+    runner.run(only="report", force=True)
+    path = runner.project.stage_dir("report") / "report.html"
+    print(json.dumps({"report": str(path)}) if args.json else f"report: {path}")
+    return 0
+
+
+def cmd_experiment(args) -> int:
+    from .experiment import control_plans
+
+    runner = _runner(args.project, True)
+    summary = control_plans(runner, Path(args.tolerances) if args.tolerances else None)
+    if args.json:
+        print(json.dumps({k: v for k, v in summary.items() if k != "text"}, indent=2))
+    elif not args.quiet:
+        print(summary["text"])
+        print(f"written to {summary['folder']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the CLI."""
     names = [s.name for s in registered()]
@@ -90,6 +112,16 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("status", help="each stage: fresh / stale / missing, and why")
     s.add_argument("project")
     s.set_defaults(func=cmd_status)
+    rp = sub.add_parser("report", help="bring every stage up to date and rewrite the HTML report")
+    rp.add_argument("project")
+    rp.set_defaults(func=cmd_report)
+    ex = sub.add_parser("experiment", help="experiments on the block")
+    exs = ex.add_subparsers(dest="experiment", required=True)
+    cp = exs.add_parser("control-plans", help="the seed's Table 2: GCPs at 4 corners / 2 diagonal / 1 centre / "
+                                              "none, calibrated and uncalibrated POS")
+    cp.add_argument("project")
+    cp.add_argument("--tolerances", help="TOML table of specification tolerances (default: the seed's two)")
+    cp.set_defaults(func=cmd_experiment)
     c = sub.add_parser("clean", help="delete a stage's outputs, or the whole work folder")
     c.add_argument("project")
     c.add_argument("stage", nargs="?", choices=names)

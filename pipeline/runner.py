@@ -244,9 +244,18 @@ class Runner:
             return names[names.index(from_stage):]
         return names
 
-    def run(self, from_stage: str | None = None, only: str | None = None, force: bool = False) -> list[dict]:
-        """Run the selected stages whose key changed or whose outputs are missing; return one record each."""
+    def run(self, from_stage: str | None = None, only: str | None = None, force: bool = False,
+            until: str | None = None, include_last: bool = True) -> list[dict]:
+        """Run the selected stages whose key changed or whose outputs are missing; return one record each.
+
+        `until` stops at that stage (included unless include_last is False)."""
         selected = self.select(from_stage, only)
+        if until is not None:
+            names = [s.name for s in self.stages]
+            if until not in names:
+                raise InputError(f"unknown stage {until!r}; stages: {', '.join(names)}")
+            last = names.index(until) + (1 if include_last else 0)
+            selected = [n for n in selected if names.index(n) < last]
         forced = set(selected) if (force or from_stage) else set()
         keyed = self.keys()
         states: dict[str, StageState] = {}

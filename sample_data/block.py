@@ -58,6 +58,7 @@ class BlockParams:
     # POS systematic errors (truth)
     lever_arm_m: tuple[float, float, float] = (0.303, -0.110, 2.029)  # antenna in the camera frame
     boresight_deg: tuple[float, float, float] = (0.12, -0.08, 0.25)  # (phi_I, omega_I, kappa_I)
+    gnss_block_shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # common to every strip (datum, antenna)
     gnss_shift_sigma_m: float = 0.15  # per-strip shift a_X, a_Y, a_Z (seed eq. 7)
     gnss_drift_sigma_m_s: float = 0.001  # per-strip drift b_X, b_Y, b_Z
     imu_shift_sigma_deg: float = 0.004  # per-strip attitude shift (seed eq. 8)
@@ -267,7 +268,7 @@ def simulate_block(p: BlockParams = TEST1) -> SimBlock:
     # POS with systematic errors (seed eqs. 3-5, 7-8)
     lever = np.asarray(p.lever_arm_m, float)
     bore = np.asarray(p.boresight_deg, float) * DEG
-    gshift = rng.normal(0.0, p.gnss_shift_sigma_m, (p.n_strips, 3))
+    gshift = rng.normal(0.0, p.gnss_shift_sigma_m, (p.n_strips, 3)) + np.asarray(p.gnss_block_shift_m, float)
     gdrift = rng.normal(0.0, p.gnss_drift_sigma_m_s, (p.n_strips, 3))
     ishift = rng.normal(0.0, p.imu_shift_sigma_deg * DEG, (p.n_strips, 3))
     idrift = rng.normal(0.0, p.imu_drift_sigma_deg_s * DEG, (p.n_strips, 3))

@@ -297,7 +297,8 @@ def _write_all(d: Path, sim: SimBlock, cfg: Config, *, name: str, scans: bool, w
                                      # pos_mode = "calibrated")
                                      **({"inner_orientation": {"scan_pixel_um": float(cfg.scan.pixel_um)}}
                                         if scans else {}),
-                                     "adjustment": {"lever_arm_m": [float(v) for v in sim.truth.lever_arm_m]}},
+                                     "adjustment": {"lever_arm_m": [float(v) for v in sim.truth.lever_arm_m],
+                                                    "calibration": "pos_calibration.toml"}},
                 header="Simulated sample project written by sample_data/generate.py; the truth is in truth/.")
     _write_toml(d / "camera.toml", _camera_toml(sim, gen, cfg.film),
                 header="Simulated RC-30-like metric camera (sample_data/block.py make_camera).")

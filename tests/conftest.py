@@ -114,3 +114,18 @@ def sample_project(tmp_path_factory) -> Path:
     cfg = load_config(Path(__file__).resolve().parents[1] / "sample_data" / "sample.toml")
     generate(root / "sample", cfg, work_dir=root / "work")
     return root / "sample" / "project.toml"
+
+
+def write_calibration(path: Path, truth) -> Path:
+    """A known-POS-calibration TOML holding a simulation's true lever arm, boresight, shifts and drifts."""
+    deg = np.degrees
+
+    def rows(a):
+        return "[" + ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in a) + "]"
+
+    path.write_text(f"lever_arm_m = [{', '.join(repr(float(v)) for v in truth.lever_arm_m)}]\n"
+                    f"boresight_deg = [{', '.join(repr(float(v)) for v in deg(truth.boresight_rad))}]\n"
+                    f"grouping = \"strip\"\ngnss_shift_m = {rows(truth.gnss_shift_m)}\n"
+                    f"gnss_drift_m_s = {rows(truth.gnss_drift_m_s)}\nimu_shift_deg = {rows(deg(truth.imu_shift_rad))}\n"
+                    f"imu_drift_deg_s = {rows(deg(truth.imu_drift_rad_s))}\n")
+    return path

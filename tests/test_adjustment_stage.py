@@ -63,15 +63,9 @@ def test_calibrated_mode_needs_a_file(sim_project, capsys):
 
 
 def test_calibrated_mode_with_the_truth(sim_project, small_sim):
-    t = small_sim.truth
-    deg = np.degrees
-    rows = lambda a: "[" + ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in a) + "]"  # noqa
-    cal = sim_project.parent / "pos_calibration.toml"
-    cal.write_text(f"lever_arm_m = [{', '.join(repr(float(v)) for v in t.lever_arm_m)}]\n"
-                   f"boresight_deg = [{', '.join(repr(float(v)) for v in deg(t.boresight_rad))}]\n"
-                   f"grouping = \"strip\"\ngnss_shift_m = {rows(t.gnss_shift_m)}\n"
-                   f"gnss_drift_m_s = {rows(t.gnss_drift_m_s)}\nimu_shift_deg = {rows(deg(t.imu_shift_rad))}\n"
-                   f"imu_drift_deg_s = {rows(deg(t.imu_drift_rad_s))}\n")
+    from conftest import write_calibration
+
+    write_calibration(sim_project.parent / "pos_calibration.toml", small_sim.truth)
     sim_project.write_text(sim_project.read_text() + "\n[adjustment]\npos_mode = \"calibrated\"\n"
                            "calibration = \"pos_calibration.toml\"\ncontrol_plan = \"none\"\n")
     assert main(["-q", "run", str(sim_project)]) == 0

@@ -76,22 +76,36 @@ def options_from_conf(conf: AdjustmentConf, calibration=None) -> AdjustmentOptio
     return AdjustmentOptions(**values)
 
 
+def load_block(project: Project, upstream: dict[str, Path], conf: AdjustmentConf):
+    """The normalised inputs, the adjustment's Block and a report of the observations used."""
+    norm = load_normalized(upstream["import"])
+    extra, obs_report = image_observations(upstream, norm, conf.observations)
+    block = block_from_film_points(norm, extra, film=conf.observations != "scans")
+    if len(block.observations) == 0:
+        raise InputError("no image observations: give film_points, or scans with measured points", project.path)
+    return norm, block, obs_report
+
+
+def load_calibration(project: Project, conf: AdjustmentConf, block, required: bool = True):
+    """The known POS calibration of the project (None where it gives none and none is required)."""
+    path = _calibration_path(project, conf)
+    if path is None:
+        if required:
+            raise InputError("pos_mode = 'calibrated' needs [adjustment] calibration", project.path)
+        return None
+    strips = sorted({int(s) for s in block.pos.strip}) if block.pos is not None else []
+    cal = read_pos_calibration(path, None)
+    if cal.gnss_shift_m is not None and cal.grouping.value == "strip" and len(cal.gnss_shift_m) != len(strips):
+        raise InputError(f"the calibration has {len(cal.gnss_shift_m)} strip rows but the block has "
+                         f"{len(strips)} strips ({strips})", path)
+    return cal
+
+
 def run(ctx: StageContext) -> dict:
     """Adjust the block and write the results."""
     conf: AdjustmentConf = ctx.conf
-    norm = load_normalized(ctx.upstream_dir("import"))
-    extra, obs_report = image_observations(ctx, norm, conf.observations)
-    block = block_from_film_points(norm, extra, film=conf.observations != "scans")
-    if len(block.observations) == 0:
-        raise InputError("no image observations: give film_points, or scans with measured points",
-                         ctx.project.path)
-    cal = None
-    if conf.pos_mode == PosMode.CALIBRATED:
-        strips = sorted({int(s) for s in block.pos.strip}) if block.pos is not None else []
-        cal = read_pos_calibration(_calibration_path(ctx.project, conf), None)
-        if cal.gnss_shift_m is not None and cal.grouping.value == "strip" and len(cal.gnss_shift_m) != len(strips):
-            raise InputError(f"the calibration has {len(cal.gnss_shift_m)} strip rows but the block has "
-                             f"{len(strips)} strips ({strips})", _calibration_path(ctx.project, conf))
+    norm, block, obs_report = load_block(ctx.project, ctx.upstream, conf)
+    cal = load_calibration(ctx.project, conf, block) if conf.pos_mode == PosMode.CALIBRATED else None
     try:
         result = adjust(block, options_from_conf(conf, cal))
     except MathAdjustmentError as e:

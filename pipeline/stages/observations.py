@@ -8,8 +8,10 @@ import json
 import numpy as np
 
 
-def image_observations(ctx, norm, mode: str) -> tuple[list[dict], dict]:
-    """Extra observation rows (point, image, x_mm, y_mm, sigma_mm) beyond the film file, and a report."""
+def image_observations(upstream: dict, norm, mode: str) -> tuple[list[dict], dict]:
+    """Extra observation rows (point, image, x_mm, y_mm, sigma_mm) beyond the film file, and a report.
+
+    `upstream` maps the adjustment's upstream stage names to their folders."""
     film_pairs = {(r["point"], r["image"]) for r in (norm.film_points or [])} if mode != "scans" else set()
     report = {"mode": mode, "film_file": len(norm.film_points or []) if mode != "scans" else 0,
               "scan_pixel_measurements": 0, "scan_pixel_skipped_in_film_file": 0, "scan_pixel_unused": 0}
@@ -18,11 +20,11 @@ def image_observations(ctx, norm, mode: str) -> tuple[list[dict], dict]:
     if mode == "film" or not px:
         report["scan_pixel_unused"] = len(px) if mode == "film" else 0
         return rows, report
-    if "inner_orientation" not in ctx.upstream:
+    if "inner_orientation" not in upstream:
         report["scan_pixel_unused"] = len(px)
         report["note"] = "scan-pixel measurements need the inner_orientation stage"
         return rows, report
-    io_dir = ctx.upstream_dir("inner_orientation")
+    io_dir = upstream["inner_orientation"]
     transforms = json.loads((io_dir / "transforms.json").read_text())
     from .inner_orientation import io_from_json
 

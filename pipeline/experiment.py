@@ -1,0 +1,142 @@
+"""`filmtri experiment control-plans PROJECT`: the seed's section 4 on the user's own block.
+
+The adjustment is run for GCPs at the 4 corners / 2 diagonal corners / 1 centre / none, each with the
+calibrated POS (when the project gives a calibration) and the uncalibrated POS with self-calibration, and
+the seed's Table 2 is written for this block, with the recommendation the seed draws: how many GCPs the block
+needs to meet a map-scale tolerance from an editable table of specifications."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tomllib
+import uuid
+from pathlib import Path
+
+from adjustment.bundle import adjust
+from adjustment.errors import AdjustmentError as MathAdjustmentError
+
+from .atomic import write_json_atomic, write_text_atomic
+from .errors import InputError
+from .runner import Runner
+from .stages.adjustment_stage import AdjustmentConf, load_block, load_calibration, options_from_conf
+
+PLANS = (("corners4", 4), ("diagonal2", 2), ("centre1", 1), ("none", 0))
+
+# The specifications the seed quotes (its refs. 20 and 21): largest check-point residual allowed, in metres.
+DEFAULT_TOLERANCES = """\
+# Largest check-point residuals allowed by a mapping specification (m). Edit or extend, then pass the file
+# with --tolerances. The first two rows are the ones the seed paper quotes (section 4.3).
+[[tolerance]]
+name = "1:500 flat (GB 7930-87)"
+map_scale = 500
+terrain = "flat"
+max_xy_m = 0.25
+max_z_m = 0.30
+
+[[tolerance]]
+name = "1:10,000 high mountains (GB/T 13990-92)"
+map_scale = 10000
+terrain = "mountainous"
+max_xy_m = 4.0
+max_z_m = 2.2
+"""
+
+COLUMNS = ("gcps", "pos", "sigma0_um", "n_check", "check_max_x_m", "check_max_y_m", "check_max_xy_m",
+           "check_max_z_m", "check_rmse_x_m", "check_rmse_y_m", "check_rmse_xy_m", "check_rmse_z_m",
+           "theoretical_x_m", "theoretical_y_m", "theoretical_xy_m", "theoretical_z_m")
+
+
+def read_tolerances(path: Path | None) -> list[dict]:
+    """The tolerance table (TOML [[tolerance]] rows) from a file, or the default one."""
+    text = DEFAULT_TOLERANCES if path is None else Path(path).read_text()
+    try:
+        rows = tomllib.loads(text).get("tolerance", [])
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"not valid TOML: {e}", path) from None
+    for i, r in enumerate(rows):
+        missing = [k for k in ("name", "max_xy_m", "max_z_m") if k not in r]
+        if missing:
+            raise InputError(f"[[tolerance]] row {i + 1} lacks {', '.join(missing)}", path)
+    return rows
+
+
+def recommend(table: list[dict], tolerances: list[dict]) -> list[dict]:
+    """For each specification, the fewest GCPs whose uncalibrated self-calibrating run meets it."""
+    out = []
+    for tol in tolerances:
+        ok = [r for r in table if r["pos"] == "uncalibrated" and r["n_check"] > 0
+              and r["check_max_xy_m"] is not None and r["check_max_xy_m"] <= tol["max_xy_m"]
+              and r["check_max_z_m"] <= tol["max_z_m"]]
+        best = min(ok, key=lambda r: r["gcps"]) if ok else None
+        out.append({"specification": tol["name"], "max_xy_m": tol["max_xy_m"], "max_z_m": tol["max_z_m"],
+                    "gcps_needed": None if best is None else best["gcps"],
+                    "text": (f"{tol['name']}: {best['gcps']} full GCP(s) "
+                             f"({dict((n, p) for p, n in PLANS)[best['gcps']]}) meet it with the uncalibrated POS "
+                             f"and self-calibration (max check residual {best['check_max_xy_m']:.3f} m XY, "
+                             f"{best['check_max_z_m']:.3f} m height)") if best else
+                            f"{tol['name']}: no control plan tried meets it; add GCPs or improve the image "
+                            f"measurements"})
+    return out
+
+
+def format_table(table: list[dict]) -> str:
+    """The seed's Table 2 layout as plain text."""
+    head = ("GCPs", "POS", "s0 um", "chk", "max X", "max Y", "max XY", "max H", "RMS X", "RMS Y", "RMS XY",
+            "RMS H", "th X", "th Y", "th XY", "th H")
+    lines = [" ".join(f"{h:>8}" for h in head)]
+    for r in table:
+        vals = [str(r["gcps"]), r["pos"][:8]] + [
+            "-" if r[c] is None else (f"{r[c]:.1f}" if c == "sigma0_um" else str(r[c]) if c == "n_check"
+                                      else f"{r[c]:.3f}") for c in COLUMNS[2:]]
+        lines.append(" ".join(f"{v:>8}" for v in vals))
+    return "\n".join(lines)
+
+
+def control_plans(runner: Runner, tolerances_path: Path | None = None) -> dict:
+    """Run the experiment; write work/<project>/experiments/control-plans/ and return its summary."""
+    project = runner.project
+    tolerances = read_tolerances(tolerances_path)
+    runner.run(until="adjustment", include_last=False)  # the adjustment's inputs, fresh
+    conf: AdjustmentConf = project.stage_conf("adjustment", AdjustmentConf)
+    adj_stage = runner.by_name["adjustment"]
+    upstream = {u: project.stage_dir(u) for u in adj_stage.upstream}
+    norm, block, _ = load_block(project, upstream, conf)
+    if block.pos is None:
+        raise InputError("the control-plan experiment compares POS variants: the project has no POS file",
+                         project.path)
+    cal = load_calibration(project, conf, block, required=False)
+    modes = (["calibrated"] if cal is not None else []) + ["uncalibrated"]
+    table = []
+    for plan, n in PLANS:
+        for mode in modes:
+            c = dataclasses.replace(conf, control_plan=plan, pos_mode=mode)
+            try:
+                s = adjust(block, options_from_conf(c, cal)).summary()
+            except MathAdjustmentError as e:
+                table.append({"gcps": n, "pos": mode, "plan": plan, "error": str(e),
+                              **{k: None for k in COLUMNS[2:]}})
+                continue
+            table.append({"gcps": n, "pos": mode, "plan": plan, **{k: s.get(k) for k in COLUMNS[2:]},
+                          "diagnosis": [d.get("parameters") for d in s.get("diagnosis", [])]})
+    rec = recommend(table, tolerances)
+    summary = {"table": table, "recommendation": rec, "tolerances": tolerances,
+               "calibration": conf.calibration or None}
+    text = format_table(table) + "\n\n" + "\n".join(r["text"] for r in rec) + "\n"
+    out = project.work_dir / "experiments" / "control-plans"
+    tmp = out.parent / f".control-plans.partial-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    tmp.mkdir(parents=True)
+    write_json_atomic(tmp / "summary.json", summary)
+    write_text_atomic(tmp / "table.txt", text)
+    write_text_atomic(tmp / "tolerances.toml", DEFAULT_TOLERANCES if tolerances_path is None
+                      else Path(tolerances_path).read_text())
+    old = out.parent / f".control-plans.old-{uuid.uuid4().hex[:6]}"
+    if out.exists():
+        os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+    summary["folder"] = str(out)
+    summary["text"] = text
+    return summary
