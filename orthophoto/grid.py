@@ -144,10 +144,16 @@ class Surface:
         r0 = (self.grid.y0_m - (grid.y0_m - 0.5 * grid.cell_m)) / self.grid.cell_m - 0.5
         ci, tc, okc = _weights(c0 + s * np.arange(grid.width, dtype=np.float64), self.grid.width)
         ri, tr, okr = _weights(r0 + s * np.arange(grid.height, dtype=np.float64), self.grid.height)
-        h = self.heights_m
-        # separable and exact (cv2.remap would quantise the positions to 1/32 of a DEM cell)
-        cols = h[:, ci] * (1 - tc)[None, :] + h[:, ci + 1] * tc[None, :]
-        out = cols[ri] * (1 - tr)[:, None] + cols[ri + 1] * tr[:, None]
+        # separable and exact (cv2.remap would quantise the positions to 1/32 of a DEM cell), on the rows and
+        # columns the window needs only
+        rlo, rhi = int(ri.min()), int(ri.max()) + 2
+        clo, chi = int(ci.min()), int(ci.max()) + 2
+        h = self.heights_m[rlo:rhi, clo:chi]
+        ci, ri = ci - clo, ri - rlo
+        ci1 = np.minimum(ci + 1, h.shape[1] - 1)
+        ri1 = np.minimum(ri + 1, h.shape[0] - 1)
+        cols = h[:, ci] * (1 - tc)[None, :] + h[:, ci1] * tc[None, :]
+        out = cols[ri] * (1 - tr)[:, None] + cols[ri1] * tr[:, None]
         out[~okr, :] = np.nan
         out[:, ~okc] = np.nan
         return out.astype(np.float32)

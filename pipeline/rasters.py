@@ -81,11 +81,31 @@ class RasterWindowReader:
             self._local.ds = None
 
 
+def _horizontal(crs):
+    """The horizontal part of a (possibly compound) CRS, as pyproj."""
+    import pyproj
+
+    c = pyproj.CRS.from_user_input(crs.to_wkt() if hasattr(crs, "to_wkt") else crs)
+    return c.sub_crs_list[0] if c.is_compound else c
+
+
 def read_surface(path: str | Path, bounds_m: tuple[float, float, float, float] | None = None, band: int = 1,
-                 margin_cells: int = 2) -> tuple[Surface, object]:
-    """The part of a DEM/DSM raster covering bounds (xmin, ymin, xmax, ymax; all if None) and its CRS."""
+                 margin_cells: int = 2, crs=None, cell_m: float | None = None) -> tuple[Surface, object]:
+    """The part of a DEM/DSM raster covering bounds (xmin, ymin, xmax, ymax; all if None) and its CRS.
+
+    With ``crs`` (the project CRS) and a DEM in another horizontal CRS, the area is warped (bilinear) onto a
+    north-up grid of ``cell_m`` (default: the DEM's cell at the area) in ``crs``; heights are not changed.
+    """
     path = Path(path)
-    with rasterio.open(path) as ds:
+    try:
+        ds = rasterio.open(path)
+    except rasterio.errors.RasterioIOError as e:
+        raise RasterError(f"cannot open the DEM ({e}); check [inputs] dem in the project file", path) from None
+    with ds:
+        if ds.crs is None:
+            raise RasterError("the DEM has no CRS; give a georeferenced GeoTIFF", path)
+        if crs is not None and not _horizontal(ds.crs).equals(_horizontal(crs)):
+            return _warped_surface(ds, path, bounds_m, band, crs, cell_m), crs
         try:
             full = Grid.from_transform(ds.transform, ds.width, ds.height)
         except GridError as e:
@@ -106,6 +126,31 @@ def read_surface(path: str | Path, bounds_m: tuple[float, float, float, float] |
         if ds.nodata is not None and not np.isnan(ds.nodata):
             h[h == np.float32(ds.nodata)] = np.nan
         return Surface(h, full.window(r0, c0, r1 - r0, c1 - c0)), ds.crs
+
+
+def _warped_surface(ds, path: Path, bounds_m, band: int, crs, cell_m) -> Surface:
+    """The DEM warped onto a grid in another CRS over bounds (required)."""
+    from rasterio.warp import reproject, transform_bounds
+
+    if bounds_m is None:
+        raise RasterError(f"the DEM is in {ds.crs} and the project in {crs}: give the area (bounds) to warp",
+                          path)
+    if cell_m is None:  # the DEM's cell, measured in the target CRS at the area
+        src_b = transform_bounds(crs, ds.crs, *bounds_m)
+        cx, cy = 0.5 * (src_b[0] + src_b[2]), 0.5 * (src_b[1] + src_b[3])
+        from rasterio.warp import transform
+
+        xs, ys = transform(ds.crs, crs, [cx, cx + ds.res[0]], [cy, cy])
+        cell_m = float(np.hypot(xs[1] - xs[0], ys[1] - ys[0]))
+    margin = 2 * cell_m
+    grid = Grid.covering((bounds_m[0] - margin, bounds_m[1] - margin, bounds_m[2] + margin, bounds_m[3] + margin),
+                         cell_m)
+    out = np.full((grid.height, grid.width), np.nan, np.float32)
+    reproject(rasterio.band(ds, band), out, dst_transform=rasterio.Affine(*grid.transform), dst_crs=crs,
+              dst_nodata=np.nan, resampling=Resampling.bilinear)
+    if not np.isfinite(out).any():
+        raise RasterError(f"the DEM does not cover the area {bounds_m} of {crs}; give a DEM of the block", path)
+    return Surface(out, grid)
 
 
 def _profile(grid: Grid, crs, count: int, dtype, nodata, block: int, compress: str) -> dict:
@@ -205,11 +250,12 @@ def _bump(a: np.ndarray, valid: np.ndarray, nodata, dt: np.dtype) -> None:
         return
     top = np.iinfo(dt).max if dt.kind in "ui" else np.inf
     bump = nodata + 1 if nodata < top else nodata - 1
-    clash = (a == nodata)
+    clash = a == nodata
+    if not clash.any():
+        return
     if valid is not None:
         clash &= valid[..., None] if a.ndim == 3 else valid
-    if clash.any():
-        a[clash] = bump
+    a[clash] = bump
 
 
 def _vrt(path: Path, base: Path, levels, grid: Grid, crs, count: int, dtype, nodata) -> None:

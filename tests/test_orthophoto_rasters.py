@@ -78,3 +78,29 @@ def test_window_reader_and_surface_reader(tmp_path):
         read_surface(files["dsm"], (0.0, 0.0, 10.0, 10.0))
     with pytest.raises(RasterError, match="open"):
         RasterWindowReader(tmp_path / "missing.tif")
+
+
+def test_dem_in_another_crs_is_warped_to_the_project_crs(tmp_path):
+    from pyproj import Transformer
+
+    # a DEM in geographic coordinates whose height is a known function of UTM easting/northing
+    lon0, lat0, d = 9.0, 48.0, 0.0005
+    n = 80
+    t = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True)
+    lon, lat = np.meshgrid(lon0 + d * (np.arange(n) + 0.5), lat0 + n * d - d * (np.arange(n) + 0.5))
+    e, nn = t.transform(lon, lat)
+    h = (100 + 0.01 * (e - e.mean()) + 0.02 * (nn - nn.mean())).astype(np.float32)
+    path = tmp_path / "dem_geo.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=n, height=n, count=1, dtype="float32", crs="EPSG:4326",
+                       transform=rasterio.Affine(d, 0, lon0, 0, -d, lat0 + n * d), nodata=np.nan) as ds:
+        ds.write(h, 1)
+    bounds = (float(e.mean()) - 500, float(nn.mean()) - 500, float(e.mean()) + 500, float(nn.mean()) + 500)
+    s, crs = read_surface(path, bounds, crs="EPSG:32632")
+    assert crs == "EPSG:32632" and 30 < s.grid.cell_m < 45
+    x, y = s.grid.centres()
+    x, y = np.broadcast_arrays(x, y)
+    inner = (x > bounds[0]) & (x < bounds[2]) & (y > bounds[1]) & (y < bounds[3])
+    expect = 100 + 0.01 * (x - e.mean()) + 0.02 * (y - nn.mean())
+    assert np.abs(s.heights_m[inner] - expect[inner]).max() < 0.05  # a plane survives bilinear warping
+    with pytest.raises(RasterError, match="bounds"):
+        read_surface(path, None, crs="EPSG:32632")
