@@ -348,7 +348,8 @@ def fit_interior(colrow_px: np.ndarray, xy_film_mm: np.ndarray, *, model: Transf
     ``colrow_px`` (n, 2) scan positions (nan rows: not measured), ``xy_film_mm`` (n, 2) calibrated film
     coordinates. With ``sigma_apriori_um`` (a-priori sigma of a film coordinate) the test is Baarda's w-test,
     otherwise the w-test with the a-posteriori sigma of the fit without the tested fiducial (see ``_test``);
-    both use the redundancy numbers of this adjustment and the two-sided level ``alpha``. The worst fiducial above the critical value is rejected and the model
+    both use the redundancy numbers of this adjustment and the two-sided level ``alpha``. The worst fiducial
+    above the critical value is rejected and the model
     re-fitted (up to ``max_rejections`` times) if at least ``min_fiducials_for_snooping(model)`` remain
     before the rejection; otherwise it is only flagged.
     """

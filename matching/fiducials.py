@@ -33,7 +33,8 @@ from adjustment.interior import (MIN_FIDUCIALS, InteriorOrientation, InteriorOri
                                  fit_interior)
 
 WindowReader = Callable[[int, int, int, int], np.ndarray]
-"""``read_window(row0, col0, height, width) -> (height, width)`` array of one band (uint8/uint16/float)."""
+"""``read_window(row0, col0, height, width) -> (height, width)`` array of one band (uint8/uint16/float), or
+``(height, width, bands)`` with 1-4 bands last (grey, grey + alpha, RGB, RGBA: read as grey)."""
 
 
 class FiducialDetectionError(ValueError):
@@ -290,7 +291,8 @@ def render_mark(mark: DrawnMark, pixel_um: float, angle_rad: float = 0.0, supers
         dot = mark.dot_mm if mark.dot_mm is not None else mark.diameter_mm / 3
         ink = ((r <= radius_mm) & (r >= radius_mm - lw)) | (r <= dot / 2)
     else:
-        ink = ((np.abs(xm) <= lw / 2) & (np.abs(ym) <= radius_mm)) | ((np.abs(ym) <= lw / 2) & (np.abs(xm) <= radius_mm))
+        ink = (((np.abs(xm) <= lw / 2) & (np.abs(ym) <= radius_mm))
+               | ((np.abs(ym) <= lw / 2) & (np.abs(xm) <= radius_mm)))
     cover = ink.reshape(n, s, n, s).mean(axis=(1, 3)).astype(np.float32)
     if mark.polarity is Polarity.DARK:
         cover = 1.0 - cover
@@ -424,10 +426,12 @@ class _Scan:
 
     def _checked(self, row0: int, col0: int, height: int, width: int) -> np.ndarray:
         a = np.asarray(self.read_window(row0, col0, height, width))
+        if a.ndim == 3 and a.shape[2] in (1, 2, 3, 4):  # bands last: grey[+alpha] or RGB[A] -> grey
+            a = a[..., 0] if a.shape[2] <= 2 else a[..., :3].astype(np.float32).mean(axis=2)
         if a.ndim != 2:
             raise FiducialDetectionError(
                 f"image {self.image}: read_window returned an array of shape {a.shape}; it must return one band "
-                f"(height, width), e.g. src.read(1, window=...)")
+                f"(height, width) or bands last (height, width, 1..4), e.g. src.read(1, window=...)")
         if a.shape != (height, width):
             raise FiducialDetectionError(
                 f"image {self.image}: read_window({row0}, {col0}, {height}, {width}) returned {a.shape} for a "

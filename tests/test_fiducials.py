@@ -254,6 +254,16 @@ def test_every_fiducial_is_found_in_every_orientation(orientation):
     assert np.linalg.norm(det.frame.center_px - sc.c) < 1.0 * 1000 / 100  # frame centre within 1 mm
 
 
+def test_a_16_bit_negative_with_dark_marks():
+    """The scan inverted (a negative: dark marks, dark image area on a bright base) and stored as uint16."""
+    sc = make_scene(rot_deg=180, seed=12)
+    neg = (65535 - sc.image.astype(np.uint16) * 257).astype(np.uint16)
+    dark = DrawnMark(shape="dot_ring", diameter_mm=1.6, line_mm=0.15, polarity="dark", dot_mm=0.5)
+    det = detect_fiducials(reader(neg), neg.shape, RC30, 100.0, dark, options=DetectionOptions(data_strip_mm=STRIP_MM))
+    assert det.orientation == Orientation(180, False) and det.found.all()
+    assert np.linalg.norm(det.colrow_px - sc.true_px, axis=1).max() < TOL_100UM
+
+
 def test_inner_orientation_recovers_the_affine_film_deformation_at_75um():
     """Marks placed with 0.3 px noise (the simulated measurement noise) on a deformed, turned, mirrored
     film: RMS within 1.5 x that noise, the affine parameters within 3 sigma of the truth."""
@@ -321,9 +331,12 @@ def test_blank_truncated_and_unreadable_scans_fail_per_image():
         raise OSError("TIFFReadEncodedTile() failed")
     res = inner_orientation(broken, sc.image.shape, RC30, 100.0, DOT_RING, image="bad", options=opts)
     assert res.status == "failed: image bad: OSError: TIFFReadEncodedTile() failed"
-    rgb = np.dstack([sc.image] * 3)
+    rgb = np.dstack([sc.image] * 3)  # bands last, as pipeline/rasters.py returns an RGB scan: read as grey
     res = inner_orientation(reader(rgb), sc.image.shape, RC30, 100.0, DOT_RING, image="rgb", options=opts)
-    assert "one band" in res.status
+    assert res.ok
+    five = np.dstack([sc.image] * 5)
+    res = inner_orientation(reader(five), sc.image.shape, RC30, 100.0, DOT_RING, image="five", options=opts)
+    assert "must return one band" in res.status
     with pytest.raises(MarkDescriptionError):  # a bad mark description is not a bad image: it raises
         inner_orientation(reader(sc.image), sc.image.shape, RC30, 100.0, {"1": None}, image="x")
 
