@@ -87,3 +87,32 @@ def lattice_offsets(a: np.ndarray, b: np.ndarray, valid: np.ndarray, step: int =
         return np.zeros((0, 2))
     off = chip_offsets(a, b, np.array(pts, float), half, search, min_score)
     return off[np.all(np.isfinite(off), axis=1)]
+
+
+def offset_report(offsets_cells: np.ndarray, cell_m: float) -> dict:
+    """Plain-JSON summary of chip offsets (k, 2) in cells: count, RMSE and maximum in cells and m, mean shift."""
+    off = np.asarray(offsets_cells, float).reshape(-1, 2)
+    off = off[np.all(np.isfinite(off), axis=1)]
+    if off.size == 0:
+        return {"n": 0, "rmse_px": float("nan"), "rmse_m": float("nan"), "max_px": float("nan"),
+                "mean_px": [float("nan")] * 2}
+    d = np.hypot(off[:, 0], off[:, 1])
+    rmse = float(np.sqrt(np.mean(d**2)))
+    return {"n": int(len(off)), "rmse_px": rmse, "rmse_m": rmse * cell_m, "max_px": float(d.max()),
+            "mean_px": off.mean(axis=0).tolist()}
+
+
+def dsm_report(fused, truth_m: np.ndarray | None = None) -> dict:
+    """Plain-JSON summary of a fused DSM: cells measured, models per cell, and (with truth) RMSE / bias in m."""
+    count = np.asarray(fused.count)
+    seen = count > 0
+    out = {"cells": int(count.size), "measured_fraction": float(seen.mean()),
+           "mean_models_per_measured_cell": float(count[seen].mean()) if seen.any() else 0.0,
+           "max_models": int(count.max()) if count.size else 0}
+    if truth_m is not None:
+        e = np.asarray(fused.median_m, float)[seen] - np.asarray(truth_m, float)[seen]
+        e = e[np.isfinite(e)]
+        out.update(rmse_m=float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+                   bias_m=float(np.mean(e)) if e.size else float("nan"),
+                   p95_abs_m=float(np.percentile(np.abs(e), 95)) if e.size else float("nan"))
+    return out

@@ -22,7 +22,7 @@ from orthophoto import (NO_IMAGE, Grid, GridError, Mosaic, OrientedImage, OrthoE
                         rectify_image, surface_from_points)
 from orthophoto.dense import SgbmOptions, fuse_dsms, match_pair, model_dsm
 from orthophoto.epipolar import epipolar_geometry, epipolar_image
-from orthophoto.quality import chip_offsets, true_orthophoto
+from orthophoto.quality import chip_offsets, dsm_report, offset_report, true_orthophoto
 from pipeline.rasters import RasterWindowReader, write_epipolar_pair, write_geotiff
 from sample_data.block import BlockParams, simulate_block
 from sample_data.render import ScanParams, render_scan, scan_geometry
@@ -105,6 +105,8 @@ def test_adjusted_mosaic_check_points_within_one_ground_pixel(scene):
     off = _check_offsets_px(scene, pix)
     assert len(off) >= 0.75 * scene.sim.block.ground.is_check.sum()
     rmse = float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
+    rep = offset_report(off, scene.gsd_m)
+    assert rep["n"] == len(off) and abs(rep["rmse_px"] - rmse) < 1e-12 and abs(rep["rmse_m"] - rmse * scene.gsd_m) < 1e-9
     # DG (POS alone, no calibration) beside it: boresight and lever arm shift the mosaic by pixels
     b = scene.sim.block
     pix_dg, _ = _mosaic(scene.images(*eo_from_block_pos(b)), scene.grid, scene.terrain)
@@ -166,6 +168,8 @@ def test_dsm_from_dense_matching_within_twice_the_tie_point_height_accuracy(scen
     truth = scene.sim.terrain.height(*np.broadcast_arrays(x, y))
     seen = fused.count > 0
     rmse = float(np.sqrt(np.mean((fused.median_m[seen] - truth[seen]) ** 2)))
+    rep = dsm_report(fused, truth)
+    assert abs(rep["rmse_m"] - rmse) < 1e-6 and rep["max_models"] == fused.count.max()
     sigma_tie = float(np.sqrt(np.mean(np.concatenate(sig_z) ** 2)))
     print(f"DSM RMSE {rmse:.3f} m over {seen.sum()} cells; tie-point height sigma {sigma_tie:.3f} m")
     assert rmse < 2 * sigma_tie, (rmse, sigma_tie)
