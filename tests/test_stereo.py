@@ -142,3 +142,22 @@ def test_input_checks_raise():
         eo_from_block_pos(b)
     with pytest.raises(StereoError, match="no stereo models"):
         evaluate_models(sim.block, *_true_eo(sim), strips=[[0], [1]])
+
+
+def test_models_from_the_bundle_adjustment_are_at_noise_level(small_sim):
+    from adjustment.bundle import adjust
+    from adjustment.options import AdjustmentOptions
+
+    b, t = small_sim.block, small_sim.truth
+    res = adjust(b, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(t.lever_arm_m)))
+    assert res.converged
+    R = rotation_from_angles(*res.angles_rad.T, conv=res.convention)
+    table = dg_comparison(b, {"dg_calibrated": eo_from_block_pos(b, t.lever_arm_m, t.boresight_rad),
+                              "adjusted": (res.centers_m, R)})
+    o = table["orientations"]
+    noise = _noise_py_um(small_sim)
+    # the adjusted EO absorbs part of the image noise: the residual y-parallax is at or below sqrt(2) sigma
+    assert 0.6 * noise < o["adjusted"]["y_parallax_rms_um"] < 1.2 * noise
+    assert o["dg_calibrated"]["y_parallax_rms_um"] > 1.5 * o["adjusted"]["y_parallax_rms_um"]
+    for axis in range(3):
+        assert o["adjusted"]["check_points"]["rmse_m"][axis] < o["dg_calibrated"]["check_points"]["rmse_m"][axis]
