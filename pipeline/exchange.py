@@ -13,7 +13,9 @@ Frames and units as written:
 * COLMAP: pixels at a stated pixel size, camera x right, y down, z forward, pose world -> camera.
 
 Ground points whose planimetry or height is not controlled carry NaN coordinates and an infinite sigma in
-those components (planimetric control: Z; height control: X and Y).
+those components (planimetric control: Z; height control: X and Y). PAT-B gives the class as a code after
+X Y Z (3 full, 1 planimetric, 2 height) and keeps check points in a file of their own; BINGO's geoin.dat uses
+CONT / HORI / VERT / CHCK records. No writer wiring here: the pipeline stages call these functions.
 """
 
 from __future__ import annotations
@@ -207,7 +209,8 @@ class _Parsed:
 
     photos: list[_Photo] = field(default_factory=list)
     obs: list[tuple[int, int, float, float, int]] = field(default_factory=list)  # photo, point, x_mm, y_mm, line
-    ground: list[tuple[int, np.ndarray, str, bool, Path, int]] = field(default_factory=list)  # pt, xyz, class,
+    # point, xyz (NaN where not controlled), class, is_check, file, line
+    ground: list[tuple[int, np.ndarray, str, bool, Path, int]] = field(default_factory=list)
     eo: dict[int, tuple[np.ndarray, np.ndarray, int]] = field(default_factory=dict)  # photo -> xyz, opk rad, line
     eo_path: Path | None = None
 
