@@ -1,5 +1,6 @@
 """Inner orientation of a scanned frame: the transformation from scan pixels to the film frame (mm),
-fitted by least squares to the measured fiducial marks, with Baarda data snooping (seed section 1, item 6).
+fitted by least squares to the measured fiducial marks, with Baarda data snooping (seed section 3, WuCAPS
+feature 6: "detection of blunders in the fiducial mark observations by data snooping during inner orientation").
 
 Frames (docs/formats.md): scan pixels ``colrow_px = (col, row)``, col to the right, row down, the centre
 of the top-left pixel at (0, 0); film frame ``xy_film_mm = (x, y)``, x right, y up, origin at the fiducial

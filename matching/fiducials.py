@@ -858,6 +858,22 @@ def _break_tie(ov: np.ndarray, fx: float, fy: float, tied: list[_Hypothesis],
                      f"(contrast ratio {margins[k]:.2f} <= {ratio})")
 
 
+def _check_inputs(camera: Camera, pixel_um: float, scan_shape: tuple[int, int], image: str
+                  ) -> tuple[tuple[str, ...], np.ndarray]:
+    """The camera's fiducial ids and film coordinates (n, 2) mm, after checking the inputs of a detection."""
+    ids = tuple(str(i) for i in camera.fiducial_ids)
+    xy_mm = np.asarray(camera.fiducials_mm, float).reshape(-1, 2)
+    if len(ids) != xy_mm.shape[0] or len(ids) < 2 or not np.all(np.isfinite(xy_mm)):
+        raise FiducialDetectionError(
+            f"image {image}: camera {camera.name} has {len(ids)} fiducial ids and {xy_mm.shape[0]} coordinates; "
+            f"give at least 2 fiducials with ids and finite xy_mm in the camera file")
+    if not pixel_um > 0:
+        raise FiducialDetectionError(f"image {image}: pixel_um must be positive, got {pixel_um}")
+    if len(scan_shape) != 2 or min(scan_shape) < 1:
+        raise FiducialDetectionError(f"image {image}: scan_shape must be (rows, cols), got {scan_shape}")
+    return ids, xy_mm
+
+
 def detect_fiducials(read_window: WindowReader, scan_shape: tuple[int, int], camera: Camera, pixel_um: float,
                      mark: MarkAppearance, *, image: str = "image", options: DetectionOptions | None = None,
                      overview: np.ndarray | None = None) -> FiducialDetections:
@@ -867,16 +883,7 @@ def detect_fiducials(read_window: WindowReader, scan_shape: tuple[int, int], cam
     whole scan whose pixel (i, j) covers the scan block of (rows / h, cols / w) px starting at its corner.
     """
     opts = options or DetectionOptions()
-    ids = tuple(str(i) for i in camera.fiducial_ids)
-    xy_mm = np.asarray(camera.fiducials_mm, float).reshape(-1, 2)
-    if len(ids) != xy_mm.shape[0] or len(ids) < 2:
-        raise FiducialDetectionError(
-            f"image {image}: camera {camera.name} has {len(ids)} fiducial ids and {xy_mm.shape[0]} coordinates; "
-            f"give at least 2 fiducials with ids and xy_mm in the camera file")
-    if not pixel_um > 0:
-        raise FiducialDetectionError(f"image {image}: pixel_um must be positive, got {pixel_um}")
-    if len(scan_shape) != 2 or min(scan_shape) < 1:
-        raise FiducialDetectionError(f"image {image}: scan_shape must be (rows, cols), got {scan_shape}")
+    ids, xy_mm = _check_inputs(camera, pixel_um, scan_shape, image)
     bank = _TemplateBank(_appearances(mark, ids, pixel_um), pixel_um, opts.coarse_template_px)
     scan = _Scan(read_window, scan_shape, image)
     if overview is None:
@@ -1012,8 +1019,8 @@ def inner_orientation(read_window: WindowReader, scan_shape: tuple[int, int], ca
     limit = 0.5 * pixel_um if max_rms_um is None else max_rms_um
     if not limit > 0:
         raise FiducialDetectionError(f"image {image}: max_rms_um must be positive, got {max_rms_um}")
-    if isinstance(mark, (DrawnMark, MarkTemplate, Mapping)):
-        _appearances(mark, tuple(str(i) for i in camera.fiducial_ids), pixel_um)  # bad descriptions raise here
+    ids, _ = _check_inputs(camera, pixel_um, scan_shape, image)  # bad options raise here, not per image
+    _appearances(mark, ids, pixel_um)
     det = None
     try:
         det = detect_fiducials(read_window, scan_shape, camera, pixel_um, mark, image=image, options=opts,
