@@ -3,7 +3,8 @@
 The scene: a 2 x 3 image block at 1:8000 (sample_data.block), the ground texture with signalised targets at
 the surveyed points (sample_data.texture), scans rendered at 200 um (sample_data.render). The simulated
 tie points are measured to a third of a scan pixel (image_sigma_um = 200 / 3), the precision the DSM is
-held to. "Adjusted" orientations are the true EO (the bundle adjustment is tested elsewhere).
+held to. The mosaic's check points use the EO of the bundle adjustment (adjustment.bundle.adjust, four corner
+GCPs); the other tests use the true EO so that they test this package alone.
 """
 
 from __future__ import annotations
@@ -100,8 +101,19 @@ def _check_offsets_px(scene, pix, search=6):
     return off[np.all(np.isfinite(off), axis=1)]
 
 
+def _adjusted_eo(scene):
+    """EO from the POS-supported bundle adjustment of the scene's block (4 corner GCPs, lever arm known)."""
+    from adjustment.bundle import adjust
+    from adjustment.options import AdjustmentOptions
+
+    t = scene.sim.truth
+    res = adjust(scene.sim.block, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(t.lever_arm_m)))
+    assert res.converged
+    return res.centers_m, rotation_from_angles(*res.angles_rad.T, conv=res.convention)
+
+
 def test_adjusted_mosaic_check_points_within_one_ground_pixel(scene):
-    pix, seam = _mosaic(scene.images(*scene.true_eo()), scene.grid, scene.terrain)
+    pix, seam = _mosaic(scene.images(*_adjusted_eo(scene)), scene.grid, scene.terrain)
     off = _check_offsets_px(scene, pix)
     assert len(off) >= 0.75 * scene.sim.block.ground.is_check.sum()
     rmse = float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
