@@ -301,6 +301,20 @@ def test_a_blot_over_one_mark_leaves_it_unfound_and_the_rest_fitted():
     assert res.interior.used.sum() == 7 and "not measured: 3" in res.interior.notes[0]
 
 
+def test_a_blot_over_half_a_mark_biases_it_and_data_snooping_rejects_it():
+    """A dark blot over half of mark 3 pulls its match by about 0.2 px: far above the 0.03 px of the others."""
+    sc = make_scene(seed=4)
+    img = sc.image.copy()
+    p = sc.true_px[2]
+    cv2.circle(img, (int(p[0] + 8), int(p[1])), 9, 20, -1)  # the ring's radius is 8 px
+    res = inner_orientation(reader(img), img.shape, RC30, 100.0, DOT_RING, image="half-blot",
+                            options=DetectionOptions(data_strip_mm=STRIP_MM))
+    assert res.status == "ok" and res.detections.found[2]
+    io = res.interior
+    assert io.rejected_ids == ("3",) and io.used.sum() == 7
+    assert np.hypot(*io.residuals_um[2]) > 5 * io.rms_um
+
+
 def test_a_mark_displaced_by_10_px_is_rejected_by_data_snooping():
     sc = make_scene(displace=(5, (6.0, 8.0)), seed=5)
     res = inner_orientation(reader(sc.image), sc.image.shape, RC30, 100.0, DOT_RING, image="shifted",
