@@ -95,6 +95,44 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    import csv
+
+    import numpy as np
+
+    from . import exchange
+    from .stages.adjustment_stage import AdjustmentConf, load_block
+
+    runner = _runner(args.project, True)
+    runner.run(until="adjustment")
+    p = runner.project
+    conf = p.stage_conf("adjustment", AdjustmentConf)
+    upstream = {u: p.stage_dir(u) for u in runner.by_name["adjustment"].upstream}
+    norm, block, _ = load_block(p, upstream, conf)
+    with open(p.stage_dir("adjustment") / "orientations.csv", newline="") as f:
+        eo = {r["image"]: r for r in csv.DictReader(f)}
+    with open(p.stage_dir("adjustment") / "points.csv", newline="") as f:
+        pts = {r["point"]: r for r in csv.DictReader(f)}
+    centers = np.array([[float(eo[i][k]) for k in ("x_m", "y_m", "z_m")] for i in block.image_ids])
+    angles = np.radians([[float(eo[i][k]) for k in ("phi_deg", "omega_deg", "kappa_deg")] for i in block.image_ids])
+    points = np.array([[float(pts[q][k]) if q in pts else np.nan for k in ("x_m", "y_m", "z_m")]
+                       for q in block.point_ids])
+    conv = conf.angle_convention or block.convention
+    out = Path(args.out) if args.out else p.work_dir / "exports" / args.format
+    out.mkdir(parents=True, exist_ok=True)
+    if args.format == "patb":
+        written = exchange.export_patb(out, block, centers, angles, conv)
+    elif args.format == "bingo":
+        written = exchange.export_bingo(out, block)
+    else:
+        written = {"model": exchange.export_colmap(out, block, centers, angles, points, convention=conv)}
+    if args.json:
+        print(json.dumps({k: str(v) for k, v in written.items()}))
+    elif not args.quiet:
+        print(f"{args.format} export of the adjusted block (local frame, film mm) in {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the CLI."""
     names = [s.name for s in registered()]
@@ -122,6 +160,11 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("project")
     cp.add_argument("--tolerances", help="TOML table of specification tolerances (default: the seed's two)")
     cp.set_defaults(func=cmd_experiment)
+    xp = sub.add_parser("export", help="export the adjusted block to PAT-B, BINGO or a COLMAP text model")
+    xp.add_argument("project")
+    xp.add_argument("--format", choices=("patb", "bingo", "colmap"), required=True)
+    xp.add_argument("--out", help="folder to write (default work/<project>/exports/<format>)")
+    xp.set_defaults(func=cmd_export)
     c = sub.add_parser("clean", help="delete a stage's outputs, or the whole work folder")
     c.add_argument("project")
     c.add_argument("stage", nargs="?", choices=names)
