@@ -129,7 +129,14 @@ def test_sigkill_mid_stage_then_run_gives_same_outputs(tmp_path, small_sim):
     code, out, _ = run_cli("status", str(proj))
     assert "missing" in out
     assert main(["-q", "run", str(proj)]) == 0
-    assert stage_outputs(proj) == reference
+    # the report embeds the project path and the stage timings, so it is compared by its stage summaries
+    outputs = stage_outputs(proj)
+    ref_report, new_report = reference.pop("report"), outputs.pop("report")
+    assert outputs == reference
+    assert set(ref_report) == set(new_report)
+    a = json.loads((work_dir(ref) / "report" / "summary.json").read_text())["stages"]
+    b = json.loads((wd / "report" / "summary.json").read_text())["stages"]
+    assert a == b
     assert not list(wd.glob(".import.*"))  # leftovers cleaned
 
 

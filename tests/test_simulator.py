@@ -458,7 +458,8 @@ def test_generator_writes_every_file_with_the_documented_columns(tiny_project):
     bk = sim.block
     ids = bk.image_ids
     files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
-    expected = (["camera.toml", "gcp_image_px.csv", "gcps.csv", "observations_film.csv", "pos.csv", "project.toml"]
+    expected = (["camera.toml", "gcp_image_px.csv", "gcps.csv", "observations_film.csv", "pos.csv",
+                 "pos_calibration.toml", "project.toml"]
                 + [f"scans/{i}.tif" for i in ids]
                 + [f"truth/{n}" for n in ("truth.json", "truth_eo.csv", "truth_fiducials.csv",
                                           "truth_observations_film.csv", "truth_points.csv", "truth_scans.csv")])
