@@ -235,10 +235,12 @@ class _Overviews:
             v, wgt = self._reduce(ds, r0 // f, c0 // f, v, wgt)
 
     def close(self) -> None:
+        """Close the level files."""
         for ds in self.ds:
             ds.close()
 
     def remove(self) -> None:
+        """Delete the level files."""
         for p, _ in self.files:
             if p.exists():
                 p.unlink()
