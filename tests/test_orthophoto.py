@@ -372,3 +372,27 @@ def test_coarse_orthophoto_is_averaged_and_split_reads_are_identical(scene):
 
     print(f"coarse orthophoto misfit: averaged {misfit(a):.2f} DN, point-sampled {misfit(point):.2f} DN")
     assert misfit(a) < 0.8 * misfit(point)
+
+
+@pytest.mark.parametrize("model", ["affine", "projective"])
+def test_inner_orientation_objects_rectify_like_the_exact_scan_affine(scene, model):
+    from adjustment.interior import fit_interior
+
+    b = scene.sim.block
+    g = scene.geometries[0]
+    cam = b.camera
+    # the fiducials where the scan's exact affine puts them: the fit recovers that affine
+    colrow = g.pixel_from_film_xy(cam.fiducials_mm)
+    io = fit_interior(colrow, cam.fiducials_mm, model=model, fiducial_ids=cam.fiducial_ids, image=b.image_ids[0])
+    centers, R = scene.true_eo()
+    exact = scene.images(centers, R)[0]
+    fitted = OrientedImage(name=exact.name, read_window=exact.read_window, size_px=exact.size_px, pixel_film=io,
+                           camera=cam, center_m=centers[0], R=R[0], film_bounds_mm=FILM_BOUNDS_MM)
+    if model == "affine":  # fitted to an exact affine, the projective one is affine too (and may take that path)
+        assert fitted.pf.affine is not None
+    win = Grid.covering((centers[0, 0] - 200, centers[0, 1] - 200, centers[0, 0] + 200, centers[0, 1] + 200),
+                        scene.gsd_m)
+    h = scene.terrain.sample_grid(win)
+    a, b_ = pixel_maps(exact, win, h), pixel_maps(fitted, win, h)
+    assert np.array_equal(a[2], b_[2])
+    assert np.abs(a[0] - b_[0]).max() < 1e-3 and np.abs(a[1] - b_[1]).max() < 1e-3
