@@ -445,3 +445,47 @@ def write_dsm(folder: str | Path, name: str, fused, crs, cog: bool = True) -> di
                                                                   for w in g.windows(512)),
                           count=1, dtype="uint16", nodata=None, cog=cog)
     return {"dsm": dsm, "count": count}
+
+
+def write_mosaic(path: str | Path, mosaic, crs, seams_path: str | Path | None = None, workers: int = 2,
+                 cog: bool = True) -> dict[str, Path]:
+    """Write an orthophoto.Mosaic as a COG, window by window; optionally its seam raster (uint16 image
+    index per cell, 65535 where no image) as a second COG written in the same pass."""
+    from orthophoto.mosaic import NO_IMAGE, rectified_tiles
+
+    block = 512
+    path = Path(path)
+    seam_tmp = None
+    seam_ds = None
+    if seams_path is not None:
+        seams_path = Path(seams_path)
+        seams_path.parent.mkdir(parents=True, exist_ok=True)
+        seam_tmp = seams_path.with_name(f".{seams_path.name}.{os.getpid()}.{threading.get_ident()}.tmp.tif")
+        prof = _profile(mosaic.grid, crs, 1, np.uint16, NO_IMAGE, block, "none")
+        prof.pop("compress")
+        seam_ds = rasterio.open(seam_tmp, "w", sparse_ok=True, **prof)
+
+    def tiles():
+        for (r0, c0, h, w), pix, seam in rectified_tiles(mosaic, window_cells=block, workers=workers):
+            if seam_ds is not None:
+                seam_ds.write(seam[None], window=Window(c0, r0, w, h))
+            yield (r0, c0, h, w), pix, seam != NO_IMAGE
+
+    try:
+        out = {"mosaic": write_geotiff(path, mosaic.grid, crs, tiles(), count=mosaic.bands, dtype=mosaic.dtype,
+                                       nodata=mosaic.nodata, cog=cog, block=block)}
+        if seam_ds is not None:
+            seam_ds.close()
+            seam_ds = None
+            final = seams_path.with_name(f".{seams_path.name}.{os.getpid()}.cog.tif")
+            rasterio.shutil.copy(seam_tmp, final, driver="COG" if cog else "GTiff", compress="DEFLATE",
+                                 **({"BLOCKSIZE": block, "OVERVIEWS": "NONE"} if cog else
+                                    {"tiled": True, "blockxsize": block, "blockysize": block}))
+            os.replace(final, seams_path)
+            out["seams"] = seams_path
+    finally:
+        if seam_ds is not None:
+            seam_ds.close()
+        if seam_tmp is not None and seam_tmp.exists():
+            seam_tmp.unlink()
+    return out

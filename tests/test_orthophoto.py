@@ -24,7 +24,7 @@ from orthophoto import (NO_IMAGE, Grid, GridError, Mosaic, OrientedImage, OrthoE
 from orthophoto.dense import SgbmOptions, fuse_dsms, match_pair, model_dsm
 from orthophoto.epipolar import epipolar_geometry, epipolar_image
 from orthophoto.quality import chip_offsets, dsm_report, offset_report, true_orthophoto
-from pipeline.rasters import RasterWindowReader, write_epipolar_pair, write_geotiff
+from pipeline.rasters import RasterWindowReader, write_epipolar_pair, write_geotiff, write_mosaic
 from sample_data.block import BlockParams, simulate_block
 from sample_data.render import ScanParams, render_scan, scan_geometry
 from sample_data.texture import make_texture
@@ -258,6 +258,11 @@ def test_mosaic_written_as_cloud_optimized_geotiff(scene, tmp_path):
     pix, seam = _mosaic(images, grid, scene.terrain)
     seen = seam != NO_IMAGE
     assert np.array_equal(a[seen], np.maximum(pix[seen], 1)) and np.all(a[~seen] == 0)
+    # the same through write_mosaic, with the seam raster from the same pass
+    files = write_mosaic(tmp_path / "m2.tif", Mosaic(images, grid, scene.terrain), "EPSG:32632",
+                         seams_path=tmp_path / "seams.tif")
+    with rasterio.open(files["mosaic"]) as ds, rasterio.open(files["seams"]) as ss:
+        assert np.array_equal(ds.read(1), a) and np.array_equal(ss.read(1), seam) and ss.nodata == NO_IMAGE
     # windowed reading of what was written
     rd = RasterWindowReader(path)
     assert np.array_equal(rd(100, 200, 30, 40), a[100:130, 200:240])
