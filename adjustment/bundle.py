@@ -423,8 +423,11 @@ def adjust(block: Block, options: AdjustmentOptions | None = None) -> Adjustment
         if pi.size and not np.all(sig[pi] > 0):
             raise AdjustmentInputError(f"the {kind.upper()} sigmas must be positive; set "
                                        f"AdjustmentOptions.{kind}_sigma_* or fix the POS table")
-    # geometric confounding (fixed or merged by rule)
-    diagnosis += geometric_confounding(layout, R0, pos_img, groups.get("gnss_shift") if gn.size else None,
+    # geometric confounding (fixed or merged by rule), judged on the IMU attitudes where there are some
+    R_rule = R0.copy()
+    if im_rows.size:
+        R_rule[pos_img[im_rows]] = rotation_from_angles(*imu_obs[im_rows].T, conv=pos_conv)
+    diagnosis += geometric_confounding(layout, R_rule, pos_img, groups.get("gnss_shift") if gn.size else None,
                                        groups.get("imu_shift") if im_rows.size else None,
                                        options.nadir_tilt_deg)
 
@@ -590,24 +593,32 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions):
         return [], red
     G, _ = global_schur(red.S, P.n_img)
     free_idx = np.flatnonzero(L.free)
-    drops = null_space_drops(G, np.diag(red.S[6 * P.n_img:, 6 * P.n_img:].toarray()), options.rank_tolerance)
+    drops = null_space_drops(G, np.diag(red.S[6 * P.n_img:, 6 * P.n_img:].toarray()), options.rank_tolerance,
+                             [L.kinds[i] for i in free_idx])
     out = []
-    for sel, ev in drops:
+    for sel, ev, part in drops:
         idx = free_idx[sel]
         names = [L.names[i] for i in idx]
         kinds = sorted({L.kinds[i] for i in idx}, key=list(REMEDY).index)
+        others = [L.names[i] for i in free_idx[np.setdiff1d(part, sel)]]
         remedy = "; ".join(f"{k}: {REMEDY[k]}" for k in kinds)
-        reason = ("not determined by the observations (no observation is sensitive to it once the "
-                  "orientations are free)" if ev == 0.0 else
-                  f"not determined by the observations: the groups {', '.join(kinds)} and the block's "
-                  f"orientation can change together without changing any residual (eigenvalue {ev:.1e})")
+        if ev == 0.0:
+            reason = "not determined by the observations (no observation is sensitive to it once the " \
+                     "orientations are free)"
+        elif others:
+            reason = (f"not determined by the observations: it and {describe(others)} can change together "
+                      f"with the orientations without changing any residual (eigenvalue {ev:.1e}); it is fixed "
+                      f"and they absorb its effect")
+        else:
+            reason = (f"not determined by the observations: it can change together with the block's "
+                      f"orientations without changing any residual (eigenvalue {ev:.1e})")
         msg = f"rank defect in {describe(names)}: {reason}; remedy: {remedy}"
         if options.on_rank_defect == OnRankDefect.RAISE:
             raise RankDefectError(msg)
         L.fix(idx, "dropped")
         out.append({"parameters": names, "kind": "observations", "action": "fixed at its approximate value",
                     "reason": reason, "remedy": remedy, "message": msg})
-    dropped = np.concatenate([sel for sel, _ in drops]) if drops else np.zeros(0, int)
+    dropped = np.concatenate([sel for sel, _, _ in drops]) if drops else np.zeros(0, int)
     keep = np.setdiff1d(np.arange(free_idx.size), dropped)
     for sel, ev in weak_modes(G, keep, options.weak_tolerance):
         idx = free_idx[sel]

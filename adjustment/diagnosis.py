@@ -149,17 +149,27 @@ def global_schur(S: sp.csc_matrix, n_img: int) -> tuple[np.ndarray, Factor]:
     return 0.5 * (G + G.T), fe
 
 
-def null_space_drops(G: np.ndarray, diag_before: np.ndarray, tol: float) -> list[tuple[np.ndarray, float]]:
-    """Sets of globals (indices into G) whose removal makes G regular, one set per defect found."""
+# when a null space joins several kinds, the first kind in this list is fixed: the system calibration
+# (boresight, lever arm) is absorbed by the shifts, drifts by shifts, shifts only when nothing else is left
+DROP_PRIORITY = ("boresight", "lever_arm", "imu_drift", "gnss_drift", "imu_shift", "gnss_shift", "interior", "ap")
+
+
+def null_space_drops(G: np.ndarray, diag_before: np.ndarray, tol: float, kinds: list[str]
+                     ) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """Globals to fix so that G becomes regular: (fixed indices, eigenvalue, indices in the null space).
+
+    For each null space, of the kinds that take part in it (weight >= 0.2 x the largest) the first in
+    DROP_PRIORITY is fixed, all its participating parameters at once; then the analysis repeats.
+    """
     n = G.shape[0]
     keep = np.arange(n)
-    drops: list[tuple[np.ndarray, float]] = []
+    drops: list[tuple[np.ndarray, float, np.ndarray]] = []
     while keep.size:
         Gk = G[np.ix_(keep, keep)]
         d = np.diag(Gk)
         lost = d <= tol * np.maximum(diag_before[keep], 1e-300)
         if np.any(lost):
-            drops.append((keep[lost], 0.0))
+            drops.append((keep[lost], 0.0, keep[lost]))
             keep = keep[~lost]
             continue
         s = 1.0 / np.sqrt(d)
@@ -168,8 +178,11 @@ def null_space_drops(G: np.ndarray, diag_before: np.ndarray, tol: float) -> list
         if not np.any(null):
             break
         mass = np.linalg.norm(V[:, null], axis=1)
-        sel = mass >= 0.5 * mass.max()
-        drops.append((keep[sel], float(w[null].min())))
+        part = mass >= 0.2 * mass.max()
+        present = {kinds[i] for i in keep[part]}
+        kind = next(k for k in DROP_PRIORITY if k in present)
+        sel = part & np.array([kinds[i] == kind for i in keep])
+        drops.append((keep[sel], float(w[null].min()), keep[part]))
         keep = keep[~sel]
     return drops
 

@@ -204,11 +204,11 @@ class ReducePlan:
     n_img: int
     n_pt: int
     n_g: int
-    pa: np.ndarray  # observation pairs of a point, sorted by image pair
-    pb: np.ndarray
-    starts: np.ndarray  # first pair of every image pair
-    block_of_upair: np.ndarray  # (n_upairs,) index of the image pair's 6 x 6 block
+    block_keys: np.ndarray  # (n_blocks,) sorted i * n_img + j of the 6 x 6 EO blocks of S_ee
     block_of_diag: np.ndarray  # (n_img,)
+    bsr_order: np.ndarray  # observations sorted by (image, point) for the block-sparse product
+    bsr_cols: np.ndarray
+    bsr_indptr: np.ndarray
     pos_block: np.ndarray  # (n_blocks, 36) positions in S.data
     eg_mask: np.ndarray  # (n_img, n_g) images coupled to globals (all 6 EO rows are kept)
     pos_eg: np.ndarray
@@ -224,11 +224,11 @@ def make_plan(ne: Normals, eg_mask: np.ndarray | None = None) -> ReducePlan:
     n_img, n_pt, n_g = ne.n_img, ne.n_pt, ne.n_g
     n_e = 6 * n_img
     pa, pb = pairs_within(ne.obs_pt)
-    key = ne.obs_img[pa] * n_img + ne.obs_img[pb]
-    order = np.argsort(key, kind="stable")
-    pa, pb, key = pa[order], pb[order], key[order]
-    ukey, starts = np.unique(key, return_index=True)
+    ukey = np.unique(ne.obs_img[pa] * n_img + ne.obs_img[pb])
+    del pa, pb
     blocks, inv = np.unique(np.r_[ukey, np.arange(n_img) * (n_img + 1)], return_inverse=True)
+    order = np.lexsort((ne.obs_pt, ne.obs_img))
+    indptr = np.r_[0, np.cumsum(np.bincount(ne.obs_img, minlength=n_img))]
     bi, bj = blocks // n_img, blocks % n_img
     r6 = np.arange(6)
     rows = [((6 * bi)[:, None, None] + r6[None, :, None] + np.zeros((1, 1, 6), int)).ravel()]
@@ -252,7 +252,7 @@ def make_plan(ne: Normals, eg_mask: np.ndarray | None = None) -> ReducePlan:
     pos[M.data.astype(np.int64) - 1] = np.arange(M.nnz)
     nb = blocks.size * 36
     ne_ = er.size
-    return ReducePlan(n_img, n_pt, n_g, pa, pb, starts, inv[:ukey.size], inv[ukey.size:],
+    return ReducePlan(n_img, n_pt, n_g, blocks, inv[ukey.size:], order, ne.obs_pt[order], indptr,
                       pos[:nb].reshape(-1, 36), eg_mask, pos[nb:nb + ne_], pos[nb + ne_:nb + 2 * ne_],
                       pos[nb + 2 * ne_:], M.indptr.copy(), M.indices.copy(), M.nnz)
 
@@ -269,11 +269,11 @@ class Reduced:
     plan: ReducePlan
 
 
-def reduce(ne: Normals, damping: float = 0.0, plan: ReducePlan | None = None, chunk: int = 400_000) -> Reduced:
+def reduce(ne: Normals, damping: float = 0.0, plan: ReducePlan | None = None) -> Reduced:
     """Eliminate the object points: S = N_rr - N_rp N_pp^-1 N_pr, rhs = b_r - N_rp N_pp^-1 b_p.
 
-    The 6 x 6 image-pair blocks are accumulated from per-observation products (no sparse matrix product), in
-    the fixed CSC structure of ``plan`` (built on first use, rebuilt when the structure changed).
+    The 6 x 6 image-pair blocks of N_ep N_pp^-1 N_pe come from one block-sparse (BSR, 6 x 3 blocks) product
+    and land in the fixed CSC structure of ``plan`` (built on first use, rebuilt when the structure changed).
     """
     n_img, n_pt, n_g = ne.n_img, ne.n_pt, ne.n_g
     n_e = 6 * n_img
@@ -303,14 +303,15 @@ def reduce(ne: Normals, damping: float = 0.0, plan: ReducePlan | None = None, ch
             plan = make_plan(ne, plan.eg_mask | coupled)
     blocks = np.zeros((plan.pos_block.shape[0], 36))
     blocks[plan.block_of_diag] += Nee.reshape(n_img, 36)
-    NepT = ne.Nep.transpose(0, 2, 1)
-    step = max(1, chunk // 8)
-    for c0 in range(0, plan.starts.size, step):
-        c1 = min(plan.starts.size, c0 + step)
-        p0 = plan.starts[c0]
-        p1 = plan.starts[c1] if c1 < plan.starts.size else plan.pa.size
-        contrib = (Yb[plan.pa[p0:p1]] @ NepT[plan.pb[p0:p1]]).reshape(-1, 36)
-        blocks[plan.block_of_upair[c0:c1]] -= np.add.reduceat(contrib, plan.starts[c0:c1] - p0, axis=0)
+    if ne.obs_img.size:
+        shape = (6 * n_img, 3 * n_pt)
+        o = plan.bsr_order
+        Ysp = sp.bsr_matrix((Yb[o], plan.bsr_cols, plan.bsr_indptr), shape=shape)
+        Nsp = sp.bsr_matrix((ne.Nep[o], plan.bsr_cols, plan.bsr_indptr), shape=shape)
+        prod = sp.bsr_matrix(Ysp @ Nsp.T, blocksize=(6, 6))
+        rows = np.repeat(np.arange(n_img), np.diff(prod.indptr))
+        where = np.searchsorted(plan.block_keys, rows * n_img + prod.indices)
+        blocks[where] -= prod.data.reshape(-1, 36)
     data = np.empty(plan.nnz)
     data[plan.pos_block.ravel()] = blocks.ravel()
     if n_g:
@@ -351,7 +352,7 @@ def selected_inverse(factor: Factor, S: sp.csc_matrix, n_img: int, pair_i: np.nd
     if method == "banded":
         if image_pairs is None:
             image_pairs = (pair_i, pair_j)
-        return selected_inverse_banded(S, n_img, image_pairs, pair_i, pair_j)
+        return selected_inverse_banded(S, n_img, image_pairs, pair_i, pair_j, factor)
     if method == "dense":
         d = factor.scale
         Sd = (S.multiply(d[:, None]).multiply(d[None, :])).toarray()
@@ -451,12 +452,13 @@ def banded_inverse_band(ab_chol: np.ndarray, block: int = 64) -> np.ndarray:
 
 
 def selected_inverse_banded(S: sp.csc_matrix, n_img: int, image_pairs: tuple[np.ndarray, np.ndarray],
-                            pair_i: np.ndarray, pair_j: np.ndarray):
+                            pair_i: np.ndarray, pair_j: np.ndarray, factor: Factor):
     """Blocks of Q = S^-1 for S = [[S_ee, S_eg], [S_ge, S_gg]] via a banded Cholesky of S_ee.
 
-    The images are renumbered by reverse Cuthill-McKee so that S_ee is banded; the globals are handled by
-    their Schur complement G = S_gg - S_ge S_ee^-1 S_eg: Q_gg = G^-1, Q_eg = -S_ee^-1 S_eg G^-1 and
-    Q_ee = Z + H G^-1 H^T with H = S_ee^-1 S_eg and Z = S_ee^-1 known inside the band (Takahashi).
+    The images are renumbered by reverse Cuthill-McKee so that S_ee is banded; with the Schur complement of
+    the globals G = S_gg - S_ge S_ee^-1 S_eg: Q_gg = G^-1, Q_eg = -S_ee^-1 S_eg G^-1 and
+    Q_ee = Z + Q_eg Q_gg^-1 Q_ge with Z = S_ee^-1 known inside the band (Takahashi). Q_eg and Q_gg come
+    from n_g solves with the sparse factor of S.
     """
     from scipy.sparse.csgraph import reverse_cuthill_mckee
 
@@ -485,12 +487,13 @@ def selected_inverse_banded(S: sp.csc_matrix, n_img: int, image_pairs: tuple[np.
                               "the adjustment has an undiagnosed rank defect") from None
     Zb = banded_inverse_band(cb)
     if n_g:
-        Seg = Ss[:n_e, n_e:].toarray()[p]
-        H = scipy.linalg.cho_solve_banded((cb, True), Seg, check_finite=False)
-        G = Ss[n_e:, n_e:].toarray() - Seg.T @ H
-        Ginv = np.linalg.inv(0.5 * (G + G.T))
-        Ginv = 0.5 * (Ginv + Ginv.T)
-        HG = H @ Ginv
+        # scaled Q_eg and Q_gg from n_g solves with the sparse factor of S
+        Eg = np.zeros((n, n_g))
+        Eg[n_e + np.arange(n_g), np.arange(n_g)] = 1.0
+        X = factor.solve(Eg) / d[:, None] / d[n_e:][None, :]
+        Ginv = 0.5 * (X[n_e:] + X[n_e:].T)
+        HG = -X[:n_e][p]  # = H G^-1 (scaled, RCM order)
+        H = np.linalg.solve(Ginv, HG.T).T
     else:
         H = np.zeros((n_e, 0))
         HG = H
@@ -499,15 +502,20 @@ def selected_inverse_banded(S: sp.csc_matrix, n_img: int, image_pairs: tuple[np.
     de = d[:n_e].reshape(n_img, 6)
     dg = d[n_e:]
 
-    def eo_blocks(ii, jj):
-        a = (6 * where[ii])[:, None, None] + r6[None, :, None]
-        b = (6 * where[jj])[:, None, None] + r6[None, None, :]
-        Q = _gather_band(Zb, a, b)
-        if n_g:
-            Ha = H.reshape(n_img, 6, n_g)[where[ii]]
-            HGb = HG.reshape(n_img, 6, n_g)[where[jj]]
-            Q = Q + Ha @ HGb.transpose(0, 2, 1)
-        return Q * de[ii][:, :, None] * de[jj][:, None, :]
+    H3 = H.reshape(n_img, 6, n_g)
+    HG3 = HG.reshape(n_img, 6, n_g)
+
+    def eo_blocks(ii, jj, chunk=4096):
+        out = np.empty((ii.size, 6, 6))
+        for c0 in range(0, ii.size, chunk):
+            i, j = ii[c0:c0 + chunk], jj[c0:c0 + chunk]
+            a = (6 * where[i])[:, None, None] + r6[None, :, None]
+            b = (6 * where[j])[:, None, None] + r6[None, None, :]
+            Q = _gather_band(Zb, a, b)
+            if n_g:
+                Q += H3[where[i]] @ HG3[where[j]].transpose(0, 2, 1)
+            out[c0:c0 + chunk] = Q * de[i][:, :, None] * de[j][:, None, :]
+        return out
 
     pair_i, pair_j = np.asarray(pair_i, int), np.asarray(pair_j, int)
     Qee = eo_blocks(pair_i, pair_j)

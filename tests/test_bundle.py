@@ -268,3 +268,48 @@ def test_input_errors_name_the_input_and_the_fix():
         sim.block.ground.is_check)))
     with pytest.raises(AdjustmentInputError, match="approx_centers_m"):
         adjust(nopos, AdjustmentOptions(pos_mode="none"))
+
+
+def test_levenberg_marquardt_fallback_from_poor_approximations():
+    """Far-off approximate orientations: damped steps are taken when Gauss-Newton overshoots, and the result is
+    the same adjustment as from good approximations."""
+    sim = simulate_block(SMALL)
+    t = sim.truth
+    base = dict(control_plan="all", lever_arm_m=tuple(t.lever_arm_m))
+    good = adjust(sim.block, AdjustmentOptions(**base))
+    rng = np.random.default_rng(0)
+    n = len(sim.block.image_ids)
+    poor = replace(sim.block, approx_centers_m=t.centers_m + rng.normal(0, 20.0, (n, 3)),
+                   approx_angles_rad=t.angles_rad + rng.normal(0, 5 * DEG, (n, 3)))
+    res = adjust(poor, AdjustmentOptions(**base))
+    # the rules on confounded parameters judge the geometry on the IMU attitudes, not the poor approximations
+    assert [d["parameters"] for d in res.diagnosis] == [d["parameters"] for d in good.diagnosis]
+    assert any(e["damping"] > 0 for e in res.log), [e["damping"] for e in res.log]
+    assert abs(res.sigma0 / good.sigma0 - 1) < 1e-6
+    np.testing.assert_allclose(res.centers_m, good.centers_m, atol=1e-3 * np.nanmin(good.sigma_centers_m) + 1e-6)
+
+
+def test_summary_has_the_table_2_figures_and_pos_parameters(test1):
+    res = adjust(test1.block, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(test1.truth.lever_arm_m)))
+    s = res.summary()
+    for k in ("sigma0_um", "iterations", "n_observations", "n_unknowns", "redundancy", "n_check", "check_rmse_x_m",
+              "check_rmse_y_m", "check_rmse_xy_m", "check_rmse_z_m", "check_max_xy_m", "check_max_z_m",
+              "theoretical_x_m", "theoretical_y_m", "theoretical_xy_m", "theoretical_z_m"):
+        assert isinstance(s[k], (int, float)), k
+    assert s["redundancy"] == s["n_observations"] - s["n_unknowns"] > 0
+    p = s["parameters"]["gnss_drift_z_m_s[strip 3]"]
+    assert p["status"] == "estimated" and p["sigma"] > 0 and isinstance(p["value"], float)
+    assert s["parameters"]["boresight_kappa_rad"]["status"] == "merged"
+    assert [e["iteration"] for e in s["log"]] == list(range(1, s["iterations"] + 1))
+    assert s["log"][-1]["max_correction_sigma"] < res.options.tolerance_sigma
+    # residuals of every observation group
+    n_img_obs = int(np.isfinite(res.v_image_mm[:, 0]).sum())  # no AP / POS priors in this run
+    assert 2 * n_img_obs + 6 * len(res.image_ids) + 3 * len(res.control_ids) == res.n_observations
+    assert np.all(np.isfinite(res.v_gnss_m)) and np.all(np.isfinite(res.v_imu_rad))
+    # eq. 9: sigma0^2 = v^T P v / r with every group's a-priori sigma
+    b = test1.block
+    w_img = np.nansum(res.v_image_mm**2 / b.observations.sigma_mm[:, None] ** 2)
+    w_pos = np.sum(res.v_gnss_m**2 / b.pos.sigma_xyz_m**2) + np.sum(res.v_imu_rad**2 / b.pos.sigma_angles_rad**2)
+    gi = [list(b.ground.point_index).index(b.point_ids.index(c)) for c in res.control_ids]
+    w_gcp = np.sum(res.v_gcp_m[gi] ** 2 / b.ground.sigma_xyz_m[gi] ** 2)
+    assert abs(np.sqrt((w_img + w_pos + w_gcp) / res.redundancy) / res.sigma0 - 1) < 1e-6
