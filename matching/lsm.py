@@ -45,7 +45,7 @@ class LsmOptions:
     max_iterations: int = 30
     tolerance_px: float = 1e-3  # converged when the update of t is below this
     max_shift_px: float = 4.0  # reject a point that moves further than this from its start position
-    min_correlation: float = 0.7  # reject a point whose final correlation coefficient is lower
+    min_correlation: float = 0.85  # reject a point whose final correlation is lower (below, errors of ~1 px)
     min_std_dn: float = 1.0  # reject a reference patch flatter than this (grey-value std)
     batch: int = 256  # points solved together (memory ~ batch * (2h+1)^2 * 16 * 12 bytes)
 
