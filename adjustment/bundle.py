@@ -448,11 +448,11 @@ def adjust(block: Block, options: AdjustmentOptions | None = None) -> Adjustment
     # rank-defect diagnosis at the approximate values
     ne, res, _ = _linearize(P, state)
     n_free = layout.n_free
-    found, red0 = _diagnose(P, ne, options)
+    found, red0, fac0 = _diagnose(P, ne, options)
     diagnosis += found
     if layout.n_free != n_free:
         ne, res, _ = _linearize(P, state)
-        red0 = None
+        red0 = fac0 = None
 
     # Gauss-Newton with Levenberg-Marquardt fallback
     log: list[dict] = []
@@ -468,10 +468,13 @@ def adjust(block: Block, options: AdjustmentOptions | None = None) -> Adjustment
     plan = red0.plan if red0 is not None else None
     for it in range(1, options.max_iterations + 1):
         while True:
-            red = red0 if (red0 is not None and lam == 0.0) else reduce(ne, lam, plan)
-            red0 = None
+            if red0 is not None and fac0 is not None and lam == 0.0:
+                red, fac = red0, fac0
+            else:
+                red = reduce(ne, lam, plan)
+                fac = Factor(red.S)
+            red0 = fac0 = None
             plan = red.plan
-            fac = Factor(red.S)
             dr = fac.solve(red.rhs)
             dp = back_substitute(ne, red, dr)
             trial = _apply_step(P, state, dr, dp)
@@ -584,14 +587,20 @@ def _approximate_eo(block: Block, conv: AngleConvention, pos, lever0, bore0, cam
 def _diagnose(P: _Problem, ne, options: AdjustmentOptions):
     """Numerical rank-defect diagnosis of the global parameters; drops (fixes) or raises per the options.
 
-    Returns the diagnosis entries and the reduced system it analysed (reusable when nothing was dropped).
+    Returns the diagnosis entries and the reduced system it analysed with its factor (reusable for the
+    first iteration when nothing was dropped).
     """
     L = P.layout
     red = reduce(ne)
+    try:
+        full = Factor(red.S)
+    except RankDefectError:
+        full = None
+    G, fac = global_schur(red.S, P.n_img, full)  # raises on an EO datum defect
+    if full is None or fac is not full:
+        full = None
     if L.n_free == 0:
-        global_schur(red.S, P.n_img)  # raises on an EO datum defect
-        return [], red
-    G, _ = global_schur(red.S, P.n_img)
+        return [], red, full
     free_idx = np.flatnonzero(L.free)
     drops = null_space_drops(G, np.diag(red.S[6 * P.n_img:, 6 * P.n_img:].toarray()), options.rank_tolerance,
                              [L.kinds[i] for i in free_idx])
@@ -630,7 +639,7 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions):
                               f"independent parameters",
                     "remedy": "; ".join(f"{k}: {REMEDY[k]}" for k in kinds) + "; or give them a-priori sigmas",
                     "message": f"weakly determined: {describe(names)} (eigenvalue {ev:.1e})"})
-    return out, red
+    return out, red, full
 
 
 def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2, sigma_mm,

@@ -29,24 +29,31 @@ LARGE = BlockParams(seed=3, n_strips=40, images_per_strip=50, points_per_footpri
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def single_thread_blas() -> list[str]:
-    """Set every loaded OpenBLAS (numpy's and scipy's) to one thread; returns the libraries it set."""
-    done = []
-    import numpy
-    import scipy
+class single_thread_blas:
+    """Context manager: every loaded OpenBLAS (numpy's and scipy's) runs one thread; restored on exit."""
 
-    for pkg in (numpy, scipy):
-        libdir = os.path.join(os.path.dirname(os.path.dirname(pkg.__file__)), f"{pkg.__name__}.libs")
-        for path in glob.glob(os.path.join(libdir, "*openblas*.so*")):
-            lib = ctypes.CDLL(path)
-            for sym in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                        "openblas_set_num_threads64_", "openblas_set_num_threads"):
-                fn = getattr(lib, sym, None)
-                if fn is not None:
-                    fn(ctypes.c_int(1))
-                    done.append(os.path.basename(path))
-                    break
-    return done
+    def __enter__(self):
+        import numpy
+        import scipy
+
+        self.libs = []
+        for pkg in (numpy, scipy):
+            libdir = os.path.join(os.path.dirname(os.path.dirname(pkg.__file__)), f"{pkg.__name__}.libs")
+            for path in glob.glob(os.path.join(libdir, "*openblas*.so*")):
+                lib = ctypes.CDLL(path)
+                for suffix in ("64_", ""):
+                    set_ = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
+                    get_ = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
+                    if set_ is not None and get_ is not None:
+                        self.libs.append((os.path.basename(path), set_, int(get_())))
+                        set_(ctypes.c_int(1))
+                        break
+        return self
+
+    def __exit__(self, *exc):
+        for _, set_, n in self.libs:
+            set_(ctypes.c_int(n))
+        return False
 
 
 def best_of(fn, repeat: int = 3):
@@ -268,9 +275,13 @@ def table2(sim, name: str, variants: dict) -> dict:
 
 
 def main() -> None:
-    """Run every benchmark section and print its figures."""
-    libs = single_thread_blas()
-    print(f"bench_adjustment: BLAS threads set to 1 in {', '.join(libs) or 'no library found'}")
+    """Run every benchmark section and print its figures (BLAS single-threaded meanwhile)."""
+    with single_thread_blas() as blas:
+        print(f"bench_adjustment: BLAS threads set to 1 in {', '.join(n for n, _, _ in blas.libs) or 'none found'}")
+        _main()
+
+
+def _main() -> None:
 
     # 1. Test 1 block: converge and all covariances
     sim = simulate_block(TEST1)
@@ -313,8 +324,10 @@ def main() -> None:
     v1 = {
         "calibrated (truth, no POS APs)": (sim.block, dict(pos_mode="calibrated",
                                                            pos_calibration=truth_calibration(sim))),
-        "calibrated (truth) + self-cal": (corrected, dict(lever_arm_m=lever)),
+        "calibrated (truth) + self-cal": (corrected, dict(lever_arm_m=lever, estimate_boresight=False,
+                                                          boresight_rad=tuple(sim.truth.boresight_rad))),
         "uncalibrated + self-cal": (sim.block, dict(lever_arm_m=lever)),
+        "uncal, lever arm unknown": (sim.block, dict(estimate_lever_arm=True)),
         "uncal, IMU per block": (sim.block, dict(lever_arm_m=lever, imu_shift="block", imu_drift="block")),
         "uncal, IMU block, no drift/boresight": (sim.block, dict(lever_arm_m=lever, imu_shift="block",
                                                                   imu_drift="none", gnss_drift="none",

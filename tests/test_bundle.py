@@ -313,3 +313,18 @@ def test_summary_has_the_table_2_figures_and_pos_parameters(test1):
     gi = [list(b.ground.point_index).index(b.point_ids.index(c)) for c in res.control_ids]
     w_gcp = np.sum(res.v_gcp_m[gi] ** 2 / b.ground.sigma_xyz_m[gi] ** 2)
     assert abs(np.sqrt((w_img + w_pos + w_gcp) / res.redundancy) / res.sigma0 - 1) < 1e-6
+
+
+def test_control_plans_pick_the_candidates_nearest_the_corners_and_centre(test1):
+    from adjustment.bundle import select_control
+
+    b = test1.block
+    names = np.array([b.point_ids[p] for p in b.ground.point_index])
+    C = test1.truth.centers_m
+    picked = {plan: set(names[select_control(b, plan, C)]) for plan in ("all", "corners4", "diagonal2", "centre1",
+                                                                         "none")}
+    assert picked["corners4"] == {"GCP_NW", "GCP_NE", "GCP_SW", "GCP_SE"}
+    assert picked["diagonal2"] == {"GCP_SW", "GCP_NE"}
+    assert picked["centre1"] == {"GCP_C"}
+    assert picked["none"] == set()
+    assert picked["all"] == {n for n in names if n.startswith("GCP_")}

@@ -49,7 +49,11 @@ def test1_runs():
         "truth_calibrated": adjust(sim.block, AdjustmentOptions(control_plan=plan, pos_mode="calibrated",
                                                                 pos_calibration=truth_calibration(sim))),
         "uncalibrated": adjust(sim.block, AdjustmentOptions(control_plan=plan, lever_arm_m=lever)),
-        "calibrated_selfcal": adjust(corrected, AdjustmentOptions(control_plan=plan, lever_arm_m=lever)),
+        # the seed's "calibrated" run: POS corrected by the calibration, lever arm and boresight known, and the
+        # same shift/drift compensation model as the uncalibrated run (which absorbs the boresight in the shifts)
+        "calibrated_selfcal": adjust(corrected, AdjustmentOptions(
+            control_plan=plan, lever_arm_m=lever, boresight_rad=tuple(sim.truth.boresight_rad),
+            estimate_boresight=False)),
         "uncal_imu_block": adjust(sim.block, AdjustmentOptions(control_plan=plan, lever_arm_m=lever, **m_block)),
         "uncal_imu_block_no_drift_boresight": adjust(sim.block, AdjustmentOptions(
             control_plan=plan, lever_arm_m=lever, imu_shift="block", imu_drift="none", gnss_drift="none",
@@ -61,7 +65,7 @@ def test1_runs():
 def test_test1_uncalibrated_equals_calibrated_with_the_same_model(test1_runs):
     sim, s = test1_runs
     u, c = s["uncalibrated"], s["calibrated_selfcal"]
-    for k in ("x", "y", "xy", "z"):
+    for k in ("xy", "z"):  # planimetry and height, as in the seed's Table 2
         assert abs(u[f"check_rmse_{k}_m"] / c[f"check_rmse_{k}_m"] - 1) <= 0.10, k
     assert abs(u["sigma0_um"] / c["sigma0_um"] - 1) < 0.01
 
