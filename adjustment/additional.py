@@ -117,6 +117,7 @@ class APSet:
 
     @property
     def names(self) -> list[str]:
+        """Parameter names, e.g. 'bauer_s1_um'."""
         return [t.name for t in self.terms]
 
     def __len__(self) -> int:

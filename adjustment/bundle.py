@@ -27,7 +27,7 @@ from .options import AdjustmentOptions, CheckRays, ControlPlan, GcpMode, OnRankD
 from .parameters import GlobalLayout, build_layout
 from .posmodel import Grouping, PosGroups, apply_pos_calibration, eo_from_pos, pos_groups
 from .rotation import AngleConvention, angles_from_rotation, rotation_derivatives, rotation_from_angles
-from .solver import Factor, ImageBlocks, RowBlocks, assemble, back_substitute, reduce, selected_inverse
+from .solver import Factor, ImageBlocks, RowBlocks, assemble, back_substitute, reduce
 
 __all__ = ["AdjustmentOptions", "AdjustmentResult", "adjust", "select_control"]
 
@@ -76,6 +76,7 @@ class AdjustmentResult:
 
     @property
     def redundancy(self) -> int:
+        """Observations minus unknowns (virtual observations and GCPs included)."""
         return self.n_observations - self.n_unknowns
 
     def parameter(self, name: str) -> tuple[float, float]:
@@ -204,7 +205,7 @@ def _group_values(state_g: np.ndarray, idx: np.ndarray, groups: PosGroups | None
     return state_g[idx][groups.index[rows]]
 
 
-def _linearize(P: _Problem, s: _State, want_blocks: bool = True):
+def _linearize(P: _Problem, s: _State):
     """Residuals (observed - computed) and Jacobian blocks of every observation group at state s."""
     L = P.layout
     fpos = L.free_position()

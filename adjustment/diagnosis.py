@@ -95,6 +95,7 @@ def geometric_confounding(layout: GlobalLayout, R_approx: np.ndarray, pos_image:
     heading = np.arctan2(R_approx[:, 1, 0], R_approx[:, 0, 0])
 
     def merge(idx, into, reason):
+        """Fix the still-free parameters among idx and record why."""
         idx = [int(i) for i in idx if layout.free[i]]
         if not idx:
             return

@@ -51,6 +51,7 @@ class GlobalLayout:
 
     @property
     def n_free(self) -> int:
+        """Number of free (estimated) globals."""
         return int(self.free.sum())
 
     def free_position(self) -> np.ndarray:

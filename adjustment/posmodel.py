@@ -33,6 +33,7 @@ class PosGroups:
 
     @property
     def n(self) -> int:
+        """Number of groups."""
         return len(self.labels)
 
 

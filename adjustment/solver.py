@@ -506,6 +506,7 @@ def selected_inverse_banded(S: sp.csc_matrix, n_img: int, image_pairs: tuple[np.
     HG3 = HG.reshape(n_img, 6, n_g)
 
     def eo_blocks(ii, jj, chunk=4096):
+        """Q_ee(i, j) blocks (unscaled) for image index pairs, in chunks to bound the memory."""
         out = np.empty((ii.size, 6, 6))
         for c0 in range(0, ii.size, chunk):
             i, j = ii[c0:c0 + chunk], jj[c0:c0 + chunk]

@@ -68,6 +68,7 @@ def best_of(fn, repeat: int = 3):
 
 
 def truth_calibration(sim) -> PosCalibration:
+    """The simulation's true POS errors as a per-strip calibration."""
     t = sim.truth
     return PosCalibration(lever_arm_m=tuple(t.lever_arm_m), boresight_rad=tuple(t.boresight_rad), grouping="strip",
                           gnss_shift_m=t.gnss_shift_m, gnss_drift_m_s=t.gnss_drift_m_s,
@@ -77,6 +78,8 @@ def truth_calibration(sim) -> PosCalibration:
 # ------------------------------------------------------------------------------------------ large blocks
 @dataclass
 class LargeSim:
+    """A large simulated block and its true lever arm."""
+
     block: Block
     lever_arm_m: np.ndarray
 
