@@ -132,7 +132,7 @@ class FilmMask:
 
 @dataclass(frozen=True, kw_only=True)
 class FeatureOptions:
-    """SIFT detection options; sizes in pixels of the pyramid level unless named _full_px."""
+    """SIFT detection options; tile sizes in pixels of the pyramid level."""
 
     level: int = 2  # pyramid level: features on the scan reduced by 2**level (0 = full resolution)
     tile_px: int = 1024  # tile core size at the level (a multiple of 16)
@@ -143,7 +143,7 @@ class FeatureOptions:
     sigma: float = 1.6
     n_octave_layers: int = 3
     intensity_range: tuple[float, float] | None = None  # grey values mapped to 0..255 for non-uint8 scans
-    threads: int = 0  # OpenCV threads (0: OpenCV's default)
+    threads: int = 0  # sets OpenCV's (process-wide) thread count when > 0; 1 in a process pool
 
     def __post_init__(self):
         if self.level < 0 or self.tile_px < 64 or self.tile_px % 16:

@@ -189,3 +189,20 @@ def test_colmap_database_of_the_block(run, tmp_path):
         assert db.num_verified_image_pairs() == len(matches)
     finally:
         db.close()
+
+
+def test_per_image_and_per_pair_inputs_pickle(run):
+    """What a process pool sends: features, options, predictions, LSM jobs and results all pickle."""
+    import pickle
+
+    from matching.features import PixelFilm
+
+    feats, plan = run["feats"], run["plan"]
+    jobs = plan.search_jobs(0, {int(k): np.zeros((21, 21), np.float32) for k in plan.tracks.obs_track})
+    mask = FilmMask.from_camera(run["cam"])
+    items = (feats[0], run["matches"][0], jobs, mask, FeatureOptions(), MatchOptions(), LsmOptions(),
+             PixelFilm(np.eye(3)[:2]))
+    back = pickle.loads(pickle.dumps(items))
+    np.testing.assert_array_equal(back[0].descriptors, feats[0].descriptors)
+    np.testing.assert_array_equal(back[2].obs_rows, jobs.obs_rows)
+    assert back[3].contains(np.zeros((1, 2)))[0]
