@@ -28,6 +28,7 @@ from .parameters import GlobalLayout, build_layout
 from .posmodel import Grouping, PosGroups, apply_pos_calibration, eo_from_pos, pos_groups
 from .rotation import AngleConvention, angles_from_rotation, rotation_derivatives, rotation_from_angles
 from .solver import Factor, ImageBlocks, RowBlocks, assemble, back_substitute, reduce
+from .threads import blas_threads
 
 __all__ = ["AdjustmentOptions", "AdjustmentResult", "adjust", "select_control"]
 
@@ -305,8 +306,13 @@ def _apply_step(P: _Problem, s: _State, dr: np.ndarray, dp: np.ndarray) -> _Stat
 # ----------------------------------------------------------------------------------------------- adjust
 def adjust(block: Block, options: AdjustmentOptions | None = None) -> AdjustmentResult:
     """POS-supported self-calibrating bundle block adjustment of a block (seed section 2, eqs. 1-11)."""
-    t_start = time.perf_counter()
     options = options or AdjustmentOptions()
+    with blas_threads(options.blas_threads):
+        return _adjust(block, options)
+
+
+def _adjust(block: Block, options: AdjustmentOptions) -> AdjustmentResult:
+    t_start = time.perf_counter()
     _check_block(block)
     conv = AngleConvention(options.angle_convention or block.convention)
     cam = block.camera

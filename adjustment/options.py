@@ -93,6 +93,7 @@ class AdjustmentOptions:
     covariance: bool = True  # compute Qxx blocks, point and check-point accuracies
     posterior_scaling: bool = True  # sigmas = sigma0 * sqrt(Qxx) (seed eq. 9); False: a-priori
     covariance_method: str = "banded"  # Qxx blocks: "banded" (Takahashi), "dense" or "solves" (for checks)
+    blas_threads: int | None = 1  # OpenBLAS threads while adjusting (adjustment/threads.py); None: unchanged
 
     def __post_init__(self):
         for name, enum in (("angle_convention", AngleConvention), ("control_plan", ControlPlan),
@@ -135,5 +136,8 @@ class AdjustmentOptions:
         if self.covariance_method not in ("banded", "dense", "solves"):
             raise AdjustmentInputError(f"AdjustmentOptions.covariance_method={self.covariance_method!r} is not "
                                        f"one of ['banded', 'dense', 'solves']")
+        if self.blas_threads is not None and int(self.blas_threads) < 1:
+            raise AdjustmentInputError(f"AdjustmentOptions.blas_threads must be >= 1 or None, got "
+                                       f"{self.blas_threads}")
         if self.max_iterations < 1:
             raise AdjustmentInputError(f"AdjustmentOptions.max_iterations must be >= 1, got {self.max_iterations}")

@@ -9,9 +9,6 @@ pycolmap. BLAS runs single-threaded (the machine is shared; Ceres runs with one 
 
 from __future__ import annotations
 
-import ctypes
-import glob
-import os
 import time
 from dataclasses import dataclass, replace
 
@@ -22,6 +19,7 @@ from adjustment.bundle import AdjustmentOptions, adjust
 from adjustment.camera import ideal_from_film, project
 from adjustment.posmodel import PosCalibration, apply_pos_calibration, eo_from_pos
 from adjustment.rotation import rotation_from_angles
+from adjustment.threads import blas_threads
 from sample_data.block import TEST1, TEST2, BlockParams, Terrain, imu_angles, make_camera, simulate_block
 
 DEG = np.pi / 180.0
@@ -29,33 +27,6 @@ LARGE = BlockParams(seed=3, n_strips=40, images_per_strip=50, points_per_footpri
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-class single_thread_blas:
-    """Context manager: every loaded OpenBLAS (numpy's and scipy's) runs one thread; restored on exit."""
-
-    def __enter__(self):
-        import numpy
-        import scipy
-
-        self.libs = []
-        for pkg in (numpy, scipy):
-            libdir = os.path.join(os.path.dirname(os.path.dirname(pkg.__file__)), f"{pkg.__name__}.libs")
-            for path in glob.glob(os.path.join(libdir, "*openblas*.so*")):
-                lib = ctypes.CDLL(path)
-                for suffix in ("64_", ""):
-                    set_ = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
-                    get_ = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
-                    if set_ is not None and get_ is not None:
-                        self.libs.append((os.path.basename(path), set_, int(get_())))
-                        set_(ctypes.c_int(1))
-                        break
-        return self
-
-    def __exit__(self, *exc):
-        for _, set_, n in self.libs:
-            set_(ctypes.c_int(n))
-        return False
-
-
 def best_of(fn, repeat: int = 3):
     """(best wall time s, best CPU time s, last result) over `repeat` runs."""
     wall, cpu, out = np.inf, np.inf, None
@@ -279,8 +250,8 @@ def table2(sim, name: str, variants: dict) -> dict:
 
 def main() -> None:
     """Run every benchmark section and print its figures (BLAS single-threaded meanwhile)."""
-    with single_thread_blas() as blas:
-        print(f"bench_adjustment: BLAS threads set to 1 in {', '.join(n for n, _, _ in blas.libs) or 'none found'}")
+    with blas_threads(1) as blas:
+        print(f"bench_adjustment: BLAS threads set to 1 in {', '.join(blas.libraries) or 'none found'}")
         _main()
 
 

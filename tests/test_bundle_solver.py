@@ -165,3 +165,17 @@ def test_accuracy_formulas_seed_eqs_10_and_11():
     th = theoretical_accuracy(np.array([[0.1, 0.2, 0.3], [0.3, 0.2, 0.1], [np.nan, 1, 1]]))
     assert th["xy"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.09 + 0.04) / 2))
     assert th["z"] == pytest.approx(np.sqrt((0.09 + 0.01) / 2))
+
+
+def test_blas_threads_are_limited_inside_and_restored_after():
+    from adjustment.threads import _openblas_libraries, blas_threads
+
+    libs = _openblas_libraries()
+    if not libs:
+        pytest.skip("no bundled OpenBLAS found")
+    before = [int(get()) for _, _, get in libs]
+    with blas_threads(1) as ctx:
+        assert ctx.libraries and all(int(get()) == 1 for _, _, get in libs)
+    assert [int(get()) for _, _, get in libs] == before
+    with blas_threads(None):
+        assert [int(get()) for _, _, get in libs] == before
