@@ -699,7 +699,12 @@ def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_
         eo_cov = s2 * eo_blocks
         sig_pts[P.unknown_points] = np.sqrt(s2 * np.einsum("nii->ni", cov_pts))
         if cov_chk is not None:
-            chk_sig = np.sqrt(s2 * np.einsum("nii->ni", cov_chk[1]))[np.searchsorted(cov_chk[0], chk)]
+            # check points seen in fewer than two images have no intersection and keep NaN sigmas
+            sig_c = np.sqrt(s2 * np.einsum("nii->ni", cov_chk[1]))
+            at = np.minimum(np.searchsorted(cov_chk[0], chk), max(len(cov_chk[0]) - 1, 0))
+            found = (len(cov_chk[0]) > 0) & (np.asarray(cov_chk[0])[at] == chk) if len(cov_chk[0]) else \
+                np.zeros(chk.size, bool)
+            chk_sig[found] = sig_c[at[found]]
         if n_gf:
             d = np.sqrt(np.diag(Qgg))
             corr = Qgg / np.outer(d, d)
