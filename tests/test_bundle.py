@@ -328,3 +328,21 @@ def test_control_plans_pick_the_candidates_nearest_the_corners_and_centre(test1)
     assert picked["centre1"] == {"GCP_C"}
     assert picked["none"] == set()
     assert picked["all"] == {n for n in names if n.startswith("GCP_")}
+
+
+def test_a_check_point_seen_in_one_image_is_left_out_of_the_check_statistics():
+    sim = simulate_block(SMALL)
+    b = sim.block
+    obs = b.observations
+    chk = int(b.ground.point_index[np.flatnonzero(b.ground.is_check)[0]])
+    rows = np.flatnonzero(obs.point_index == chk)
+    keep = np.ones(len(obs), bool)
+    keep[rows[1:]] = False
+    blk = replace(b, observations=replace(obs, image_index=obs.image_index[keep], point_index=obs.point_index[keep],
+                                          xy_film_mm=obs.xy_film_mm[keep], sigma_mm=obs.sigma_mm[keep]))
+    res = adjust(blk, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(sim.truth.lever_arm_m)))
+    k = res.check_ids.index(b.point_ids[chk])
+    assert np.all(np.isnan(res.check_delta_m[k])) and np.all(np.isnan(res.check_sigma_m[k]))
+    others = np.delete(np.arange(len(res.check_ids)), k)
+    assert np.all(np.isfinite(res.check_sigma_m[others]))
+    assert res.summary()["n_check"] == len(res.check_ids) - 1
