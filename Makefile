@@ -24,8 +24,9 @@ sample: $(SAMPLE_PROJECT)
 run: $(SAMPLE_PROJECT)
 	$(PY) -m pipeline run $(SAMPLE_PROJECT)
 
+# one BLAS thread per process: the suite and the executor's workers share 2 cores (7x faster than oversubscribed)
 test: $(STAMP)
-	$(PY) -m pytest -q
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) -m benchmarks
