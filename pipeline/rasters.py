@@ -402,49 +402,36 @@ def write_epipolar_pair(folder: str | Path, name: str, left: np.ndarray, right: 
     return {"left": lp, "right": rp, "json": jp}
 
 
+def _ortho_job(job, crs, interp, frame, nodata, window_cells, cog) -> Path:
+    """Rectify one image onto its grid and write it (one job of write_orthophotos)."""
+    from orthophoto.rectify import rectify_image
+
+    image, grid, surface, path = job
+    probe = np.asarray(image.read_window(0, 0, 1, 1))
+    bands = 1 if probe.ndim == 2 else probe.shape[2]
+    tiles = rectify_image(image, grid, surface, interp=interp, frame=frame, window_cells=window_cells,
+                          nodata=nodata)
+    return write_geotiff(path, grid, crs, tiles, count=bands, dtype=probe.dtype, nodata=nodata, cog=cog,
+                         block=window_cells)
+
+
 def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "cubic", frame=None,
                       nodata: int = 0, window_cells: int = 512, cog: bool = True) -> list[Path]:
     """Orthorectify and write several images at once: jobs of (OrientedImage, Grid, Surface, path).
 
-    Up to ``workers`` images are processed concurrently (threads; each rectifies and writes its own file),
-    so that the compression of one file overlaps the rectification of another. Memory: ``workers`` windows
-    and their scan windows, plus GDAL's write buffers.
+    Up to ``workers`` images are processed concurrently (threads: numpy, OpenCV and GDAL release the GIL),
+    each rectifying and writing its own file, so that the compression of one file overlaps the
+    rectification of another. Memory: per worker one window, its scan window and GDAL's write buffers.
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from orthophoto.rectify import IDENTITY, rectify_image
+    from orthophoto.rectify import IDENTITY
 
-    frame = IDENTITY if frame is None else frame
-
-    def one(job):
-        image, grid, surface, path = job
-        probe = np.asarray(image.read_window(0, 0, 1, 1))
-        bands = 1 if probe.ndim == 2 else probe.shape[2]
-        tiles = rectify_image(image, grid, surface, interp=interp, frame=frame, window_cells=window_cells,
-                              nodata=nodata)
-        return write_geotiff(path, grid, crs, tiles, count=bands, dtype=probe.dtype, nodata=nodata, cog=cog,
-                             block=window_cells)
-
-    if workers <= 1:
-        return [one(j) for j in jobs]
-    with ThreadPoolExecutor(max_workers=workers) as ex:
-        return list(ex.map(one, jobs))
-
-
-def write_dsm(folder: str | Path, name: str, fused, crs, cog: bool = True) -> dict[str, Path]:
-    """Write a fused DSM (orthophoto.dense.FusedDsm) as <name>.tif (float32 m, holes filled) and
-    <name>_count.tif (uint16 models per cell, 0 where filled), both on the DSM's grid in the project CRS."""
-    folder = Path(folder)
-    g = fused.surface.grid
-    h = fused.surface.heights_m
-    cnt = fused.count.astype(np.uint16)
-    dsm = write_geotiff(folder / f"{name}.tif", g, crs, ((w, h[w[0]:w[0] + w[2], w[1]:w[1] + w[3]])
-                                                          for w in g.windows(512)),
-                        count=1, dtype="float32", nodata=float("nan"), cog=cog)
-    count = write_geotiff(folder / f"{name}_count.tif", g, crs, ((w, cnt[w[0]:w[0] + w[2], w[1]:w[1] + w[3]])
-                                                                  for w in g.windows(512)),
-                          count=1, dtype="uint16", nodata=None, cog=cog)
-    return {"dsm": dsm, "count": count}
+    args = (crs, interp, IDENTITY if frame is None else frame, nodata, window_cells, cog)
+    if workers <= 1 or len(jobs) <= 1:
+        return [_ortho_job(j, *args) for j in jobs]
+    with ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
+        return list(ex.map(lambda j: _ortho_job(j, *args), jobs))
 
 
 def write_mosaic(path: str | Path, mosaic, crs, seams_path: str | Path | None = None, workers: int = 2,
