@@ -434,6 +434,22 @@ def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "c
         return list(ex.map(lambda j: _ortho_job(j, *args), jobs))
 
 
+def write_dsm(folder: str | Path, name: str, fused, crs, cog: bool = True) -> dict[str, Path]:
+    """Write a fused DSM (orthophoto.dense.FusedDsm) as <name>.tif (float32 m, holes filled) and
+    <name>_count.tif (uint16 models per cell, 0 where filled), both on the DSM's grid in the project CRS."""
+    folder = Path(folder)
+    g = fused.surface.grid
+    h = fused.surface.heights_m
+    cnt = fused.count.astype(np.uint16)
+    dsm = write_geotiff(folder / f"{name}.tif", g, crs, ((w, h[w[0]:w[0] + w[2], w[1]:w[1] + w[3]])
+                                                          for w in g.windows(512)),
+                        count=1, dtype="float32", nodata=float("nan"), cog=cog)
+    count = write_geotiff(folder / f"{name}_count.tif", g, crs, ((w, cnt[w[0]:w[0] + w[2], w[1]:w[1] + w[3]])
+                                                                  for w in g.windows(512)),
+                          count=1, dtype="uint16", nodata=None, cog=cog)
+    return {"dsm": dsm, "count": count}
+
+
 def write_mosaic(path: str | Path, mosaic, crs, seams_path: str | Path | None = None, workers: int = 2,
                  cog: bool = True) -> dict[str, Path]:
     """Write an orthophoto.Mosaic as a COG, window by window; optionally its seam raster (uint16 image
