@@ -401,3 +401,22 @@ def test_inner_orientation_objects_rectify_like_the_exact_scan_affine(scene, mod
     a, b_ = pixel_maps(exact, win, h), pixel_maps(fitted, win, h)
     assert np.array_equal(a[2], b_[2])
     assert np.abs(a[0] - b_[0]).max() < 1e-3 and np.abs(a[1] - b_[1]).max() < 1e-3
+
+
+def test_write_orthophotos_concurrently_equals_one_by_one(scene, tmp_path):
+    from pipeline.rasters import write_orthophotos
+
+    images = scene.images(*scene.true_eo())[:3]
+    jobs = []
+    for im in images:
+        cx, cy = im.center_m[:2]
+        g = Grid.covering((cx - 400, cy - 300, cx + 400, cy + 300), scene.gsd_m)
+        jobs.append((im, g, scene.terrain, tmp_path / f"{im.name}.tif"))
+    par = write_orthophotos(jobs, "EPSG:32632", workers=2)
+    seq = write_orthophotos([(i, g, s, p.with_name("seq_" + p.name)) for i, g, s, p in jobs], "EPSG:32632",
+                            workers=1)
+    for a, b in zip(par, seq):
+        with rasterio.open(a) as da, rasterio.open(b) as db:
+            assert da.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
+            x = da.read(1)
+            assert np.array_equal(x, db.read(1)) and (x > 0).mean() > 0.9
