@@ -440,6 +440,31 @@ def rectify_window(image: OrientedImage, win: Grid, heights: np.ndarray, interp:
     return sample_scan(image, col, row, valid, interp, nodata), valid
 
 
+_CV_LOCK = __import__("threading").Lock()
+_CV_STATE = {"depth": 0, "saved": None}
+
+
+class single_threaded_opencv:
+    """Context: OpenCV's own thread pool off (1 thread) while this package parallelises windows or images
+    itself; OpenCV's pool otherwise spends CPU time spinning. Re-entrant across threads; the outermost exit
+    restores the previous setting."""
+
+    def __enter__(self):
+        with _CV_LOCK:
+            if _CV_STATE["depth"] == 0:
+                _CV_STATE["saved"] = cv2.getNumThreads()
+                cv2.setNumThreads(1)
+            _CV_STATE["depth"] += 1
+        return self
+
+    def __exit__(self, *exc):
+        with _CV_LOCK:
+            _CV_STATE["depth"] -= 1
+            if _CV_STATE["depth"] == 0:
+                cv2.setNumThreads(_CV_STATE["saved"])
+        return False
+
+
 def parallel_map(fn, items, workers: int = 1, lookahead: int = 2):
     """fn over items in order, in ``workers`` threads (numpy, OpenCV and rasterio release the GIL), with at
     most workers * lookahead results pending so that memory stays bounded."""
@@ -451,7 +476,7 @@ def parallel_map(fn, items, workers: int = 1, lookahead: int = 2):
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(max_workers=workers) as ex:
+    with single_threaded_opencv(), ThreadPoolExecutor(max_workers=workers) as ex:
         pending = deque()
         for it in items:
             pending.append(ex.submit(fn, it))

@@ -425,12 +425,12 @@ def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "c
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from orthophoto.rectify import IDENTITY
+    from orthophoto.rectify import IDENTITY, single_threaded_opencv
 
     args = (crs, interp, IDENTITY if frame is None else frame, nodata, window_cells, cog)
     if workers <= 1 or len(jobs) <= 1:
         return [_ortho_job(j, *args) for j in jobs]
-    with ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
+    with single_threaded_opencv(), ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
         return list(ex.map(lambda j: _ortho_job(j, *args), jobs))
 
 
