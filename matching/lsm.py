@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from adjustment.threads import blas_threads
+
 from . import MatchingError
 
 ReadWindow = Callable[[int, int, int, int], np.ndarray]
@@ -48,6 +50,7 @@ class LsmOptions:
     min_correlation: float = 0.85  # reject a point whose final correlation is lower (below, errors of ~1 px)
     min_std_dn: float = 1.0  # reject a reference patch flatter than this (grey-value std)
     batch: int = 256  # points solved together (memory ~ batch * (2h+1)^2 * 16 * 12 bytes)
+    blas_threads: int | None = 1  # OpenBLAS threads while solving (small batched systems); None: unchanged
 
     def __post_init__(self):
         if self.half_window_px < 3:
@@ -272,6 +275,11 @@ def refine_points(read_window: ReadWindow, ref_patches: np.ndarray, colrow_init_
 
     With the scan's shape_px (rows, cols), a point whose patch reaches beyond the scan is flagged OUTSIDE.
     """
+    with blas_threads(options.blas_threads):
+        return _refine_points(read_window, ref_patches, colrow_init_px, affine_init, options, shape_px)
+
+
+def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, options, shape_px) -> LsmResult:
     init = np.asarray(colrow_init_px, float).reshape(-1, 2)
     k = len(init)
     A0 = np.tile(np.eye(2), (k, 1, 1)) if affine_init is None else np.asarray(affine_init, float).reshape(k, 2, 2)

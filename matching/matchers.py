@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from adjustment.camera import Camera, project, ray_from_film
+from adjustment.threads import blas_threads
 
 from . import MatchingError
 from .features import Features
@@ -43,6 +44,8 @@ class MatchOptions:
     planar_ratio: float = 0.95  # auto: homography if its inliers >= this x the fundamental matrix's
     min_inliers: int = 15  # fewer verified matches: the pair is reported empty
     guided: bool = True  # with a prediction, compare descriptors only with features near the prediction
+    blas_threads: int | None = 1  # OpenBLAS threads while matching (spinning threads cost 3-10 x on shared
+    #                               cores for the many small products); None leaves them alone
 
     def __post_init__(self):
         if not 0.0 < self.ratio <= 1.0:
@@ -306,6 +309,12 @@ def verify_geometry(xy_a_mm: np.ndarray, xy_b_mm: np.ndarray, threshold_mm: floa
 def match_pair(feat_a: Features, feat_b: Features, options: MatchOptions = MatchOptions(),
                prediction: PairPrediction | None = None, image_a: int = 0, image_b: int = 1) -> PairMatches:
     """Verified matches of two images' features (see module); image_a/b are the indices reported back."""
+    with blas_threads(options.blas_threads):
+        return _match_pair(feat_a, feat_b, options, prediction, image_a, image_b)
+
+
+def _match_pair(feat_a: Features, feat_b: Features, options: MatchOptions, prediction: PairPrediction | None,
+                image_a: int, image_b: int) -> PairMatches:
     t0 = time.perf_counter()
     name = f"pair ({feat_a.image_id or image_a}, {feat_b.image_id or image_b})"
     for f in (feat_a, feat_b):
