@@ -118,8 +118,8 @@ def run_orthority(out_dir: Path, resolution: float, interp: str = "cubic", drive
     return res
 
 
-def filmtri_orthos(out_dir: Path, grids: list, interp: str = "cubic", data: Path = DATA, workers: int = 2
-                   ) -> list[Path]:
+def filmtri_orthos(out_dir: Path, grids: list, interp: str = "cubic", data: Path = DATA, workers: int = 2,
+                   level: int | None = None) -> list[Path]:
     """Orthorectify every NGI frame with filmtri onto the given grids (one per frame), as COG files."""
     import rasterio
 
@@ -128,7 +128,7 @@ def filmtri_orthos(out_dir: Path, grids: list, interp: str = "cubic", data: Path
     crs = rasterio.crs.CRS.from_string(ngi_crs(data))
     jobs = [(im, grid, read_surface(data / "ngi" / "dem.tif", grid.bounds)[0], out_dir / f"{im.name}_filmtri.tif")
             for im, grid in zip(ngi_images(data), grids)]
-    return write_orthophotos(jobs, crs, workers=workers, interp=interp)
+    return write_orthophotos(jobs, crs, workers=workers, interp=interp, level=level)
 
 
 def _filmtri_worker(spec_path: str) -> None:
@@ -139,7 +139,7 @@ def _filmtri_worker(spec_path: str) -> None:
     grids = [Grid(*g) for g in spec["grids"]]
     t0 = time.perf_counter()
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
-    filmtri_orthos(Path(spec["out_dir"]), grids, spec["interp"], Path(spec["data"]))
+    filmtri_orthos(Path(spec["out_dir"]), grids, spec["interp"], Path(spec["data"]), level=spec["level"])
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"total_seconds": time.perf_counter() - t0,
                       "cpu_seconds": ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime,
@@ -159,11 +159,12 @@ def grids_of(paths) -> list:
     return out
 
 
-def run_filmtri(out_dir: Path, grids: list, interp: str = "cubic", data: Path = DATA) -> dict:
+def run_filmtri(out_dir: Path, grids: list, interp: str = "cubic", data: Path = DATA, level: int | None = None
+                ) -> dict:
     """filmtri in a subprocess onto the given grids: timing and peak memory."""
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = {"grids": [[g.x0_m, g.y0_m, g.cell_m, g.width, g.height] for g in grids], "out_dir": str(out_dir),
-            "interp": interp, "data": str(data)}
+            "interp": interp, "data": str(data), "level": level}
     (out_dir / "filmtri_spec.json").write_text(json.dumps(spec))
     p = subprocess.run([sys.executable, "-m", "benchmarks.bench_orthophoto", "--worker",
                         str(out_dir / "filmtri_spec.json")], capture_output=True, text=True, timeout=600, cwd=ROOT)
@@ -183,8 +184,9 @@ def main() -> None:
         return
     gsd = 5.64  # the frames' ground pixel (m), as orthority's auto resolution finds it
     print("same inputs, same output grids and settings (cubic image, bilinear DEM, deflate, overviews); "
-          "best wall time of 3 runs; CPU = user + system seconds of the run")
-    print(f"{'res m':>6} {'tool':>16} {'MP':>6} {'wall s':>7} {'MP/s':>6} {'CPU s':>6} {'MP/CPU s':>8} "
+          "best wall time of 3 runs; CPU = user + system seconds of the run; 'fast' = filmtri with bilinear "
+          "resampling and deflate level 1 (other settings than orthority's, for reference)")
+    print(f"{'res m':>6} {'tool':>17} {'MP':>6} {'wall s':>7} {'MP/s':>6} {'CPU s':>6} {'MP/CPU s':>8} "
           f"{'peak MB':>7}")
     for res in (gsd, gsd / 4):
         with tempfile.TemporaryDirectory() as tmp:
@@ -197,8 +199,10 @@ def main() -> None:
             mp = sum(g.width * g.height for g in grids) / 1e6
             rows["filmtri cog"] = min((run_filmtri(tmp / "filmtri", grids) for _ in range(3)),
                                       key=lambda r: r["total_seconds"])
+            rows["filmtri cog fast"] = min((run_filmtri(tmp / "filmtri_fast", grids, "bilinear", level=1)
+                                            for _ in range(3)), key=lambda r: r["total_seconds"])
             for name, r in rows.items():
-                print(f"{res:6.2f} {name:>16} {mp:6.2f} {r['total_seconds']:7.2f} {mp / r['total_seconds']:6.2f} "
+                print(f"{res:6.2f} {name:>17} {mp:6.2f} {r['total_seconds']:7.2f} {mp / r['total_seconds']:6.2f} "
                       f"{r['cpu_seconds']:6.2f} {mp / r['cpu_seconds']:8.2f} {r['maxrss_mb']:7.0f}")
             for ref in ("orthority gtiff", "orthority cog"):
                 print(f"{'':6} speed-up over {ref}: {rows[ref]['total_seconds'] / rows['filmtri cog']['total_seconds']:.2f}"

@@ -402,7 +402,7 @@ def write_epipolar_pair(folder: str | Path, name: str, left: np.ndarray, right: 
     return {"left": lp, "right": rp, "json": jp}
 
 
-def _ortho_job(job, crs, interp, frame, nodata, window_cells, cog) -> Path:
+def _ortho_job(job, crs, interp, frame, nodata, window_cells, cog, level) -> Path:
     """Rectify one image onto its grid and write it (one job of write_orthophotos)."""
     from orthophoto.rectify import rectify_image
 
@@ -412,22 +412,24 @@ def _ortho_job(job, crs, interp, frame, nodata, window_cells, cog) -> Path:
     tiles = rectify_image(image, grid, surface, interp=interp, frame=frame, window_cells=window_cells,
                           nodata=nodata)
     return write_geotiff(path, grid, crs, tiles, count=bands, dtype=probe.dtype, nodata=nodata, cog=cog,
-                         block=window_cells)
+                         block=window_cells, level=level)
 
 
 def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "cubic", frame=None,
-                      nodata: int = 0, window_cells: int = 512, cog: bool = True) -> list[Path]:
+                      nodata: int = 0, window_cells: int = 512, cog: bool = True, level: int | None = None
+                      ) -> list[Path]:
     """Orthorectify and write several images at once: jobs of (OrientedImage, Grid, Surface, path).
 
     Up to ``workers`` images are processed concurrently (threads: numpy, OpenCV and GDAL release the GIL),
     each rectifying and writing its own file, so that the compression of one file overlaps the
-    rectification of another. Memory: per worker one window, its scan window and GDAL's write buffers.
+    rectification of another. ``level``: the deflate level (None: GDAL's 6). Memory: per worker one window,
+    its scan window and GDAL's write buffers.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     from orthophoto.rectify import IDENTITY, single_threaded_opencv
 
-    args = (crs, interp, IDENTITY if frame is None else frame, nodata, window_cells, cog)
+    args = (crs, interp, IDENTITY if frame is None else frame, nodata, window_cells, cog, level)
     if workers <= 1 or len(jobs) <= 1:
         return [_ortho_job(j, *args) for j in jobs]
     with single_threaded_opencv(), ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
