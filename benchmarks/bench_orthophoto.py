@@ -205,8 +205,10 @@ def main() -> None:
                 print(f"{res:6.2f} {name:>17} {mp:6.2f} {r['total_seconds']:7.2f} {mp / r['total_seconds']:6.2f} "
                       f"{r['cpu_seconds']:6.2f} {mp / r['cpu_seconds']:8.2f} {r['maxrss_mb']:7.0f}")
             for ref in ("orthority gtiff", "orthority cog"):
-                print(f"{'':6} speed-up over {ref}: {rows[ref]['total_seconds'] / rows['filmtri cog']['total_seconds']:.2f}"
-                      f" x wall, {rows[ref]['cpu_seconds'] / rows['filmtri cog']['cpu_seconds']:.2f} x CPU")
+                for mine in ("filmtri cog", "filmtri cog fast"):
+                    o, f = rows[ref], rows[mine]
+                    print(f"{'':6} {mine} over {ref}: {o['total_seconds'] / f['total_seconds']:.2f} x wall, "
+                          f"{o['cpu_seconds'] / f['cpu_seconds']:.2f} x CPU")
 
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--worker":

@@ -53,8 +53,13 @@ def _normal_from_film(image: OrientedImage, xy_film_mm: np.ndarray, model: Stere
 
 
 def epipolar_geometry(model: StereoModel, left: OrientedImage, right: OrientedImage, z_ref_m: float,
-                      pixel_mm: float | None = None) -> EpipolarGeometry:
-    """Grids of the normalised pair covering the overlap of the two images, disparity ~0 at height z_ref_m."""
+                      pixel_mm: float | None = None, max_pixels: int | None = None) -> EpipolarGeometry:
+    """Grids of the normalised pair covering the overlap of the two images, disparity ~0 at height z_ref_m.
+
+    ``pixel_mm`` defaults to the left scan's pixel; with ``max_pixels`` the pixel grows (by powers of two)
+    until each normalised image has at most that many pixels (dense matching of full-resolution film scans
+    needs a pyramid level: StereoSGBM's memory grows with pixels times disparities).
+    """
     f = float(left.camera.focal_mm)
     for im, c in ((left, model.center_left_m), (right, model.center_right_m)):
         if not np.allclose(im.center_m, c, atol=1e-6):
@@ -80,6 +85,9 @@ def epipolar_geometry(model: StereoModel, left: OrientedImage, right: OrientedIm
     y_hi = min(nl[:, 1].max(), nr[:, 1].max())
     if not (x_hi > x_lo and y_hi > y_lo):
         raise OrthoError(f"model {model.name}: the two images do not overlap at height {z_ref_m:.1f} m")
+    if max_pixels is not None:
+        while ((x_hi - x_lo) / pixel_mm + 1) * ((y_hi - y_lo) / pixel_mm + 1) > max_pixels:
+            pixel_mm *= 2.0
     width = int(np.floor((x_hi - x_lo) / pixel_mm)) + 1
     height = int(np.floor((y_hi - y_lo) / pixel_mm)) + 1
     return EpipolarGeometry(model, f, float(pixel_mm), float(x_lo), float(x_lo - p_bar), float(y_hi), width, height)

@@ -9,7 +9,7 @@ GCPs); the other tests use the true EO so that they test this package alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -118,7 +118,8 @@ def test_adjusted_mosaic_check_points_within_one_ground_pixel(scene):
     assert len(off) >= 0.75 * scene.sim.block.ground.is_check.sum()
     rmse = float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
     rep = offset_report(off, scene.gsd_m)
-    assert rep["n"] == len(off) and abs(rep["rmse_px"] - rmse) < 1e-12 and abs(rep["rmse_m"] - rmse * scene.gsd_m) < 1e-9
+    assert rep["n"] == len(off) and abs(rep["rmse_px"] - rmse) < 1e-12
+    assert abs(rep["rmse_m"] - rmse * scene.gsd_m) < 1e-9
     # DG (POS alone, no calibration) beside it: boresight and lever arm shift the mosaic by pixels
     b = scene.sim.block
     pix_dg, _ = _mosaic(scene.images(*eo_from_block_pos(b)), scene.grid, scene.terrain)
@@ -232,6 +233,9 @@ def test_normalised_pair_has_no_y_parallax_and_is_written_with_its_geometry(scen
     assert ok.sum() >= 2
     assert np.abs(off[ok, 1]).max() < 0.3  # y-parallax of the normalised pair, px
     assert np.abs(off[ok, 0] - (cr - cl)[inside][ok]).max() < 0.5  # x-parallax as the geometry predicts
+    small = epipolar_geometry(m, images[0], images[1], float(np.mean(scene.terrain.heights_m)),
+                              max_pixels=geo.width * geo.height // 3)
+    assert small.pixel_mm == 2 * geo.pixel_mm and small.width * small.height <= geo.width * geo.height // 3
     files = write_epipolar_pair(tmp_path, m.name, lft, rgt, geo.to_dict(b.image_ids))
     import json
 
