@@ -207,6 +207,7 @@ def test_tie_point_surface_serves_the_orthophoto(scene):
     assert np.sqrt(np.mean(np.sum(off**2, axis=1))) < 1.0
 
 
+@pytest.mark.filterwarnings("ignore::rasterio.errors.NotGeoreferencedWarning")
 def test_normalised_pair_has_no_y_parallax_and_is_written_with_its_geometry(scene, tmp_path):
     b = scene.sim.block
     centers, R = scene.true_eo()
