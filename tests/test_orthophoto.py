@@ -286,17 +286,23 @@ def test_local_ground_frame_maps_equal_direct_projection():
     affine = np.array([[0.02, 0.0, -115.0], [0.0, -0.02, 115.0]])
     im = OrientedImage(name="t", read_window=lambda *a: None, size_px=(11500, 11500), pixel_film=affine, camera=cam,
                        center_m=center, R=R)
-    gf = local_ground_frame(frame)
+    from adjustment.frames import Geoid
+
+    undulation = 31.5
+    gf = local_ground_frame(frame, Geoid.constant(undulation))  # surface heights orthometric
     e0, n0, _ = frame.projected_from_local(np.array([[300.0, -200.0, 0.0]]))
     grid = Grid.covering((e0[0] - 400, n0[0] - 300, e0[0] + 400, n0[0] + 300), 2.0)
     x, y = grid.centres()
     x, y = np.broadcast_arrays(x, y)
     h = (40.0 + 10 * np.sin(x / 50.0) * np.cos(y / 70.0)).astype(np.float32)
     col, row, valid = pixel_maps(im, grid, h, gf)
-    xyz = frame.local_from_projected(x.ravel(), y.ravel(), h.ravel().astype(float))
+    xyz = frame.local_from_projected(x.ravel(), y.ravel(), h.ravel().astype(float) + undulation)
     cr = as_pixel_film(affine).pixel_from_film(project(xyz, center, R, cam)).reshape(x.shape + (2,))
     assert valid.all()
     assert np.abs(col - cr[..., 0]).max() < 0.02 and np.abs(row - cr[..., 1]).max() < 0.02
+    # and back: the grid position of an object point
+    g = gf.to_grid(xyz[:3])
+    assert np.allclose(g[:, 0], x.ravel()[:3], atol=1e-6) and np.allclose(g[:, 2], h.ravel()[:3], atol=1e-4)
 
 
 def test_callable_pixel_film_equals_affine_path():
@@ -425,3 +431,29 @@ def test_write_orthophotos_concurrently_equals_one_by_one(scene, tmp_path):
             assert da.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
             x = da.read(1)
             assert np.array_equal(x, db.read(1)) and (x > 0).mean() > 0.9
+
+
+def test_mosaic_in_a_translated_ground_frame_equals_the_identity_mosaic(scene):
+    from orthophoto import GroundFrame
+
+    off = np.array([400000.0, 5300000.0, -20.0])  # grid = object + off (a projected CRS over a local frame)
+    gf = GroundFrame(object_from_grid=lambda x, y, h: np.stack(np.broadcast_arrays(
+                         np.asarray(x, float) - off[0], np.asarray(y, float) - off[1], np.asarray(h, float) - off[2]),
+                         axis=-1),
+                     grid_from_object=lambda xyz: np.asarray(xyz, float) + off)
+    images = scene.images(*scene.true_eo())
+    base = scene.grid.window(500, 500, 700, 900)
+    shifted = Grid(base.x0_m + off[0], base.y0_m + off[1], base.cell_m, base.width, base.height)
+    t = scene.terrain
+    surf = Surface(t.heights_m + np.float32(off[2]),
+                   Grid(t.grid.x0_m + off[0], t.grid.y0_m + off[1], t.grid.cell_m, t.grid.width, t.grid.height))
+    a, sa = _mosaic(images, base, t)
+    pix = np.zeros_like(a)
+    seam = np.full_like(sa, NO_IMAGE)
+    for (r0, c0, h, w), p, s in rectified_tiles(Mosaic(images, shifted, surf, frame=gf), window_cells=256):
+        pix[r0:r0 + h, c0:c0 + w] = p
+        seam[r0:r0 + h, c0:c0 + w] = s
+    assert (seam == sa).mean() > 0.999
+    same = (seam == sa) & (sa != NO_IMAGE)
+    d = np.abs(pix[same].astype(int) - a[same].astype(int))  # float32 maps of other magnitudes: rounding only
+    assert d.mean() < 0.05 and np.percentile(d, 99.9) <= 1
