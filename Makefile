@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 SAMPLE := sample_data/sample
 SAMPLE_PROJECT := $(SAMPLE)/project.toml
 
-.PHONY: setup run test bench sample clean
+.PHONY: setup run test bench sample clean browser
 
 setup: $(STAMP)
 
@@ -24,8 +24,14 @@ sample: $(SAMPLE_PROJECT)
 run: $(SAMPLE_PROJECT)
 	$(PY) -m pipeline run $(SAMPLE_PROJECT)
 
+# the report test opens the HTML report in headless Chromium, as a user would (Debian's package)
+browser:
+	@command -v chromium >/dev/null 2>&1 || { echo "installing Debian's chromium for the report test"; \
+	  export DEBIAN_FRONTEND=noninteractive; apt-get install -y -qq chromium >/dev/null 2>&1 || \
+	  { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }; }
+
 # one BLAS thread per process: the suite and the executor's workers share 2 cores (7x faster than oversubscribed)
-test: $(STAMP)
+test: $(STAMP) browser
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q
 
 bench: $(STAMP)

@@ -292,8 +292,12 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
     parts.append(_table(["stage", "seconds", "key"],
                         [[s, m.get("seconds"), m.get("key", "")[:12]] for s, m in manifests.items()]))
     body = "\n".join(parts)
+    # an inline check a browser runs on load: how many of the embedded plots decoded (the report test reads it)
+    check = ("<script>window.addEventListener('load',function(){var im=Array.prototype.slice.call("
+             "document.images);var ok=im.filter(function(i){return i.complete&&i.naturalWidth>0;}).length;"
+             "document.body.setAttribute('data-images-loaded',ok+'/'+im.length);});</script>")
     doc = f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{html.escape(project.name)} report</title>" \
-          f"<style>{CSS}</style></head><body>{body}</body></html>"
+          f"<style>{CSS}</style></head><body>{body}{check}</body></html>"
     return doc, {"stages": summaries, "timings_s": {s: m.get("seconds") for s, m in manifests.items()}}
 
 

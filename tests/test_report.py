@@ -1,0 +1,53 @@
+"""The HTML report as a user sees it: headless Chromium opens it offline, every embedded plot decodes, and no
+resource is requested from the network (everything is embedded)."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def _chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        pytest.fail("chromium is missing: `make test` installs Debian's chromium; run it through make")
+    return exe
+
+
+def test_report_renders_offline_with_every_plot(sim_project, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "pipeline", "-q", "report", str(sim_project)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    report = sim_project.parent / "work" / "report" / "report.html"
+    text = report.read_text()
+    # self-contained: no external resource at all
+    assert not re.search(r"""(src|href)\s*=\s*["'](?!data:|#)""", text), "external resource in the report"
+    n_img = text.count("<img ")
+    assert n_img >= 3  # coverage chart and the two residual sketches at least
+    for section in ("Block overview", "Bundle block adjustment", "Table 2", "Stages"):
+        assert section in text
+    exe = _chromium()
+    profile = tmp_path / "profile"
+    dom = subprocess.run([exe, *FLAGS, f"--user-data-dir={profile}", "--virtual-time-budget=5000", "--dump-dom",
+                          report.as_uri()], capture_output=True, text=True, timeout=120)
+    m = re.search(r'data-images-loaded="(\d+)/(\d+)"', dom.stdout)
+    assert m, dom.stderr[-2000:]
+    assert m.group(1) == m.group(2) == str(n_img)
+    shot = tmp_path / "report.png"
+    subprocess.run([exe, *FLAGS, f"--user-data-dir={profile}", "--window-size=1200,2000",
+                    f"--screenshot={shot}", report.as_uri()], capture_output=True, text=True, timeout=120)
+    import cv2
+
+    img = cv2.imread(str(shot), cv2.IMREAD_GRAYSCALE)
+    assert img is not None and img.shape[1] == 1200
+    assert float(np.std(img)) > 10  # not a blank page
