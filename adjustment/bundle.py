@@ -30,7 +30,7 @@ from .rotation import AngleConvention, angles_from_rotation, rotation_derivative
 from .solver import Factor, ImageBlocks, RowBlocks, assemble, back_substitute, reduce
 from .threads import blas_threads
 
-__all__ = ["AdjustmentOptions", "AdjustmentResult", "adjust", "select_control"]
+__all__ = ["AdjustmentOptions", "AdjustmentResult", "Reweighting", "adjust", "adjust_internal", "select_control"]
 
 
 # ----------------------------------------------------------------------------------------------- results
@@ -74,6 +74,7 @@ class AdjustmentResult:
     log: list[dict] = field(default_factory=list)
     diagnosis: list[dict] = field(default_factory=list)
     timing_s: dict = field(default_factory=dict)
+    quality: object | None = None  # adjustment.quality.QualityReport when run through adjust_with_quality
 
     @property
     def redundancy(self) -> int:
@@ -124,6 +125,8 @@ class AdjustmentResult:
         out["log"] = [{k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in e.items()}
                       for e in self.log]
         out["timing_s"] = {k: float(v) for k, v in self.timing_s.items()}
+        if self.quality is not None:
+            out["quality"] = self.quality.summary()
         return out
 
 
@@ -190,6 +193,8 @@ class _Problem:
     gcp_unknown: np.ndarray  # unknown-point index of weighted control points
     gcp_xyz: np.ndarray
     gcp_w: np.ndarray
+    gcp_rows: np.ndarray  # their rows of block.ground
+    prior_factor: np.ndarray  # (n_globals,) multiplier of every prior's weight (0: the prior is left out)
 
 
 @dataclass
@@ -256,6 +261,7 @@ def _linearize(P: _Problem, s: _State):
             _place(jglob, fpos[L.gnss_drift_idx][gd.index[r]], G.drift)
         rows.append(RowBlocks(im, P.gnss_w, l, G.eo, jglob))
         out["gnss"] = l
+        out["gnss_blocks"] = rows[-1]
     if P.imu_rows.size:
         r = P.imu_rows
         im = P.pos_img[r]
@@ -272,12 +278,15 @@ def _linearize(P: _Problem, s: _State):
             _place(jglob, fpos[L.imu_drift_idx][gd.index[r]], M.drift)
         rows.append(RowBlocks(im, P.imu_w, l, M.eo, jglob))
         out["imu"] = l
+        out["imu_blocks"] = rows[-1]
     gcp_l = P.gcp_xyz - s.X[P.gcp_unknown] if P.gcp_unknown.size else np.zeros((0, 3))
     out["gcp"] = gcp_l
     prior = np.flatnonzero(L.free & np.isfinite(L.prior_sigma))
     prior_l = L.prior_value[prior] - s.g[prior]
+    prior_w = P.prior_factor[prior] / L.prior_sigma[prior] ** 2
     ne = assemble(P.n_img, len(P.unknown_points), n_gf, image, rows, P.gcp_unknown, P.gcp_w, gcp_l,
-                  fpos[prior], 1.0 / L.prior_sigma[prior] ** 2, prior_l)
+                  fpos[prior], prior_w, prior_l)
+    out.update(image_blocks=image, prior_index=prior, prior_cols=fpos[prior], prior_w=prior_w, prior=prior_l)
     return ne, out, J
 
 
@@ -290,9 +299,11 @@ def _place(jglob: np.ndarray, cols: np.ndarray, blocks: np.ndarray) -> None:
 
 
 def _count_observations(P: _Problem) -> int:
+    """Observations with a positive weight (a rejected observation stays in the problem with weight 0)."""
     L = P.layout
-    return int(2 * P.obs_rows.size + 3 * P.gnss_rows.size + 3 * P.imu_rows.size + 3 * P.gcp_unknown.size
-               + np.sum(L.free & np.isfinite(L.prior_sigma)))
+    prior = L.free & np.isfinite(L.prior_sigma)
+    return int(2 * np.sum(P.obs_w > 0) + np.sum(P.gnss_w > 0) + np.sum(P.imu_w > 0) + np.sum(P.gcp_w > 0)
+               + np.sum(P.prior_factor[prior] > 0))
 
 
 def _apply_step(P: _Problem, s: _State, dr: np.ndarray, dp: np.ndarray) -> _State:
@@ -305,13 +316,70 @@ def _apply_step(P: _Problem, s: _State, dr: np.ndarray, dp: np.ndarray) -> _Stat
 
 # ----------------------------------------------------------------------------------------------- adjust
 def adjust(block: Block, options: AdjustmentOptions | None = None) -> AdjustmentResult:
-    """POS-supported self-calibrating bundle block adjustment of a block (seed section 2, eqs. 1-11)."""
+    """POS-supported self-calibrating bundle block adjustment of a block (seed section 2, eqs. 1-11).
+
+    One adjustment with the a-priori weights; the quality-control options (snooping, VCE, ...) are applied by
+    `adjustment.quality.adjust_with_quality`, which calls this adjustment repeatedly.
+    """
     options = options or AdjustmentOptions()
     with blas_threads(options.blas_threads):
         return _adjust(block, options)
 
 
+@dataclass
+class Reweighting:
+    """Multipliers of the a-priori weights per block row, a warm start and globals to fix (quality control).
+
+    A factor 0 leaves the observation out of the estimation while its residual is still computed (a rejected
+    observation). Rows of ``image`` are block.observations rows, of ``gnss``/``imu`` block.pos rows, of
+    ``gcp`` block.ground rows; ``prior`` maps global parameter names to factors of their prior weights.
+    """
+
+    image: np.ndarray | None = None  # (n_obs,) one factor per measurement (both coordinates)
+    gnss: np.ndarray | None = None  # (m, 3)
+    imu: np.ndarray | None = None  # (m, 3)
+    gcp: np.ndarray | None = None  # (k, 3)
+    prior: dict = field(default_factory=dict)  # global name -> factor
+    start: AdjustmentResult | None = None  # approximate values from a previous adjustment of the same block
+    fixed: dict = field(default_factory=dict)  # global name -> status ("insignificant", "correlated")
+
+
+@dataclass
+class Internals:
+    """What the quality control needs from a converged adjustment: the problem, the final linearisation (normal
+    equations, Jacobian blocks, residuals) and, when computed, the reduced system and its factor."""
+
+    problem: _Problem
+    normals: object  # solver.Normals at the solution
+    lin: dict  # residuals (observed - computed) and Jacobian blocks per group (see _linearize)
+    plan: object
+    reduced: object | None
+    factor: Factor | None
+    status: np.ndarray  # role of every block point
+    ctrl_mask: np.ndarray  # block.ground rows used as control
+
+
 def _adjust(block: Block, options: AdjustmentOptions) -> AdjustmentResult:
+    return adjust_internal(block, options)[0]
+
+
+def _factors(given, shape) -> np.ndarray:
+    if given is None:
+        return np.ones(shape)
+    f = np.asarray(given, float)
+    if f.shape != shape or not np.all(np.isfinite(f)) or np.any(f < 0):
+        raise AdjustmentInputError(f"Reweighting factors need shape {shape} with finite values >= 0, got "
+                                   f"{f.shape}")
+    return f
+
+
+def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | None = None
+                    ) -> tuple[AdjustmentResult, Internals]:
+    """One adjustment with reweighted observations and a warm start; returns the result and its internals.
+
+    BLAS threads are not limited here (the caller does); used by `adjust` and by adjustment.quality.
+    """
+    rw = rw or Reweighting()
     t_start = time.perf_counter()
     _check_block(block)
     conv = AngleConvention(options.angle_convention or block.convention)
@@ -336,6 +404,8 @@ def _adjust(block: Block, options: AdjustmentOptions) -> AdjustmentResult:
 
     # approximate exterior orientation: given, else from the POS (direct georeferencing), else resection
     C0, A0 = _approximate_eo(block, conv, pos, lever0, bore0, cam)
+    if rw.start is not None:
+        C0, A0 = np.array(rw.start.centers_m, float), np.array(rw.start.angles_rad, float)
     R0 = rotation_from_angles(*A0.T, conv=conv)
 
     # control plan and the role of every point
@@ -348,6 +418,10 @@ def _adjust(block: Block, options: AdjustmentOptions) -> AdjustmentResult:
         sig_g[:, :2] = options.gcp_sigma_xy_m
     if options.gcp_sigma_z_m is not None:
         sig_g[:, 2] = options.gcp_sigma_z_m
+    f_img = _factors(rw.image, (len(obs),))
+    m_pos = len(block.pos.image_index) if block.pos is not None else 0
+    f_gnss, f_imu = _factors(rw.gnss, (m_pos, 3)), _factors(rw.imu, (m_pos, 3))
+    f_gcp = _factors(rw.gcp, (len(gi), 3))
     for k, p in enumerate(gi):
         if ctrl_mask[k]:
             fixed = options.gcp_mode == GcpMode.FIXED or np.any(sig_g[k] <= 0)
@@ -366,15 +440,28 @@ def _adjust(block: Block, options: AdjustmentOptions) -> AdjustmentResult:
     if options.check_rays == CheckRays.TIE:
         as_tie[as_tie == "check"] = "tie"
     # approximate points: given, else ground coordinates for control, else intersection
-    if block.approx_points_m is not None:
+    if rw.start is not None:
+        # warm start; intersect only the points the previous solution left undetermined
+        X0 = np.array(rw.start.points_m, float)
+        sel = np.flatnonzero(~np.all(np.isfinite(X0[op]), axis=1))
+        if sel.size:
+            Xi, _ = intersect_points(oi[sel], op[sel], xy[sel], sigma_mm[sel], n_pts, C0, A0, conv, cam)
+            miss = ~np.all(np.isfinite(X0), axis=1)
+            X0[miss] = Xi[miss]
+    elif block.approx_points_m is not None:
         X0 = np.array(block.approx_points_m, float)
     else:
         X0, _ = intersect_points(oi, op, xy, sigma_mm, n_pts, C0, A0, conv, cam)
     ctrl_pts = (status == "control") | (status == "fixed")
     X0[ctrl_pts] = ground_xyz[ctrl_pts]
-    rays = np.bincount(op, minlength=n_pts)
+    rays = np.bincount(op[f_img > 0], minlength=n_pts)  # rays that carry weight
     undetermined = (as_tie == "tie") & ((rays < 2) | ~np.all(np.isfinite(X0), axis=1))
-    status[undetermined & (status == "tie")] = "undetermined"
+    # a control point whose survey is left out (weight 0) needs two weighted rays like a tie point
+    gcp_off = np.zeros(n_pts, bool)
+    if len(gi):
+        gcp_off[gi[np.all(f_gcp == 0, axis=1)]] = True
+    undetermined |= (status == "control") & gcp_off & (rays < 2)
+    status[undetermined & np.isin(status, ["tie", "control"])] = "undetermined"
     as_tie[undetermined] = "undetermined"
     enters = np.isin(as_tie[op], ["tie", "control", "fixed"])
     unknown = np.flatnonzero(np.isin(as_tie, ["tie", "control"]))
@@ -440,15 +527,32 @@ def _adjust(block: Block, options: AdjustmentOptions) -> AdjustmentResult:
 
     gcp_sel = gi[[status[p] == "control" for p in gi]] if len(gi) else empty
     gk = np.array([np.flatnonzero(gi == p)[0] for p in gcp_sel], int)
+    for name, status_ in rw.fixed.items():
+        if name not in layout.names:
+            raise AdjustmentInputError(f"Reweighting.fixed names an unknown parameter {name!r}")
+        i = layout.names.index(name)
+        if layout.free[i]:
+            layout.fix([i], status_)
+            layout.value[i] = layout.prior_value[i]
+    if rw.start is not None:
+        for name, v in zip(rw.start.global_names, rw.start.global_values):
+            if name in layout.names and layout.free[layout.names.index(name)]:
+                layout.value[layout.names.index(name)] = v
+    unknown_prior = sorted(set(rw.prior) - set(layout.names))
+    if unknown_prior:
+        raise AdjustmentInputError(f"Reweighting.prior names unknown parameters {unknown_prior}")
+    prior_factor = np.array([float(rw.prior.get(n, 1.0)) for n in layout.names])
     P = _Problem(
         camera=cam, conv=conv, pos_conv=pos_conv, aps=aps, layout=layout, n_img=n_img,
         obs_rows=rows, obs_img=oi[rows], obs_unknown=unk_pos[op[rows]],
         obs_fixed_xyz=np.where((status[op[rows]] == "fixed")[:, None], ground_xyz[op[rows]], np.nan),
-        obs_xy=xy[rows], obs_w=1.0 / sigma_mm[rows] ** 2, unknown_points=unknown,
+        obs_xy=xy[rows], obs_w=f_img[rows] / sigma_mm[rows] ** 2, unknown_points=unknown,
         gnss_rows=gn, imu_rows=im_rows, pos_img=pos_img,
-        gnss_obs=gnss_obs[gn], gnss_w=1.0 / sx[gn] ** 2, imu_obs=imu_obs[im_rows], imu_w=1.0 / sa[im_rows] ** 2,
+        gnss_obs=gnss_obs[gn], gnss_w=f_gnss[gn] / sx[gn] ** 2, imu_obs=imu_obs[im_rows],
+        imu_w=f_imu[im_rows] / sa[im_rows] ** 2,
         groups=groups, gcp_unknown=unk_pos[gcp_sel], gcp_xyz=ground_xyz[gcp_sel],
-        gcp_w=1.0 / sig_g[gk] ** 2 if gk.size else np.zeros((0, 3)))
+        gcp_w=f_gcp[gk] / sig_g[gk] ** 2 if gk.size else np.zeros((0, 3)), gcp_rows=gk,
+        prior_factor=prior_factor)
     state = _State(C0.copy(), A0.copy(), X0[unknown].copy(), layout.value.copy())
     t_setup = time.perf_counter()
 
@@ -515,12 +619,12 @@ def _adjust(block: Block, options: AdjustmentOptions) -> AdjustmentResult:
     t_solve = time.perf_counter()
     sigma0 = float(np.sqrt(ne.cost / redundancy))
     s2 = sigma0**2 if options.posterior_scaling else 1.0
-    result = _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2,
-                      sigma_mm, n_obs, n_unk, it, converged, log, diagnosis, plan)
+    result, red, fac = _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0,
+                                s2, sigma_mm, n_obs, n_unk, it, converged, log, diagnosis, plan)
     t_end = time.perf_counter()
     result.timing_s = {"setup": t_setup - t_start, "iterations": t_solve - t_setup,
                        "covariance": t_end - t_solve, "total": t_end - t_start}
-    return result
+    return result, Internals(P, ne, res, plan, red, fac, status, ctrl_mask)
 
 
 def _max_ratio(step: np.ndarray, diag: np.ndarray) -> float:
@@ -691,6 +795,7 @@ def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_
     corr = np.full((n_gf, n_gf), np.nan)
     g_sig = np.zeros(len(L))
     chk_sig = np.full((chk.size, 3), np.nan)
+    red = fac = None
     if options.covariance:
         red = reduce(ne, 0.0, plan)
         fac = Factor(red.S)
@@ -712,6 +817,8 @@ def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_
     if options.check_rays == CheckRays.TIE and options.covariance and chk.size:
         chk_sig = sig_pts[chk]
     kmap = {int(p): k for k, p in enumerate(gi)}
+    # control points whose survey was left out (rejected by the quality control)
+    gcp_off = set(np.asarray(P.gcp_rows)[np.all(P.gcp_w == 0, axis=1)].tolist()) if P.gcp_rows.size else set()
     chk_survey = np.array([np.asarray(block.ground.sigma_xyz_m, float)[kmap[int(p)]] for p in chk]).reshape(-1, 3)
     return AdjustmentResult(
         options=options, convention=P.conv, image_ids=list(block.image_ids), point_ids=list(block.point_ids),
@@ -723,11 +830,12 @@ def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_
         global_status=list(L.status), global_correlation=corr,
         global_free_names=[n for n, f in zip(L.names, L.free) if f],
         v_image_mm=v_img, v_gnss_m=v_gnss, v_imu_rad=v_imu, v_gcp_m=v_gcp,
-        control_ids=[block.point_ids[p] for k, p in enumerate(gi) if ctrl_mask[k]],
+        control_ids=[block.point_ids[p] for k, p in enumerate(gi) if ctrl_mask[k] and k not in gcp_off],
         check_ids=[block.point_ids[p] for p in chk], check_delta_m=points[chk] - ground_xyz[chk],
         check_sigma_m=chk_sig, check_survey_sigma_m=chk_survey,
-        sigma0=sigma0, sigma_ref_um=float(np.median(sigma_mm[P.obs_rows]) * 1e3), n_observations=n_obs,
-        n_unknowns=n_unk, iterations=iterations, converged=converged, log=log, diagnosis=diagnosis)
+        sigma0=sigma0, sigma_ref_um=float(np.median(1.0 / np.sqrt(P.obs_w[P.obs_w > 0])) * 1e3),
+        n_observations=n_obs, n_unknowns=n_unk, iterations=iterations, converged=converged, log=log,
+        diagnosis=diagnosis), red, fac
 
 
 def _check_normals(P: _Problem, state: _State, chk_rows, block, sigma_mm, points, n_pts):

@@ -50,6 +50,25 @@ class OnRankDefect(StrEnum):
     RAISE = "raise"
 
 
+class SnoopingMode(StrEnum):
+    """Which failing observations one re-adjustment of the data snooping rejects."""
+
+    WORST = "worst"  # only the one with the largest |w| in the block (Baarda's strict one-at-a-time rule)
+    LOCAL = "local"  # the largest |w| of each neighbourhood: no larger failing |w| shares its image or point
+
+
+class DanishMode(StrEnum):
+    """Whether the iterative reweighting (Danish method) runs before the data snooping."""
+
+    AUTO = "auto"  # when the first w-test fails more than danish_auto_fraction of the observations
+    ON = "on"
+    OFF = "off"
+
+
+QC_GROUPS = ("image", "gnss", "imu", "gcp")  # observation groups that are snooped
+VCE_GROUPS = ("image", "gnss", "imu", "gcp", "ap", "pos_prior")  # groups that can get a variance component
+
+
 @dataclass(frozen=True, kw_only=True)
 class AdjustmentOptions:
     """Every choice of the adjustment; units in the names, None means "take it from the block"."""
@@ -94,12 +113,35 @@ class AdjustmentOptions:
     posterior_scaling: bool = True  # sigmas = sigma0 * sqrt(Qxx) (seed eq. 9); False: a-priori
     covariance_method: str = "banded"  # Qxx blocks: "banded" (Takahashi), "dense" or "solves" (for checks)
     blas_threads: int | None = 1  # OpenBLAS threads while adjusting (adjustment/threads.py); None: unchanged
+    # quality control (adjustment/quality.py: adjust_with_quality; the pipeline's adjustment stage runs it)
+    snooping: bool = True  # Baarda data snooping (w-test) of the snooping_groups, rejecting and re-adjusting
+    snooping_alpha: float = 0.001  # significance level of each (two-sided) w-test: critical |w| = 3.29
+    snooping_mode: SnoopingMode = SnoopingMode.LOCAL  # "worst": one rejection per re-adjustment; "local": the
+    #   worst of each neighbourhood (observations sharing no image or point cannot mask each other)
+    snooping_groups: tuple[str, ...] = QC_GROUPS  # any of image, gnss, imu, gcp (fiducials: inner_orientation)
+    max_rejection_rounds: int = 60  # re-adjustments of the snooping at most (then the report says so)
+    danish: DanishMode = DanishMode.AUTO  # iterative reweighting of many blunders before the snooping
+    danish_auto_fraction: float = 0.005  # "auto" runs it when more observations than this fraction fail
+    danish_c: float = 3.0  # |w| up to which the weight is kept; above, weight * exp(1 - (|w| / c)^2)
+    danish_max_iterations: int = 10  # reweighting iterations at most
+    vce: bool = True  # variance component estimation (Foerstner, iterated): the estimated sigmas become weights
+    vce_groups: tuple[str, ...] = QC_GROUPS  # any of image, gnss, imu, gcp, ap (AP/interior priors), pos_prior
+    vce_per_strip: bool = False  # one component per strip for the image points, GNSS and IMU
+    vce_image_by_sigma: bool = True  # one image component per a-priori sigma class (manual vs automatic points)
+    vce_min_redundancy: float = 30.0  # a group with less redundancy keeps its a-priori sigma (reported)
+    vce_tolerance: float = 0.01  # converged when every estimated variance factor is within 1 +- this
+    vce_max_iterations: int = 20  # VCE iterations at most
+    reliability_power: float = 0.80  # power beta0 of the w-test for the minimal detectable blunder
+    ap_alpha: float = 0.05  # significance level of the AP t-test (|value| / sigma)
+    ap_max_correlation: float = 0.9  # |correlation| above this between estimated parameters is reported
+    drop_aps: bool = False  # fix non-significant / over-correlated APs (one per re-adjustment) and re-adjust
 
     def __post_init__(self):
         for name, enum in (("angle_convention", AngleConvention), ("control_plan", ControlPlan),
                            ("gcp_mode", GcpMode), ("check_rays", CheckRays), ("pos_mode", PosMode),
                            ("gnss_shift", Grouping), ("gnss_drift", Grouping), ("imu_shift", Grouping),
-                           ("imu_drift", Grouping), ("on_rank_defect", OnRankDefect)):
+                           ("imu_drift", Grouping), ("on_rank_defect", OnRankDefect),
+                           ("snooping_mode", SnoopingMode), ("danish", DanishMode)):
             v = getattr(self, name)
             if v is None and name == "angle_convention":
                 continue
@@ -141,3 +183,29 @@ class AdjustmentOptions:
                                        f"{self.blas_threads}")
         if self.max_iterations < 1:
             raise AdjustmentInputError(f"AdjustmentOptions.max_iterations must be >= 1, got {self.max_iterations}")
+        for name, known in (("snooping_groups", QC_GROUPS), ("vce_groups", VCE_GROUPS)):
+            v = tuple(getattr(self, name))
+            bad = [g for g in v if g not in known]
+            if bad:
+                raise AdjustmentInputError(f"AdjustmentOptions.{name} has unknown group(s) {bad}; choose from "
+                                           f"{list(known)}")
+            object.__setattr__(self, name, v)
+        for name in ("snooping_alpha", "ap_alpha"):
+            if not 0 < getattr(self, name) < 0.5:
+                raise AdjustmentInputError(f"AdjustmentOptions.{name} must lie in (0, 0.5), got "
+                                           f"{getattr(self, name)}")
+        if not 0.5 <= self.reliability_power < 1:
+            raise AdjustmentInputError(f"AdjustmentOptions.reliability_power must lie in [0.5, 1), got "
+                                       f"{self.reliability_power}")
+        if not 0 < self.ap_max_correlation <= 1:
+            raise AdjustmentInputError(f"AdjustmentOptions.ap_max_correlation must lie in (0, 1], got "
+                                       f"{self.ap_max_correlation}")
+        for name in ("danish_c", "vce_tolerance", "danish_auto_fraction"):
+            if not getattr(self, name) > 0:
+                raise AdjustmentInputError(f"AdjustmentOptions.{name} must be positive, got {getattr(self, name)}")
+        for name in ("max_rejection_rounds", "danish_max_iterations", "vce_max_iterations"):
+            if getattr(self, name) < 1:
+                raise AdjustmentInputError(f"AdjustmentOptions.{name} must be >= 1, got {getattr(self, name)}")
+        if self.vce_min_redundancy < 0:
+            raise AdjustmentInputError(f"AdjustmentOptions.vce_min_redundancy must be >= 0, got "
+                                       f"{self.vce_min_redundancy}")

@@ -1,0 +1,885 @@
+"""Quality control of the bundle adjustment (seed section 3, WuCAPS features 6, 8 and 9): redundancy numbers,
+Baarda data snooping with an iterative reweighting (Danish method) before it when there are many blunders,
+internal and external reliability, variance component estimation per observation group, and the significance
+and correlations of the additional parameters. `adjust_with_quality(block, options)` runs it all.
+
+An *observation* is one row of a block table with its coordinates: an image point (x, y film, mm), a GNSS
+antenna position (X, Y, Z, m), an IMU attitude (phi, omega, kappa, rad), a GCP (X, Y, Z, m) or the prior of a
+global parameter (its unit). Each coordinate is tested; the observation is rejected as a whole. A rejected
+observation stays in the adjustment with weight 0, so its residual is still computed, and it is reported with
+its w-values and the reason. Fiducial marks are snooped in the inner orientation (adjustment/interior.py).
+
+Redundancy numbers r_i = (Q_vv P)_ii = 1 - p_i a_i^T Q_xx a_i. The terms a_i^T Q_xx a_i come from the blocks of
+Q_xx that the Schur complement on the points gives, never from a dense Q_vv: Q_rr of the reduced unknowns
+(orientations e, globals g) from the selected inverse of the reduced system, and per point j and image k
+observing it
+
+    Q_pe(j, k) = -N_pp^-1 (sum_k' N_pe(j, k') Q_ee(k', k) + N_pg Q_ge(k)),
+    Q_pg(j)    = -N_pp^-1 (sum_k' N_pe(j, k') Q_eg(k') + N_pg Q_gg),
+    Q_pp(j)    = N_pp^-1 - (sum_k Q_pe(j, k) N_ep(k, j) + Q_pg N_gp) N_pp^-1,
+
+which need Q_ee only for the image pairs that share a point (as the point covariances do).
+
+Test statistics (a-priori sigma of unit weight 1): w_i = v_i sqrt(p0_i) / sqrt(s_i) with p0_i the weight the
+observation has when accepted, f_i the factor applied (1 accepted, 0 rejected, in (0, 1) while reweighted) and
+s_i = 1 + p0 h (1 - 2 f) - f (1 - f) (p0 h)^2, h = a_i^T Q_xx a_i: the standardised residual of Baarda's w-test
+for f = 1 (s = r) and the standardised predicted residual of a left-out observation for f = 0 (s = 1 + p0 h).
+Minimal detectable blunder (internal reliability) nabla0_i = delta0 sigma_i / sqrt(r_i), delta0 = z(1 - alpha/2)
++ z(beta0); its effect on the object point(s) (external reliability) |Q_px a_i p_i nabla0_i| in m, and Baarda's
+factor delta0_bar = delta0 sqrt((1 - r_i) / r_i).
+
+Variance components (Foerstner's estimator, iterated; at convergence the iterated Helmert/BIQUE estimate):
+sigma_g^2 = v_g^T P_g v_g / r_g with r_g the sum of the group's redundancy numbers; the weights of the group are
+divided by it until every estimate is 1. The first step is robust (1.4826 x the median |w| of the group), so
+that blunders do not inflate it before they are found.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy import stats
+
+from .block import Block
+from .bundle import AdjustmentResult, Internals, Reweighting, adjust_internal
+from .options import AdjustmentOptions, DanishMode, SnoopingMode
+from .solver import Factor, aggregator, pairs_within, reduce, segment_sum, selected_inverse
+from .threads import blas_threads
+
+__all__ = ["GroupQuality", "Influence", "QualityReport", "adjust_with_quality", "compute_influence",
+           "danish_weight", "observation_statistics"]
+
+MIN_TESTABLE = 1e-3  # an observation whose redundancy (or s_i) is below this cannot be tested
+UNCONTROLLED = 0.1  # redundancy numbers below this are reported as (nearly) uncontrolled
+AP_KINDS = ("ap", "interior")
+DEG = 180.0 / np.pi
+
+
+# ------------------------------------------------------------------------------------------ influence
+@dataclass
+class Influence:
+    """h_i = a_i^T Q_xx a_i per coordinate of every observation in the adjustment (problem row order), the effect
+    of a unit weighted residual p_i v_i on the object points (max |Q_px a_i| over the affected points, m per
+    unit of p v) and Q_gg of the free globals. Cofactors: unit weight, no sigma0 applied."""
+
+    image_h: np.ndarray  # (n_rows, 2)
+    image_effect: np.ndarray  # (n_rows, 2) on the observed point (0 for a fixed point)
+    gnss_h: np.ndarray  # (m, 3)
+    gnss_effect: np.ndarray  # (m, 3) largest over the points measured in the exposure's image
+    imu_h: np.ndarray
+    imu_effect: np.ndarray
+    gcp_h: np.ndarray  # (n_gcp, 3)
+    gcp_effect: np.ndarray
+    prior_h: np.ndarray  # (n_prior,)
+    Qgg: np.ndarray  # (n_g, n_g)
+
+
+def _sym(M: np.ndarray) -> np.ndarray:
+    return M + M.transpose(0, 2, 1)
+
+
+def compute_influence(internals: Internals, method: str = "banded") -> Influence:
+    """a_i^T Q_xx a_i of every observation from the Schur-complement blocks (module docstring), O(sum of rays^2)."""
+    I = internals
+    ne, lin = I.normals, I.lin
+    n_img, n_pt, n_g = ne.n_img, ne.n_pt, ne.n_g
+    red = I.reduced if I.reduced is not None else reduce(ne, 0.0, I.plan)
+    fac = I.factor if I.factor is not None else Factor(red.S)
+    pa, pb = pairs_within(ne.obs_pt)
+    uniq, inv = np.unique(ne.obs_img[pa] * n_img + ne.obs_img[pb], return_inverse=True)
+    Qee_u, Qdiag, Qeg, Qgg = selected_inverse(fac, red.S, n_img, uniq // n_img, uniq % n_img, method=method)
+    Pinv = red.Pinv
+    cols = np.asarray(ne.pg_cols, int)
+    k = cols.size
+    n_o = ne.obs_pt.size
+    NpeT = ne.Nep.transpose(0, 2, 1)  # (n_o, 3, 6) = N_pe of each (point, image) observation
+    # Q_pe for every observation (j, k): pairs of rays of the same point
+    T = segment_sum(aggregator(pb, n_o), NpeT[pa] @ Qee_u[inv]) if n_o else np.zeros((0, 3, 6))
+    if k:
+        T = T + ne.Npg[ne.obs_pt] @ Qeg[ne.obs_img][:, :, cols].transpose(0, 2, 1)
+    Qpe = -Pinv[ne.obs_pt] @ T
+    agg_p = aggregator(ne.obs_pt, n_pt)
+    if n_g:
+        Tg = segment_sum(agg_p, NpeT @ Qeg[ne.obs_img])
+        if k:
+            Tg = Tg + ne.Npg @ Qgg[cols, :]
+        Qpg = -Pinv @ Tg  # (n_pt, 3, n_g)
+    else:
+        Qpg = np.zeros((n_pt, 3, 0))
+    Sp = segment_sum(agg_p, Qpe @ ne.Nep)
+    if k:
+        Sp = Sp + Qpg[:, :, cols] @ ne.Npg.transpose(0, 2, 1)
+    Qpp = Pinv - Sp @ Pinv
+    Qpp = 0.5 * (Qpp + Qpp.transpose(0, 2, 1))
+
+    # image observations
+    ib = lin["image_blocks"]
+    Ae, Ap, Ag, kk = ib.j_eo, ib.j_point, ib.j_glob, ib.image
+    AeT = Ae.transpose(0, 2, 1)
+    H = Ae @ Qdiag[kk] @ AeT
+    if k:
+        AgT = Ag.transpose(0, 2, 1)
+        H += _sym(Ae @ Qeg[kk][:, :, cols] @ AgT) + Ag @ Qgg[np.ix_(cols, cols)] @ AgT
+    has = ib.point >= 0
+    j = ib.point[has]
+    Aph, ApT = Ap[has], Ap[has].transpose(0, 2, 1)
+    H[has] += Aph @ Qpp[j] @ ApT + _sym(Aph @ Qpe @ AeT[has])
+    E = Qpp[j] @ ApT + Qpe @ AeT[has]  # (n_o, 3, 2) effect on the own point of a unit p v
+    if k:
+        QpgA = Qpg[j][:, :, cols] @ Ag[has].transpose(0, 2, 1)
+        H[has] += _sym(Aph @ QpgA)
+        E = E + QpgA
+    image_h = np.einsum("nii->ni", H)
+    image_effect = np.zeros((kk.size, 2))
+    image_effect[has] = np.linalg.norm(E, axis=1)
+
+    def rows(name):
+        rb = lin.get(f"{name}_blocks")
+        if rb is None:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        Ae_, Ag_, k_ = rb.j_eo, rb.j_glob, rb.image
+        AeT_ = Ae_.transpose(0, 2, 1)
+        H_ = Ae_ @ Qdiag[k_] @ AeT_
+        if n_g:
+            AgT_ = Ag_.transpose(0, 2, 1)
+            H_ += _sym(Ae_ @ Qeg[k_] @ AgT_) + Ag_ @ Qgg @ AgT_
+        eff = np.zeros((k_.size, 3))
+        row_of = -np.ones(n_img, int)
+        row_of[k_] = np.arange(k_.size)
+        t_rows = row_of[ne.obs_img]
+        sel = np.flatnonzero(t_rows >= 0)
+        for c0 in range(0, sel.size, 20000):  # chunks bound the (n, 3, n_g) gathers
+            s = sel[c0:c0 + 20000]
+            Ef = Qpe[s] @ AeT_[t_rows[s]]
+            if n_g:
+                Ef = Ef + Qpg[ne.obs_pt[s]] @ Ag_[t_rows[s]].transpose(0, 2, 1)
+            np.maximum.at(eff, t_rows[s], np.linalg.norm(Ef, axis=1))
+        return np.einsum("nii->ni", H_), eff
+
+    gnss_h, gnss_eff = rows("gnss")
+    imu_h, imu_eff = rows("imu")
+    gj = I.problem.gcp_unknown
+    gcp_h = np.einsum("nii->ni", Qpp[gj]) if gj.size else np.zeros((0, 3))
+    gcp_eff = np.linalg.norm(Qpp[gj], axis=1) if gj.size else np.zeros((0, 3))
+    pc = np.asarray(lin["prior_cols"], int)
+    prior_h = np.diag(Qgg)[pc] if pc.size else np.zeros(0)
+    return Influence(image_h, image_effect, gnss_h, gnss_eff, imu_h, imu_eff, gcp_h, gcp_eff, prior_h, Qgg)
+
+
+# ------------------------------------------------------------------------------------------ groups
+@dataclass
+class GroupQuality:
+    """Quality figures of one observation group: one row per block-table row, one column per coordinate.
+    Values in the report unit ``unit`` (um for image points, m, deg for the IMU, the parameter's unit)."""
+
+    name: str  # image, gnss, imu, gcp, prior
+    unit: str
+    components: tuple[str, ...]
+    labels: list[str]  # "point @ image", image id, point id or parameter name
+    point: list[str]  # point id ("" when none)
+    image: list[str]  # image id ("" when none)
+    status: np.ndarray  # (n,) used / rejected / dropped (its point lost its rays) / not used / check ray
+    sigma: np.ndarray  # (n, c) sigma of the observation with the final weights (NaN when not in the adjustment)
+    v: np.ndarray  # (n, c) residual adjusted - observed
+    redundancy: np.ndarray  # (n, c) r_i (NaN unless used)
+    w: np.ndarray  # (n, c) normalized residual; for a rejected observation the standardised predicted residual
+    mdb: np.ndarray  # (n, c) minimal detectable blunder nabla0 (internal reliability)
+    ext_point_m: np.ndarray  # (n, c) effect of a blunder of the MDB on the object point(s), m
+    ext_factor: np.ndarray  # (n, c) delta0_bar = delta0 sqrt((1 - r) / r)
+    weight_factor: np.ndarray  # (n,) final weight / a-priori weight (VCE; 0 for rejected)
+    vce_group: list[str]  # (n,) the variance component of the row ("" when none)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+@dataclass
+class _Rows:
+    """Fixed description of a group's block rows and the driver's state over them (adjustment units)."""
+
+    name: str
+    comps: tuple[str, ...]
+    unit: str
+    scale: float  # adjustment unit -> report unit
+    labels: list[str]
+    point: np.ndarray  # (n,) block point index or -1
+    image: np.ndarray  # (n,) block image index or -1
+    base: np.ndarray  # (n, c) a-priori weight (adjustment units), 0 where the row never entered
+    vce: np.ndarray  # (n,) variance-component index (-1: none)
+    accepted: np.ndarray  # (n,) bool
+    danish: np.ndarray  # (n,) weight factor of the reweighting
+
+    @property
+    def n(self) -> int:
+        """Number of rows."""
+        return len(self.labels)
+
+
+@dataclass
+class _Stats:
+    """Statistics of one group from one adjustment (adjustment units)."""
+
+    in_problem: np.ndarray  # (n,) bool
+    v: np.ndarray  # (n, c)
+    p: np.ndarray  # (n, c) weight used
+    p0: np.ndarray  # (n, c) weight when accepted
+    h: np.ndarray
+    r: np.ndarray  # NaN unless used with weight > 0
+    w: np.ndarray
+    mdb: np.ndarray
+    ext: np.ndarray
+    dbar: np.ndarray
+
+    def obs_w(self) -> np.ndarray:
+        """Largest |w| over the coordinates (NaN when untestable)."""
+        a = np.abs(self.w)
+        out = np.full(a.shape[0], np.nan)
+        ok = np.any(np.isfinite(a), axis=1)
+        out[ok] = np.nanmax(a[ok], axis=1)
+        return out
+
+
+def danish_weight(w_abs: np.ndarray, c: float) -> np.ndarray:
+    """Danish-method weight factor: 1 for |w| <= c, exp(1 - (|w| / c)^2) above (continuous), floored at 1e-6."""
+    w_abs = np.nan_to_num(np.asarray(w_abs, float), nan=0.0)
+    return np.maximum(np.where(w_abs <= c, 1.0, np.exp(1.0 - (w_abs / c) ** 2)), 1e-6)
+
+
+def observation_statistics(v, p, p0, f, h, effect, delta0: float) -> tuple:
+    """Redundancy r = 1 - p h, w (module docstring), MDB nabla0 = delta0 / sqrt(p0 r), external effect and
+    delta0_bar, for arrays of residuals v, weights used p, weights when accepted p0, factors f = p / p0."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(p > 0, 1.0 - p * h, np.nan)
+        q = p0 * h
+        s = 1.0 + q * (1.0 - 2.0 * f) - f * (1.0 - f) * q**2
+        w = np.where((p0 > 0) & (s > MIN_TESTABLE), v * np.sqrt(p0) / np.sqrt(np.maximum(s, MIN_TESTABLE)), np.nan)
+        ok = (p > 0) & (r > MIN_TESTABLE) & (f >= 1.0)
+        mdb = np.where(ok, delta0 / np.sqrt(p0 * np.maximum(r, MIN_TESTABLE)), np.nan)
+        ext = np.where(ok, effect * p * mdb, np.nan)
+        dbar = np.where(ok, delta0 * np.sqrt(np.maximum(1.0 - r, 0.0) / np.maximum(r, MIN_TESTABLE)), np.nan)
+    return r, w, mdb, ext, dbar
+
+
+# ------------------------------------------------------------------------------------------ report
+@dataclass
+class QualityReport:
+    """Everything the quality control found: per-group figures, rejections, variance components, AP tests."""
+
+    alpha: float
+    critical_w: float
+    delta0: float
+    groups: dict[str, GroupQuality]
+    rejected: list[dict]  # one per rejected (or dropped) observation, in rejection order
+    variance_components: list[dict]
+    additional_parameters: list[dict]
+    t_critical: float
+    high_correlations: list[dict]
+    redundancy_sum: float  # sum of the redundancy numbers of the weighted observations (= n - u)
+    log: list[dict] = field(default_factory=list)
+    settings: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        """JSON-serialisable counts per group, variance components, AP tests and the worst reliabilities."""
+        groups = {}
+        worst = []
+        for name, g in self.groups.items():
+            if len(g) == 0:
+                continue
+            used = g.status == "used"
+            r = g.redundancy[used]
+            w = np.abs(g.w[used])
+            ext = g.ext_point_m[used]
+            mdb = g.mdb[used]
+            groups[name] = {
+                "unit": g.unit, "n": len(g), "n_used": int(used.sum()),
+                "n_rejected": int(np.sum(g.status == "rejected")),
+                "n_dropped": int(np.sum(g.status == "dropped")),
+                "n_not_used": int(np.sum(~np.isin(g.status, ["used", "rejected", "dropped"]))),
+                "redundancy": _f(np.nansum(r)), "mean_redundancy": _f(np.nanmean(r)) if r.size else None,
+                "min_redundancy": _f(np.nanmin(r)) if np.isfinite(r).any() else None,
+                "n_uncontrolled": int(np.sum(np.nanmin(np.where(np.isfinite(r), r, 1.0), axis=1) < UNCONTROLLED))
+                if r.size else 0,
+                "max_abs_w": _f(np.nanmax(w)) if np.isfinite(w).any() else None,
+                "mean_mdb": _f(np.nanmean(mdb)) if np.isfinite(mdb).any() else None,
+                "max_mdb": _f(np.nanmax(mdb)) if np.isfinite(mdb).any() else None,
+                "max_ext_point_m": _f(np.nanmax(ext)) if np.isfinite(ext).any() else None,
+            }
+            if name == "prior":
+                continue
+            e = np.where(np.isfinite(g.ext_point_m), g.ext_point_m, -1.0).max(axis=1)
+            for i in np.argsort(-e)[:10]:
+                if e[i] > 0:
+                    c = int(np.nanargmax(g.ext_point_m[i]))
+                    worst.append({"group": name, "observation": g.labels[i], "component": g.components[c],
+                                  "redundancy": _f(g.redundancy[i, c]), "mdb": _f(g.mdb[i, c]), "unit": g.unit,
+                                  "ext_point_m": _f(g.ext_point_m[i, c])})
+        worst.sort(key=lambda d: -d["ext_point_m"])
+        return {
+            "settings": self.settings,
+            "critical_w": _f(self.critical_w), "delta0": _f(self.delta0),
+            "fiducials": "snooped in the inner_orientation stage (its fiducials.csv), not in the adjustment",
+            "groups": groups,
+            "n_rejected": sum(1 for d in self.rejected if d["reason"] != "point lost its rays"),
+            "n_dropped": sum(1 for d in self.rejected if d["reason"] == "point lost its rays"),
+            "rejected": [{k: (_f(v) if isinstance(v, (float, np.floating)) else v) for k, v in d.items()}
+                         for d in self.rejected[:50]],
+            "variance_components": self.variance_components,
+            "additional_parameters": self.additional_parameters, "t_critical": _f(self.t_critical),
+            "high_correlations": self.high_correlations,
+            "redundancy_sum": _f(self.redundancy_sum),
+            "worst_external_reliability": worst[:10],
+            "log": self.log,
+        }
+
+
+def _f(x) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+# ------------------------------------------------------------------------------------------ driver
+def adjust_with_quality(block: Block, options: AdjustmentOptions | None = None) -> AdjustmentResult:
+    """The adjustment with the quality control of the options: VCE, Danish reweighting, data snooping, AP
+    tests; returns the final AdjustmentResult with ``quality`` (a QualityReport) and every rejection kept."""
+    options = options or AdjustmentOptions()
+    with blas_threads(options.blas_threads):
+        return _QC(block, options).run()
+
+
+class _QC:
+    """State of one quality-controlled adjustment (rows, factors, rejections) and its steps."""
+
+    def __init__(self, block: Block, options: AdjustmentOptions):
+        self.block, self.options = block, options
+        self.fast = replace(options, covariance=False)
+        self.k = float(stats.norm.ppf(1.0 - options.snooping_alpha / 2.0))
+        self.delta0 = self.k + float(stats.norm.ppf(options.reliability_power))
+        self.rejected: list[dict] = []
+        self.fixed: dict[str, str] = {}
+        self.log: list[dict] = []
+        self.round = 0
+        self.vce_iterations = 0
+        self.vce_converged = False
+        self.danish_info: dict = {"ran": False}
+
+    # ---- adjustments
+    def _reweighting(self, start: AdjustmentResult | None) -> Reweighting:
+        g = self.rows
+        fac = {}
+        for name, R in g.items():
+            var = np.where(R.vce >= 0, self.vce_var[np.maximum(R.vce, 0)], 1.0)
+            fac[name] = R.danish * R.accepted / var
+        prior = {self.global_names[i]: float(fac["prior"][i]) for i in range(g["prior"].n)
+                 if fac["prior"][i] != 1.0}
+        return Reweighting(image=fac["image"], gnss=np.repeat(fac["gnss"][:, None], 3, 1),
+                           imu=np.repeat(fac["imu"][:, None], 3, 1), gcp=np.repeat(fac["gcp"][:, None], 3, 1),
+                           prior=prior, start=start, fixed=dict(self.fixed))
+
+    def adjust(self, final: bool = False):
+        """Re-adjust from the last solution with the current factors; computes the statistics."""
+        opts = self.options if final else self.fast
+        self.result, self.internals = adjust_internal(self.block, opts, self._reweighting(self.result))
+        self.influence = compute_influence(self.internals, opts.covariance_method)
+        self.stats = self._statistics()
+
+    def run(self) -> AdjustmentResult:
+        t0 = time.perf_counter()
+        o = self.options
+        self.result = None
+        first, internals = adjust_internal(self.block, self.fast, Reweighting())
+        self._init_rows(first, internals)
+        self.result, self.internals = first, internals
+        self.influence = compute_influence(internals, self.fast.covariance_method)
+        self.stats = self._statistics()
+        self._log("adjustment", 0)
+        self.first_rows = {n: s.in_problem.copy() for n, s in self.stats.items()}
+        if o.vce and self.vce_labels:
+            est = self._robust_estimates()
+            if np.any(np.abs(est - 1.0) > 0.1):
+                self._apply_vce(est)
+                self.round += 1
+                self.adjust()
+                self._log("vce (robust start)", int(self.vce_estimated.sum()), factors=self._vce_factors())
+        if o.snooping and o.danish != DanishMode.OFF:
+            n_fail = self._failing().total
+            n_tested = sum(int(np.sum(self.rows[g].accepted & self.stats[g].in_problem)) for g in o.snooping_groups)
+            if o.danish == DanishMode.ON or n_fail > o.danish_auto_fraction * n_tested:
+                self._danish(n_fail, n_tested)
+            else:
+                self.danish_info = {"ran": False, "n_failing_first_test": n_fail, "n_tested": n_tested}
+        while True:
+            self._snoop_and_vce()
+            if not (o.drop_aps and self._drop_one_ap()):
+                break
+        self.adjust(final=True)
+        if o.vce:
+            self.vce_final = self._vce_estimates()
+        self._log("final", 0)
+        res = self.result
+        res.quality = self._report()
+        res.timing_s = dict(res.timing_s, quality=time.perf_counter() - t0)
+        return res
+
+    # ---- rows and statistics
+    def _init_rows(self, res: AdjustmentResult, I: Internals) -> None:
+        b, P, o = self.block, I.problem, self.options
+        obs = b.observations
+        oi, op = np.asarray(obs.image_index, int), np.asarray(obs.point_index, int)
+        n = len(obs)
+        m = len(b.pos.image_index) if b.pos is not None else 0
+        gi = np.asarray(b.ground.point_index, int)
+        L = P.layout
+        self.global_names = list(L.names)
+        self.global_kinds = list(L.kinds)
+        strip_of_image = -np.ones(len(b.image_ids), int)
+        if b.pos is not None:
+            strip_of_image[np.asarray(b.pos.image_index, int)] = np.asarray(b.pos.strip, int)
+
+        def base(n_rows, c, rows, w):
+            a = np.zeros((n_rows, c))
+            if rows.size:
+                a[rows] = np.broadcast_to(np.asarray(w, float).reshape(rows.size, -1), (rows.size, c))
+            return a
+
+        lin = I.lin
+        pos_img = np.asarray(b.pos.image_index, int) if b.pos is not None else np.zeros(0, int)
+        self.rows = {
+            "image": _Rows("image", ("x", "y"), "um", 1e3,
+                           [f"{b.point_ids[p]} @ {b.image_ids[i]}" for p, i in zip(op, oi)], op, oi,
+                           base(n, 2, P.obs_rows, P.obs_w), -np.ones(n, int), np.ones(n, bool), np.ones(n)),
+            "gnss": _Rows("gnss", ("x", "y", "z"), "m", 1.0, [b.image_ids[i] for i in pos_img], -np.ones(m, int),
+                          pos_img, base(m, 3, P.gnss_rows, P.gnss_w), -np.ones(m, int), np.ones(m, bool),
+                          np.ones(m)),
+            "imu": _Rows("imu", ("phi", "omega", "kappa"), "deg", DEG, [b.image_ids[i] for i in pos_img],
+                         -np.ones(m, int), pos_img, base(m, 3, P.imu_rows, P.imu_w), -np.ones(m, int),
+                         np.ones(m, bool), np.ones(m)),
+            "gcp": _Rows("gcp", ("x", "y", "z"), "m", 1.0, [b.point_ids[p] for p in gi], gi, -np.ones(gi.size, int),
+                         base(gi.size, 3, P.gcp_rows, P.gcp_w), -np.ones(gi.size, int), np.ones(gi.size, bool),
+                         np.ones(gi.size)),
+            "prior": _Rows("prior", ("value",), "parameter unit", 1.0, list(L.names), -np.ones(len(L), int),
+                           -np.ones(len(L), int), base(len(L), 1, lin["prior_index"], lin["prior_w"]),
+                           -np.ones(len(L), int), np.ones(len(L), bool), np.ones(len(L))),
+        }
+        # variance components
+        labels: list[str] = []
+
+        def assign(R: _Rows, names: np.ndarray):
+            for nm in np.unique(names):
+                if nm == "":
+                    continue
+                if nm not in labels:
+                    labels.append(nm)
+                R.vce[names == nm] = labels.index(nm)
+
+        def strip_suffix(img):
+            if not o.vce_per_strip:
+                return np.full(img.size, "", dtype=object)
+            s = strip_of_image[img]
+            return np.array([f" strip {v}" if v >= 0 else "" for v in s], dtype=object)
+
+        R = self.rows["image"]
+        if "image" in o.vce_groups:
+            sig = np.round(1e3 / np.sqrt(np.maximum(R.base[:, 0], 1e-300)), 3)
+            used = R.base[:, 0] > 0
+            classes = np.unique(sig[used])
+            nm = np.full(R.n, "", dtype=object)
+            if o.vce_image_by_sigma and classes.size > 1:
+                nm[used] = np.array([f"image {s:g}um" for s in sig[used]], dtype=object)
+            else:
+                nm[used] = "image"
+            nm[used] = nm[used] + strip_suffix(oi[used])
+            assign(R, nm)
+        for g in ("gnss", "imu"):
+            R = self.rows[g]
+            if g in o.vce_groups and R.n:
+                used = R.base[:, 0] > 0
+                nm = np.full(R.n, "", dtype=object)
+                nm[used] = g
+                nm[used] = nm[used] + strip_suffix(R.image[used])
+                assign(R, nm)
+        R = self.rows["gcp"]
+        if "gcp" in o.vce_groups and R.n:
+            assign(R, np.where(R.base[:, 0] > 0, "gcp", "").astype(object))
+        R = self.rows["prior"]
+        if R.n:
+            kinds = np.array(self.global_kinds, dtype=object)
+            nm = np.where(np.isin(kinds, AP_KINDS), "ap", "pos_prior").astype(object)
+            nm[R.base[:, 0] <= 0] = ""
+            for g in ("ap", "pos_prior"):
+                if g not in o.vce_groups:
+                    nm[nm == g] = ""
+            assign(R, nm)
+        self.vce_labels = labels
+        self.vce_var = np.ones(len(labels))
+        self.vce_estimated = np.zeros(len(labels), bool)
+        self.vce_redundancy = np.zeros(len(labels))
+        self.vce_final = None
+
+    def _statistics(self) -> dict[str, _Stats]:
+        I, infl = self.internals, self.influence
+        P, lin = I.problem, I.lin
+        out = {}
+        spec = {
+            "image": (P.obs_rows, -lin["image"], np.repeat(P.obs_w[:, None], 2, 1), infl.image_h, infl.image_effect),
+            "gnss": (P.gnss_rows, -lin["gnss"] if "gnss" in lin else np.zeros((0, 3)), P.gnss_w, infl.gnss_h,
+                     infl.gnss_effect),
+            "imu": (P.imu_rows, -lin["imu"] if "imu" in lin else np.zeros((0, 3)), P.imu_w, infl.imu_h,
+                    infl.imu_effect),
+            "gcp": (P.gcp_rows, -lin["gcp"], P.gcp_w, infl.gcp_h, infl.gcp_effect),
+            "prior": (np.asarray(lin["prior_index"], int), -lin["prior"][:, None], lin["prior_w"][:, None],
+                      infl.prior_h[:, None], np.zeros((infl.prior_h.size, 1))),
+        }
+        for name, (rows, v, p, h, eff) in spec.items():
+            R = self.rows[name]
+            c = len(R.comps)
+            full = lambda a, fill=np.nan: _scatter(R.n, c, rows, a, fill)  # noqa: E731
+            inp = np.zeros(R.n, bool)
+            inp[rows] = True
+            var = np.where(R.vce >= 0, self.vce_var[np.maximum(R.vce, 0)], 1.0)
+            p0 = R.base / var[:, None]
+            f = (R.danish * R.accepted)[:, None] * np.ones((1, c))
+            V, Pw, Hh, Ef = full(v), full(p, 0.0), full(h), full(eff)
+            r, w, mdb, ext, dbar = observation_statistics(V, Pw, np.where(inp[:, None], p0, 0.0), f, Hh, Ef,
+                                                          self.delta0)
+            out[name] = _Stats(inp, V, Pw, p0, Hh, r, w, mdb, ext, dbar)
+        return out
+
+    def _failing(self, est: np.ndarray | None = None) -> "_Failing":
+        """Mask per snooped group of the accepted observations whose |w| exceeds the critical value (with the
+        w-values scaled to variance factors ``est`` about to be applied)."""
+        out, ws = {}, {}
+        for g in self.options.snooping_groups:
+            s, R = self.stats[g], self.rows[g]
+            wmax = s.obs_w()
+            if est is not None and est.size:
+                wmax = wmax / np.sqrt(np.where(R.vce >= 0, est[np.maximum(R.vce, 0)], 1.0))
+            out[g] = R.accepted & s.in_problem & np.isfinite(wmax) & (wmax > self.k)
+            ws[g] = wmax
+        return _Failing(out, sum(int(m.sum()) for m in out.values()), ws)
+
+    def _log(self, action: str, n: int, **kw) -> None:
+        self.log.append({"round": self.round, "action": action, "n": int(n),
+                         "sigma0": float(self.result.sigma0), **kw})
+
+    # ---- variance components
+    def _vce_estimates(self) -> np.ndarray:
+        """Foerstner's estimate per component (1 where not estimated) with the current weights."""
+        num = np.zeros(len(self.vce_labels))
+        den = np.zeros(len(self.vce_labels))
+        for name, R in self.rows.items():
+            s = self.stats[name]
+            ok = (R.vce >= 0) & s.in_problem & R.accepted
+            if not ok.any():
+                continue
+            pv2 = np.nansum(s.p[ok] * s.v[ok] ** 2, axis=1)
+            rr = np.nansum(s.r[ok], axis=1)
+            np.add.at(num, R.vce[ok], pv2)
+            np.add.at(den, R.vce[ok], rr)
+        self.vce_redundancy = den
+        est = np.ones(len(self.vce_labels))
+        self.vce_estimated = den >= max(self.options.vce_min_redundancy, 1e-9)
+        est[self.vce_estimated] = num[self.vce_estimated] / den[self.vce_estimated]
+        return est
+
+    def _robust_estimates(self) -> np.ndarray:
+        """Variance factors from 1.4826 x the median |w| of each component (insensitive to blunders)."""
+        est = self._vce_estimates()  # also sets vce_estimated / vce_redundancy
+        for name, R in self.rows.items():
+            s = self.stats[name]
+            ok = (R.vce >= 0) & s.in_problem & R.accepted
+            for g in np.unique(R.vce[ok]):
+                if not self.vce_estimated[g]:
+                    continue
+                sel = ok & (R.vce == g)
+                wv = np.abs(s.w[sel])[np.nan_to_num(s.r[sel], nan=0.0) > 0.05]
+                if wv.size >= 10:
+                    est[g] = (1.4826 * np.median(wv)) ** 2
+        return est
+
+    def _apply_vce(self, est: np.ndarray) -> None:
+        self.vce_var = self.vce_var * est
+        self.vce_iterations += 1
+
+    def _vce_factors(self) -> dict:
+        return {lb: float(np.sqrt(v)) for lb, v in zip(self.vce_labels, self.vce_var)}
+
+    # ---- Danish method
+    def _danish(self, n_fail: int, n_tested: int) -> None:
+        o = self.options
+        it = 0
+        change = np.inf
+        for it in range(1, o.danish_max_iterations + 1):
+            change = 0.0
+            for g in o.snooping_groups:
+                R, s = self.rows[g], self.stats[g]
+                f = np.where(R.accepted & s.in_problem, danish_weight(s.obs_w(), o.danish_c), 1.0)
+                change = max(change, float(np.max(np.abs(f - R.danish))) if f.size else 0.0)
+                R.danish = f
+            if change < 0.01:
+                break
+            self.round += 1
+            self.adjust()
+            self._log("danish", sum(int(np.sum(self.rows[g].danish < 1)) for g in o.snooping_groups))
+        fail = self._failing()
+        picked = self._select(fail, local=True)
+        self._reject(picked, "danish")
+        for g in o.snooping_groups:
+            self.rows[g].danish[:] = 1.0
+        self.danish_info = {"ran": True, "iterations": it, "converged": bool(change < 0.01),
+                            "n_failing_first_test": n_fail, "n_tested": n_tested,
+                            "n_rejected": int(sum(m.sum() for m in picked.values()))}
+        self.round += 1
+        self.adjust()
+        self._log("danish rejections", self.danish_info["n_rejected"])
+
+    # ---- snooping
+    def _select(self, fail: "_Failing", local: bool) -> dict:
+        """The failing observations to reject now: the worst of the block, or the worst of every neighbourhood
+        (no larger failing |w| among the observations sharing its image or its point)."""
+        cand = []
+        for g, mask in fail.masks.items():
+            idx = np.flatnonzero(mask)
+            if idx.size:
+                R = self.rows[g]
+                cand.append((g, idx, fail.w[g][idx], R.image[idx], R.point[idx]))
+        picked = {g: np.zeros(self.rows[g].n, bool) for g in fail.masks}
+        if not cand:
+            return picked
+        if not local:
+            g, idx, w, _, _ = max(cand, key=lambda c: c[2].max())
+            picked[g][idx[np.argmax(w)]] = True
+            return picked
+        n_img, n_pt = len(self.block.image_ids), len(self.block.point_ids)
+        best_img, best_pt = np.zeros(n_img + 1), np.zeros(n_pt + 1)
+        for _, _, w, im, pt in cand:
+            np.maximum.at(best_img, np.where(im >= 0, im, n_img), w)
+            np.maximum.at(best_pt, np.where(pt >= 0, pt, n_pt), w)
+        for g, idx, w, im, pt in cand:
+            ok = ((im < 0) | (w >= best_img[np.maximum(im, 0)])) & ((pt < 0) | (w >= best_pt[np.maximum(pt, 0)]))
+            picked[g][idx[ok]] = True
+        return picked
+
+    def _reject(self, picked: dict, reason: str) -> int:
+        n = 0
+        for g, mask in picked.items():
+            R, s = self.rows[g], self.stats[g]
+            for i in np.flatnonzero(mask):
+                w = s.w[i]
+                c = int(np.nanargmax(np.abs(w)))
+                self.rejected.append({"group": g, "row": int(i), "observation": R.labels[i],
+                                      "point": self.block.point_ids[R.point[i]] if R.point[i] >= 0 else "",
+                                      "image": self.block.image_ids[R.image[i]] if R.image[i] >= 0 else "",
+                                      "component": R.comps[c], "reason": reason, "round": self.round + 1,
+                                      "w_at_rejection": float(w[c]),
+                                      "v_at_rejection": float(s.v[i, c] * R.scale), "unit": R.unit})
+                R.accepted[i] = False
+                n += 1
+        return n
+
+    def _snoop_and_vce(self) -> None:
+        """Alternate VCE and snooping until the variance factors are 1 and no accepted observation fails.
+
+        A re-adjustment either updates the components alone (while one is more than 10 % off) or rejects with
+        the w-values predicted for the updated components (w / sqrt(factor)) and updates them too.
+        """
+        o = self.options
+        vce_run = 0
+        while True:
+            est = self._vce_estimates() if o.vce and self.vce_labels else np.ones(len(self.vce_labels))
+            vce_due = bool(np.any(np.abs(est - 1.0) > o.vce_tolerance)) and vce_run < o.vce_max_iterations
+            if o.vce and not vce_due:
+                self.vce_converged = bool(np.all(np.abs(est - 1.0) <= o.vce_tolerance))
+            if vce_due and np.any(np.abs(est - 1.0) > 0.1):
+                self._apply_vce(est)
+                vce_run += 1
+                self.round += 1
+                self.adjust()
+                self._log("vce", int(self.vce_estimated.sum()), factors=self._vce_factors())
+                continue
+            fail = self._failing(est) if o.snooping else _Failing({}, 0)
+            if fail.total and self._snoop_rounds() >= o.max_rejection_rounds:
+                self._log("snooping stopped: max_rejection_rounds reached", fail.total)
+                fail = _Failing({}, 0)
+            if fail.total == 0 and not vce_due:
+                return
+            n = 0
+            if fail.total:
+                n = self._reject(self._select(fail, local=o.snooping_mode == SnoopingMode.LOCAL), "w-test")
+                vce_run = 0
+            if vce_due:
+                self._apply_vce(est)
+                vce_run += 1
+            self.round += 1
+            self.adjust()
+            if n:
+                self._log("w-test rejections", n, **({"factors": self._vce_factors()} if vce_due else {}))
+            else:
+                self._log("vce", int(self.vce_estimated.sum()), factors=self._vce_factors())
+
+    def _snoop_rounds(self) -> int:
+        return sum(1 for e in self.log if e["action"] == "w-test rejections")
+
+    # ---- additional parameters
+    def _ap_tests(self) -> tuple[list[dict], list[dict], float, np.ndarray]:
+        res, L = self.result, self.internals.problem.layout
+        free = np.flatnonzero(L.free)
+        Qgg = self.influence.Qgg
+        s2 = res.sigma0**2 if self.options.posterior_scaling else 1.0
+        sig = np.sqrt(s2 * np.maximum(np.diag(Qgg), 0.0)) if free.size else np.zeros(0)
+        df = max(res.redundancy, 1)
+        tcrit = float(stats.t.ppf(1.0 - self.options.ap_alpha / 2.0, df))
+        aps = []
+        for c, i in enumerate(free):
+            if L.kinds[i] in AP_KINDS:
+                t = abs(float(res.global_values[i])) / sig[c] if sig[c] > 0 else np.inf
+                aps.append({"name": L.names[i], "value": float(res.global_values[i]), "sigma": float(sig[c]),
+                            "t": float(t), "significant": bool(t > tcrit), "status": "estimated", "column": c})
+        for name, st in self.fixed.items():
+            i = L.names.index(name)
+            aps.append({"name": name, "value": float(res.global_values[i]), "sigma": 0.0, "t": None,
+                        "significant": False, "status": st, "column": -1})
+        corr = []
+        if free.size:
+            d = np.sqrt(np.maximum(np.diag(Qgg), 1e-300))
+            C = Qgg / np.outer(d, d)
+            a, b = np.nonzero(np.triu(np.abs(C) > self.options.ap_max_correlation, 1))
+            for x, y in zip(a, b):
+                corr.append({"a": L.names[free[x]], "b": L.names[free[y]], "correlation": float(C[x, y]),
+                             "involves_ap": bool(L.kinds[free[x]] in AP_KINDS or L.kinds[free[y]] in AP_KINDS)})
+        return aps, corr, tcrit, free
+
+    def _drop_one_ap(self) -> bool:
+        """Fix the most over-correlated AP, else the least significant one; False when every AP passes."""
+        aps, corr, tcrit, _ = self._ap_tests()
+        t_of = {a["name"]: a["t"] for a in aps if a["status"] == "estimated"}
+        bad = [c for c in corr if c["a"] in t_of or c["b"] in t_of]
+        if bad:
+            c = max(bad, key=lambda c: abs(c["correlation"]))
+            pair = [n for n in (c["a"], c["b"]) if n in t_of]
+            name = min(pair, key=lambda n: t_of[n])
+            self.fixed[name] = "correlated"
+            why = f"|correlation| {abs(c['correlation']):.3f} with {c['b'] if name == c['a'] else c['a']}"
+        else:
+            weak = [a for a in aps if a["status"] == "estimated" and not a["significant"]]
+            if not weak:
+                return False
+            a = min(weak, key=lambda a: a["t"])
+            name = a["name"]
+            self.fixed[name] = "insignificant"
+            why = f"t = {a['t']:.2f} <= {tcrit:.2f}"
+        self.round += 1
+        self.adjust()
+        self._log(f"fixed {name} ({why})", 1)
+        return True
+
+    # ---- report
+    def _report(self) -> QualityReport:
+        b = self.block
+        groups = {}
+        dropped_now = []
+        for name, R in self.rows.items():
+            s = self.stats[name]
+            first = self.first_rows[name]
+            status = np.full(R.n, "not used", dtype=object)
+            status[s.in_problem & R.accepted] = "used"
+            status[~R.accepted] = "rejected"
+            lost = first & ~s.in_problem & R.accepted
+            status[lost] = "dropped"
+            if name == "image":
+                chk = np.isin(np.asarray(b.observations.point_index, int),
+                              np.flatnonzero(self.result.point_status == "check"))
+                status[chk & (status == "not used")] = "check ray"
+            for i in np.flatnonzero(lost):
+                dropped_now.append({"group": name, "row": int(i), "observation": R.labels[i],
+                                    "point": b.point_ids[R.point[i]] if R.point[i] >= 0 else "",
+                                    "image": b.image_ids[R.image[i]] if R.image[i] >= 0 else "", "component": "",
+                                    "reason": "point lost its rays", "round": None, "w_at_rejection": None,
+                                    "v_at_rejection": None, "unit": R.unit})
+            var = np.where(R.vce >= 0, self.vce_var[np.maximum(R.vce, 0)], 1.0)
+            with np.errstate(divide="ignore"):
+                sigma = np.where(s.p0 > 0, 1.0 / np.sqrt(np.where(s.p0 > 0, s.p0, 1.0)), np.nan) * R.scale
+            wf = np.where(R.base[:, 0] > 0, R.accepted / var, 0.0)
+            scale = R.scale
+            groups[name] = GroupQuality(
+                name=name, unit=R.unit, components=R.comps, labels=list(R.labels),
+                point=[b.point_ids[p] if p >= 0 else "" for p in R.point],
+                image=[b.image_ids[i] if i >= 0 else "" for i in R.image], status=status.astype(str),
+                sigma=sigma, v=s.v * scale, redundancy=np.where(status[:, None] == "used", s.r, np.nan),
+                w=np.where(s.in_problem[:, None], s.w, np.nan), mdb=s.mdb * scale, ext_point_m=s.ext,
+                ext_factor=s.dbar, weight_factor=wf,
+                vce_group=[self.vce_labels[g] if g >= 0 else "" for g in R.vce])
+        # final residuals and w of the rejected observations
+        for d in self.rejected:
+            g = groups[d["group"]]
+            c = g.components.index(d["component"])
+            d["v_final"] = float(g.v[d["row"], c])
+            d["w_final"] = float(self.stats[d["group"]].w[d["row"], c])
+            d["sigma"] = float(self.rows[d["group"]].scale / np.sqrt(self.stats[d["group"]].p0[d["row"], c])) \
+                if self.stats[d["group"]].p0[d["row"], c] > 0 else None
+        rejected = self.rejected + dropped_now
+        for d in dropped_now:
+            d.update(v_final=None, w_final=None, sigma=None)
+        # variance components
+        vc = []
+        est = self.vce_final if self.vce_final is not None else np.ones(len(self.vce_labels))
+        for gi_, lb in enumerate(self.vce_labels):
+            n_obs, unit, sig0 = self._component_info(gi_)
+            r = float(self.vce_redundancy[gi_])
+            vc.append({"group": lb, "unit": unit, "n": n_obs, "redundancy": r,
+                       "sigma_apriori": sig0, "sigma_estimated": sig0 * float(np.sqrt(self.vce_var[gi_])),
+                       "factor": float(np.sqrt(self.vce_var[gi_])),
+                       "last_estimate": float(est[gi_]),
+                       "relative_precision": float(np.sqrt(1.0 / (2.0 * r))) if r > 0 else None,
+                       "estimated": bool(self.vce_estimated[gi_]),
+                       "note": "" if self.vce_estimated[gi_] else
+                       f"redundancy {r:.1f} < vce_min_redundancy {self.options.vce_min_redundancy:g}: a-priori "
+                       f"sigma kept"})
+        aps, corr, tcrit, _ = self._ap_tests()
+        for a in aps:
+            a.pop("column", None)
+        red_sum = 0.0
+        for name in self.rows:
+            s = self.stats[name]
+            red_sum += float(np.nansum(np.where(s.p > 0, s.r, 0.0)))
+        o = self.options
+        settings = {"snooping": o.snooping, "alpha": o.snooping_alpha, "mode": str(o.snooping_mode),
+                    "groups": list(o.snooping_groups), "danish": str(o.danish), "danish_run": self.danish_info,
+                    "vce": o.vce, "vce_groups": list(o.vce_groups), "vce_iterations": self.vce_iterations,
+                    "vce_converged": bool(self.vce_converged) if o.vce else None,
+                    "reliability_power": o.reliability_power, "drop_aps": o.drop_aps, "rounds": self.round}
+        return QualityReport(alpha=o.snooping_alpha, critical_w=self.k, delta0=self.delta0, groups=groups,
+                             rejected=rejected, variance_components=vc, additional_parameters=aps,
+                             t_critical=tcrit, high_correlations=corr, redundancy_sum=red_sum, log=self.log,
+                             settings=settings)
+
+    def _component_info(self, g: int) -> tuple[int, str, float]:
+        """(number of observations, unit, median a-priori sigma in the unit) of a variance component."""
+        n, sig, unit = 0, [], ""
+        for name, R in self.rows.items():
+            sel = (R.vce == g) & (R.base[:, 0] > 0)
+            if sel.any():
+                n += int(sel.sum())
+                sig.append(R.scale / np.sqrt(R.base[sel, 0]))
+                unit = R.unit if name != "prior" else "prior sigma"
+        s = float(np.median(np.concatenate(sig))) if sig else float("nan")
+        return n, unit, s
+
+
+@dataclass
+class _Failing:
+    """Failing observations per group (masks over the rows), their number and the |w| they were judged by."""
+
+    masks: dict
+    total: int
+    w: dict = field(default_factory=dict)
+
+
+def _scatter(n: int, c: int, rows: np.ndarray, a: np.ndarray, fill=np.nan) -> np.ndarray:
+    out = np.full((n, c), fill, float)
+    if np.size(rows):
+        out[rows] = np.asarray(a, float).reshape(len(rows), c)
+    return out
