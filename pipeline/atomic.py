@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -33,6 +34,19 @@ def write_text_atomic(path: Path, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
 
 
+def _strict(v):
+    """NaN and infinities as null (strict JSON), numpy scalars as Python numbers."""
+    if isinstance(v, dict):
+        return {k: _strict(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_strict(x) for x in v]
+    if hasattr(v, "item") and not isinstance(v, (str, bytes)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
 def write_json_atomic(path: Path, value) -> None:
-    """JSON (indented, sorted keys) written atomically."""
-    write_text_atomic(path, json.dumps(value, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    """JSON (indented, sorted keys; NaN written as null) written atomically."""
+    write_text_atomic(path, json.dumps(_strict(value), indent=2, sort_keys=True, allow_nan=False) + "\n")

@@ -63,3 +63,24 @@ def test_sample_runs_then_reuses_everything(sample_project):
     assert adj["n_check"] == 12 and adj["n_control"] == 5
     assert adj["observations"]["scan_pixel_measurements"] > 0
     assert abs(adj["sigma0_um"] / 6.0 - 1) < 0.3, adj["sigma0_um"]
+
+
+def test_sample_products(sample_project):
+    """DG stereo models show the POS errors as y-parallax, the adjusted ones are at noise level; the mosaic
+    is a Cloud-Optimized GeoTIFF in the project CRS."""
+    import rasterio
+
+    first = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    work = Path(first["work_dir"])
+    dg = json.loads((work / "dg" / "summary.json").read_text())["comparison"]["orientations"]
+    noise = np.sqrt(2) * 6.0  # y-parallax of two rays with 6 um image noise each
+    assert dg["adjusted"]["y_parallax_rms_um"] < 1.5 * noise
+    assert dg["dg_uncalibrated"]["y_parallax_rms_um"] > 10 * dg["adjusted"]["y_parallax_rms_um"]
+    assert dg["dg_calibrated"]["y_parallax_rms_um"] < dg["dg_uncalibrated"]["y_parallax_rms_um"]
+    assert dg["adjusted"]["check_points"]["rmse_xy_m"] < dg["dg_uncalibrated"]["check_points"]["rmse_xy_m"]
+    pairs = sorted((work / "dg" / "epipolar").glob("*.json"))
+    assert len(pairs) == json.loads((work / "dg" / "summary.json").read_text())["n_models"]
+    with rasterio.open(work / "orthophoto" / "mosaic.tif") as ds:
+        assert ds.crs.to_epsg() == 32632 and ds.overviews(1) and ds.profile["tiled"] and ds.nodata == 0
+        a = ds.read(1, out_shape=(ds.height // 8, ds.width // 8))
+        assert (a > 0).mean() > 0.8  # the block is covered
