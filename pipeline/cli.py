@@ -175,6 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; exit code 2 for bad input (one-line message naming file and line), 1 for other failures."""
     args = build_parser().parse_args(argv)
+    import warnings
+
+    from rasterio.errors import NotGeoreferencedWarning
+
+    warnings.filterwarnings("ignore", category=NotGeoreferencedWarning)  # scans carry no georeference
     logging.basicConfig(level=logging.WARNING if args.quiet or args.json else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%Y-%m-%d %H:%M:%S",
                         stream=sys.stderr)

@@ -47,7 +47,7 @@ def _fmt(v, digits=3) -> str:
     if v is None or (isinstance(v, float) and not np.isfinite(v)):
         return "&ndash;"
     if isinstance(v, float):
-        return f"{v:.{digits}f}"
+        return f"{v:.4g}" if v != 0 and abs(v) < 10 ** -digits * 10 else f"{v:.{digits}f}"
     return html.escape(str(v))
 
 
@@ -125,7 +125,7 @@ def plot_residual_sketch(xy: np.ndarray, d: np.ndarray, kind: list[str], title: 
     span = float(max(np.ptp(xy[:, 0]), np.ptp(xy[:, 1]), 1.0))
     dmax = float(np.nanmax(np.abs(d))) if np.isfinite(d).any() else 1.0
     ref = _nice(dmax)
-    k = 0.08 * span / ref  # plot units per metre of residual
+    k = 0.15 * span / ref  # plot units per metre of residual
     out = []
     for comp in ("xy", "z"):
         fig, ax = plt.subplots(figsize=(6.5, 5))
@@ -282,10 +282,28 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
             parts.append(_img(a, "Planimetric residual vectors (adjusted minus surveyed)"))
             parts.append(_img(b, "Height residuals (bars up: adjusted above surveyed)"))
 
-    if summaries.get("dg"):
+    dg = (summaries.get("dg") or {}).get("comparison", {}).get("orientations")
+    if dg:
         parts.append("<h2>Direct georeferencing versus adjustment</h2>")
-        parts.append(f"<pre>{html.escape(json.dumps(summaries['dg'].get('comparison', summaries['dg']), indent=1))}"
-                     f"</pre>")
+        parts.append("<p>Stereo models of consecutive images of each strip, built from the POS alone (with and "
+                     "without the known calibration) and from the adjusted orientations: y-parallax at the tie "
+                     "points and the space intersection of the check points.</p>")
+        rows = []
+        for name, r in dg.items():
+            c = r.get("check_points", {})
+            rmse = c.get("rmse_m") or [None] * 3
+            mx = c.get("max_abs_m") or [None] * 3
+            rows.append([name, r.get("n_models"), r.get("y_parallax_rms_um"), r.get("y_parallax_max_abs_um"),
+                         c.get("n"), *rmse, c.get("rmse_xy_m"), *mx])
+        parts.append(_table(["orientations", "models", "y-parallax RMS um", "y-parallax max um", "check points",
+                             "RMSE X", "RMSE Y", "RMSE Z", "RMSE XY", "max X", "max Y", "max Z"], rows))
+    ortho = summaries.get("orthophoto")
+    if ortho and ortho.get("grid"):
+        g = ortho["grid"]
+        parts.append("<h2>Orthophotos</h2>")
+        parts.append(f"<p>Mosaic of {ortho['n_images']} images on the {html.escape(ortho['surface'])} surface: "
+                     f"{g['width']} x {g['height']} cells of {g['cell_m']:g} m "
+                     f"({html.escape(', '.join(str(v) for v in ortho['files'].values()))}).</p>")
 
     # timings
     parts.append("<h2>Stages</h2>")
