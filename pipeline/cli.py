@@ -133,6 +133,26 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_camera(args) -> int:
+    from .atomic import write_text_atomic
+    from .calibration_report import camera_toml_text, intrinsics_csv_to_toml, read_usgs_report_text
+
+    src = Path(args.report)
+    fmt = tuple(args.format_mm) if args.format_mm else None
+    if src.suffix.lower() == ".csv":
+        text = intrinsics_csv_to_toml(src, format_mm=fmt)
+    else:
+        text = camera_toml_text(read_usgs_report_text(src, format_mm=fmt),
+                                [f"from the calibration report {src.name}"])
+    if args.out:
+        write_text_atomic(Path(args.out), text)
+        if not args.quiet:
+            print(f"wrote {args.out}; add the fiducial mark description ([fiducials] mark) before use")
+    else:
+        print(text, end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the CLI."""
     names = [s.name for s in registered()]
@@ -165,6 +185,12 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--format", choices=("patb", "bingo", "colmap"), required=True)
     xp.add_argument("--out", help="folder to write (default work/<project>/exports/<format>)")
     xp.set_defaults(func=cmd_export)
+    cm = sub.add_parser("camera", help="a camera.toml from a calibration report (USGS report text, or a "
+                                       "camera_model_intrinsics.csv)")
+    cm.add_argument("report")
+    cm.add_argument("--out", help="camera.toml to write (default: print)")
+    cm.add_argument("--format-mm", type=float, nargs=2, help="film format, e.g. 230 230")
+    cm.set_defaults(func=cmd_camera)
     c = sub.add_parser("clean", help="delete a stage's outputs, or the whole work folder")
     c.add_argument("project")
     c.add_argument("stage", nargs="?", choices=names)

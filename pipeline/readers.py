@@ -332,6 +332,88 @@ def _angle_columns(table: Table, names: tuple[str, str, str]) -> tuple[np.ndarra
     return values, "|".join(sorted(units))
 
 
+# column names of the exterior-orientation exports of POS post-processing software (whitespace tables with
+# a header line such as "EVENT TIME EASTING NORTHING HEIGHT OMEGA PHI KAPPA"), mapped to ours
+EO_EXPORT_COLUMNS = {
+    "image": ("event", "id", "image", "photo", "photo_id", "frame", "name"),
+    "time_s": ("time", "gps_time", "gpstime", "time(s)", "time_s", "event_time", "sow"),
+    "x_m": ("easting", "x", "east", "x_m"), "y_m": ("northing", "y", "north", "y_m"),
+    "z_m": ("height", "h", "z", "ellipsoid_height", "ortho_height", "altitude", "z_m", "elevation"),
+    "lat": ("latitude", "lat"), "lon": ("longitude", "lon", "long"),
+    "omega": ("omega",), "phi": ("phi",), "kappa": ("kappa",),
+    "roll": ("roll",), "pitch": ("pitch",), "heading": ("heading", "yaw"),
+}
+
+
+def read_pos_eo_export(path: Path, angle_unit: str = "deg") -> PosTable:
+    """Read a POS post-processing EO export: a whitespace table with a header line naming event, time, position
+    (easting/northing/height or latitude/longitude/height) and attitude (omega/phi/kappa or roll/pitch/heading).
+
+    Angles are in `angle_unit` (deg, rad or gon); lines before the header and '#' lines are skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found; check the path in the project file", path)
+    if angle_unit not in ANGLE_UNITS:
+        raise InputError(f"angle unit must be one of {', '.join(ANGLE_UNITS)}, got {angle_unit!r}", path)
+    lines = path.read_text(encoding="utf-8-sig", errors="replace").splitlines()
+    lookup = {alias: ours for ours, aliases in EO_EXPORT_COLUMNS.items() for alias in aliases}
+    header_at, mapping = None, None
+    for i, line in enumerate(lines):
+        words = [w.strip().lower().replace("-", "_") for w in line.replace(",", " ").split()]
+        found = {lookup[w]: k for k, w in enumerate(words) if w in lookup}
+        if "image" in found and "time_s" in found and (("x_m" in found and "y_m" in found) or
+                                                       ("lat" in found and "lon" in found)):
+            header_at, mapping = i, found
+            break
+    if header_at is None:
+        raise InputError("no header line naming event/id, time, position and attitude columns was found; "
+                         "expected e.g. 'EVENT TIME EASTING NORTHING HEIGHT OMEGA PHI KAPPA'", path)
+    geodetic = "lat" in mapping
+    pos_cols = ("lat", "lon", "z_m") if geodetic else ("x_m", "y_m", "z_m")
+    att = ("phi", "omega", "kappa") if all(k in mapping for k in ("phi", "omega", "kappa")) else \
+        ("roll", "pitch", "heading") if all(k in mapping for k in ("roll", "pitch", "heading")) else None
+    if att is None or "z_m" not in mapping:
+        raise InputError("the header needs a height and omega/phi/kappa or roll/pitch/heading columns", path,
+                         header_at + 1)
+    ids, times, pos, ang, rows_at = [], [], [], [], []
+    f = ANGLE_UNITS[angle_unit]
+    for i in range(header_at + 1, len(lines)):
+        w = lines[i].replace(",", " ").split()
+        if not w or w[0].startswith("#"):
+            continue
+        if len(w) <= max(mapping.values()):
+            raise InputError(f"{len(w)} values but the header names column {max(mapping.values()) + 1}", path, i + 1)
+        try:
+            vals = {k: float(w[c]) for k, c in mapping.items() if k != "image"}
+        except ValueError as e:
+            raise InputError(f"not a number: {e}", path, i + 1) from None
+        ids.append(w[mapping["image"]])
+        times.append(vals["time_s"])
+        pos.append([vals[c] for c in pos_cols])
+        ang.append([vals[c] * f for c in att])
+        rows_at.append(i + 1)
+    if not ids:
+        raise InputError("no data rows below the header", path, header_at + 1)
+    seen = {}
+    for k, im in enumerate(ids):
+        if im in seen:
+            raise InputError(f"duplicate event {im!r} (first on line {rows_at[seen[im]]})", path, rows_at[k])
+        seen[im] = k
+    position = np.array(pos, float)
+    if geodetic and np.any(np.abs(position[:, 0]) > 90):
+        k = int(np.flatnonzero(np.abs(position[:, 0]) > 90)[0])
+        raise InputError(f"latitude {position[k, 0]} is beyond +/-90: are latitude and longitude swapped?", path,
+                         rows_at[k])
+    angles = np.array(ang, float)
+    if angle_unit == "rad" and np.abs(angles).max() > 2 * math.pi:
+        raise InputError("angles declared in radians exceed 2 pi; are they degrees? set [import] pos_angle_unit",
+                         path, header_at + 1)
+    return PosTable(path=path, lines=rows_at, image_ids=ids, time_s=np.array(times), position=position,
+                    position_kind="geodetic" if geodetic else "projected", angles_rad=angles,
+                    angle_kind="phi_omega_kappa" if att[0] == "phi" else "roll_pitch_heading", strip=None,
+                    sigma_xyz_m=None, sigma_angle_rad=None)
+
+
 def read_pos(path: Path) -> PosTable:
     """Read a POS file: image id, time, antenna position, attitude, optional strip and sigmas."""
     t = read_table(path, ["image", "time_s"])

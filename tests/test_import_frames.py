@@ -100,3 +100,45 @@ def test_swapped_xy_columns(sim_project, capsys):
     assert main(["-q", "run", str(sim_project)]) == 2
     err = capsys.readouterr().err
     assert "swapped" in err and "pos.csv" in err
+
+
+def test_eo_export_pos_equals_the_csv(sim_project):
+    """A POS post-processing EO export (whitespace table, header line, preamble) imports like the CSV."""
+    _topocentric(sim_project, "geoid_undulation_m = 0.0\n")
+    assert main(["-q", "run", str(sim_project)]) == 0
+    ref = load_normalized(sim_project.parent / "work" / "import")
+    lines = (sim_project.parent / "pos.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    out = ["POSPac MMS  Exterior orientation export", "Mapping frame: UTM 32N", "",
+           "EVENT  TIME(s)  EASTING  NORTHING  ELLIPSOID_HEIGHT  OMEGA  PHI  KAPPA"]
+    for ln in lines[1:]:
+        d = dict(zip(header, ln.split(",")))
+        out.append(f"{d['image']}  {d['time_s']}  {d['x_m']}  {d['y_m']}  {d['z_m']}  {d['omega_deg']}  "
+                   f"{d['phi_deg']}  {d['kappa_deg']}")
+    (sim_project.parent / "eo.txt").write_text("\n".join(out) + "\n")
+    text = sim_project.read_text().replace('pos = "pos.csv"', 'pos = "eo.txt"')
+    text = text.replace("[import]\n", "[import]\npos_format = \"eo_export\"\n")
+    sim_project.write_text(text)
+    assert main(["-q", "run", str(sim_project)]) == 0
+    new = load_normalized(sim_project.parent / "work" / "import")
+    for a, b in zip(ref.pos, new.pos):
+        for k in ("x_m", "y_m", "z_m", "phi_rad", "omega_rad", "kappa_rad", "time_s"):
+            assert abs(float(a[k]) - float(b[k])) < 1e-9, k
+    # no strip column in an EO export: the strips are found from the flight and reported
+    s = json.loads((sim_project.parent / "work" / "import" / "summary.json").read_text())
+    assert s["n_strips"] == 3 and s["strips"]["from"].startswith("time gaps")
+
+
+def test_camera_from_a_calibration_report(tmp_path):
+    from conftest import shared_data
+
+    src = shared_data("nagap-94v3", "camera_model_intrinsics.csv")
+    out = tmp_path / "camera.toml"
+    assert main(["-q", "camera", str(src), "--format-mm", "230", "230", "--out", str(out)]) == 0
+    text = out.read_text() + '\n'
+    text = text.replace("[fiducials]\n", '[fiducials]\nmark = { shape = "dot", diameter_mm = 1.0 }\n')
+    out.write_text(text)
+    from pipeline.readers import read_camera
+
+    cam = read_camera(out).camera
+    assert abs(cam.focal_mm - 152.299) < 1e-9 and len(cam.fiducial_ids) == 8

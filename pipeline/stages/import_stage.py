@@ -15,7 +15,7 @@ from ..errors import InputError
 from ..normalized import write_normalized
 from ..project import Project
 from ..readers import (read_camera, read_film_points, read_gcps, read_image_points_px, read_manual_fiducials,
-                       read_pos)
+                       read_pos, read_pos_eo_export)
 from ..runner import Stage, StageContext
 from ..localframe import convert_inputs
 from ..scans import probe_scan
@@ -39,10 +39,15 @@ class ImportConf:
     pos_heights: str = option("ellipsoidal", "GNSS heights in pos.csv: ellipsoidal or orthometric")
     geoid_undulation_m: float | None = option(None, "a constant geoid undulation N (m), h = H + N; or give "
                                                     "[inputs] geoid, a GeoTIFF grid")
+    pos_format: str = option("csv", "pos file format: csv (docs/formats.md) or eo_export (a POS post-processing "
+                                    "exterior-orientation export: whitespace table with a header line)")
+    pos_angle_unit: str = option("deg", "angle unit of an eo_export pos file: deg, rad or gon")
     strip_max_turn_deg: float = option(20.0, "automatic strips (no strip column): a course change above this "
                                              "starts a new strip")
 
     def validate(self) -> None:
+        if self.pos_format not in ("csv", "eo_export"):
+            raise ValueError(f"pos_format must be 'csv' or 'eo_export', got {self.pos_format!r}")
         if self.local_frame not in ("topocentric", "projected"):
             raise ValueError(f"local_frame must be 'topocentric' or 'projected', got {self.local_frame!r}")
         for k in ("gcp_heights", "pos_heights"):
@@ -67,7 +72,12 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
             raise InputError(f"two scans have the image id {image!r} ({scans[image]['path'].name}, {p.name}); "
                              f"image ids are the file names without suffix and must be unique", p)
         scans[image] = probe_scan(p)
-    pos = read_pos(project.inputs.pos) if project.inputs.pos else None
+    if project.inputs.pos is None:
+        pos = None
+    elif conf.pos_format == "eo_export":
+        pos = read_pos_eo_export(project.inputs.pos, conf.pos_angle_unit)
+    else:
+        pos = read_pos(project.inputs.pos)
     gcps = read_gcps(project.inputs.gcps) if project.inputs.gcps else None
     img_px = read_image_points_px(project.inputs.image_points, conf.default_sigma_px) \
         if project.inputs.image_points else None
