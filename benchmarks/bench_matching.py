@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import resource
 import shutil
 import tempfile
@@ -314,6 +315,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--no-big", action="store_true")
     args = ap.parse_args([] if argv is None else argv)
+    # the children run single-threaded, as process-pool workers should: OpenBLAS threads spin on the small
+    # guided-matching products and cost 3-10 x when other processes share the cores
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     tmp = Path(tempfile.mkdtemp(prefix="filmtri_bench_matching_"))
     try:
         base = _in_child(_baseline)
