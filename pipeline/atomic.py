@@ -40,8 +40,10 @@ def _strict(v):
         return {k: _strict(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
         return [_strict(x) for x in v]
-    if hasattr(v, "item") and not isinstance(v, (str, bytes)):
-        v = v.item()
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):  # numpy arrays and scalars
+        v = v.tolist()
+        if isinstance(v, list):
+            return _strict(v)
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v

@@ -297,7 +297,10 @@ def _write_all(d: Path, sim: SimBlock, cfg: Config, *, name: str, scans: bool, w
                                      # pos_mode = "calibrated")
                                      **({"inner_orientation": {"scan_pixel_um": float(cfg.scan.pixel_um)}}
                                         if scans else {}),
-                                     "adjustment": {"lever_arm_m": [float(v) for v in sim.truth.lever_arm_m],
+                                     # with scans, the adjustment uses the matched tie points and the scan
+                                     # measurements of the GCPs (observations_film.csv serves the no-scan case)
+                                     "adjustment": {**({"observations": "scans"} if scans else {}),
+                                                    "lever_arm_m": [float(v) for v in sim.truth.lever_arm_m],
                                                     "calibration": "pos_calibration.toml"},
                                      # a 2 m orthophoto cell keeps `make run` quick (the scans' ground pixel
                                      # is about 0.5 m; leave cell_m out for full resolution)

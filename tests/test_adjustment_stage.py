@@ -51,7 +51,9 @@ def test_option_change_reruns_only_the_adjustment(sim_project):
     assert st["import"].state == "fresh"
     assert st["adjustment"].state == "stale" and any("control_plan" in r for r in st["adjustment"].reasons)
     ran = {r["stage"]: r["ran"] for r in runner.run()}
-    assert ran == {"import": False, "inner_orientation": False, "adjustment": True, "report": True}
+    # the stages before the adjustment are reused; it and the stages after it (products, report) rerun
+    assert ran == {"import": False, "inner_orientation": False, "matching": False, "adjustment": True, "dg": True,
+                   "orthophoto": True, "report": True}
     s = json.loads((sim_project.parent / "work" / "adjustment" / "summary.json").read_text())
     assert s["n_control"] == 4
 

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 from ..runner import Stage
-from . import adjustment_stage, import_stage, inner_orientation, products, report_stage
+from . import adjustment_stage, import_stage, inner_orientation, matching_stage, products, report_stage
 
 ORDER = ("import", "inner_orientation", "matching", "adjustment", "dg", "orthophoto", "report")
 
 
 def registered() -> list[Stage]:
     """Every stage that exists, in pipeline order."""
-    stages = sorted([import_stage.STAGE, inner_orientation.STAGE, adjustment_stage.STAGE, products.DG_STAGE,
+    stages = sorted([import_stage.STAGE, inner_orientation.STAGE, matching_stage.STAGE, adjustment_stage.STAGE,
+                     products.DG_STAGE,
                      products.ORTHO_STAGE],
                     key=lambda s: ORDER.index(s.name))
     return stages + [report_stage.make_stage(tuple(s.name for s in stages))]

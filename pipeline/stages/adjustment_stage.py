@@ -31,9 +31,10 @@ from .observations import image_observations
 class AdjustmentConf(AdjustmentOptions):
     """The adjustment's options (adjustment/options.py, every field commented there) plus the stage's own."""
 
-    observations: str = option("auto", "image observations: auto (film-mm file, plus scan-pixel measurements "
-                                       "through the inner orientation where the film file has none), film, "
-                                       "or scans")
+    observations: str = option("auto", "image observations: auto (the film-mm file, the matched tie points, and "
+                                       "scan-pixel measurements through the inner orientation where the film "
+                                       "file has none), film (the film file only), or scans (matched tie "
+                                       "points and scan-pixel measurements only)")
     calibration: str = option("", "for pos_mode = 'calibrated': a TOML file with the known lever arm, "
                                   "boresight, shifts and drifts (relative to the project file)")
 
@@ -154,5 +155,5 @@ def write_result(ctx: StageContext, r: AdjustmentResult, norm, block) -> None:
                                         "correlation": np.round(r.global_correlation, 6).tolist()})
 
 
-STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation"), run=run, inputs=_inputs,
+STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation", "matching"), run=run, inputs=_inputs,
               version="1", description="POS-supported self-calibrating bundle block adjustment")

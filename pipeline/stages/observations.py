@@ -16,6 +16,15 @@ def image_observations(upstream: dict, norm, mode: str) -> tuple[list[dict], dic
     report = {"mode": mode, "film_file": len(norm.film_points or []) if mode != "scans" else 0,
               "scan_pixel_measurements": 0, "scan_pixel_skipped_in_film_file": 0, "scan_pixel_unused": 0}
     rows: list[dict] = []
+    report["matched_tie_points"] = 0
+    if mode != "film" and "matching" in upstream and (upstream["matching"] / "tie_points.csv").is_file():
+        import csv
+
+        with open(upstream["matching"] / "tie_points.csv", newline="") as f:
+            tie = list(csv.DictReader(f))
+        rows += [{"point": r["point"], "image": r["image"], "x_mm": float(r["x_mm"]), "y_mm": float(r["y_mm"]),
+                  "sigma_mm": float(r["sigma_mm"])} for r in tie]
+        report["matched_tie_points"] = len(tie)
     px = norm.image_points_px or []
     if mode == "film" or not px:
         report["scan_pixel_unused"] = len(px) if mode == "film" else 0

@@ -1,0 +1,172 @@
+"""Stage `matching`: automatic tie-point transfer (issue 6). POS-guided pairs, SIFT on a pyramid level in
+tiles (masked in film mm), ratio test + RANSAC in film coordinates helped by the POS prediction, multi-image
+tracks, Gruber-region thinning and least-squares matching at full resolution. Per-image and per-pair work
+goes through the project's executor."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from adjustment.rotation import rotation_from_angles
+from matching.features import FeatureOptions, FilmMask, extract_features
+from matching.lsm import LsmOptions, reference_patches, refine_points
+from matching.matchers import MatchOptions, PairPrediction, match_pair, tolerance_from_pos
+from matching.pairs import PairOptions, select_pairs
+from matching.thinning import ThinningOptions
+from matching.tracks import assemble_tracks, collect_tie_points, image_statistics, plan_refinement
+
+from ..config import option
+from ..normalized import load_normalized
+from ..project import Project
+from ..runner import Stage, StageContext
+from ..scans import WindowReader
+from .inner_orientation import io_from_json
+
+
+@dataclass(frozen=True, kw_only=True)
+class MatchingConf:
+    """Options of the matching stage."""
+
+    level: int = option(1, "pyramid level of the features (scan reduced by 2**level)")
+    tile_px: int = option(640, "feature tile size at that level (a multiple of 16)")
+    max_features: int = option(5000, "SIFT features per image")
+    contrast_threshold: float = option(0.01, "SIFT contrast threshold (low for film grain)")
+    min_overlap: float = option(0.1, "pairs whose predicted footprints overlap more than this fraction")
+    grid: tuple[int, int] = option((5, 5), "thinning regions per image (at least the 3 x 3 Gruber positions)")
+    per_region: int = option(4, "tie points kept per region")
+    lsm_half_window_px: int = option(10, "least-squares matching window half-size (scan px)")
+    max_sigma_px: float = option(0.5, "tie-point observations with a larger LSM sigma are dropped (scan px)")
+    min_sigma_px: float = option(0.1, "floor of the tie-point sigma given to the adjustment (scan px): LSM's own "
+                                      "sigma is optimistic")
+    attitude_tolerance_deg: float = option(0.3, "unmodelled POS attitude error allowed by the match prediction")
+    terrain_relief_m: float = option(100.0, "terrain relief around the mean height, for the match prediction")
+    mask_margin_mm: float = option(3.0, "film border excluded from features (mm)")
+    fiducial_radius_mm: float = option(4.0, "disc around each fiducial excluded from features (mm)")
+    colmap_database: bool = option(True, "also write the matches as a COLMAP database")
+
+    def validate(self) -> None:
+        if self.grid[0] < 3 or self.grid[1] < 3:
+            raise ValueError("grid must be at least 3 x 3 (the Gruber positions)")
+
+
+@dataclass(frozen=True)
+class _FeatureJob:
+    image: str
+    scan: str
+    transform: dict
+    mask: FilmMask
+    options: FeatureOptions
+
+
+def _features(job: _FeatureJob):
+    with WindowReader(Path(job.scan)) as r:
+        return extract_features(r, r.shape, io_from_json(job.transform), job.mask, job.options, job.image)
+
+
+def _match(args):
+    fa, fb, pred, a, b = args
+    return match_pair(fa, fb, MatchOptions(), pred, a, b)
+
+
+def _references(args):
+    scan, at, lopt = args
+    with WindowReader(Path(scan)) as r:
+        return reference_patches(r, at, lopt)
+
+
+def _refine(args):
+    scan, jobs, lopt = args
+    with WindowReader(Path(scan)) as r:
+        return jobs, refine_points(r, jobs.ref_patches, jobs.colrow_init_px, jobs.affine_init, lopt, shape_px=r.shape)
+
+
+def run(ctx: StageContext) -> dict:
+    """Tie points of the block."""
+    conf: MatchingConf = ctx.conf
+    norm = load_normalized(ctx.upstream_dir("import"))
+    transforms = json.loads((ctx.upstream_dir("inner_orientation") / "transforms.json").read_text())
+    rows = [r for r in norm.images if r["image"] in transforms]
+    if len(rows) < 2:
+        ctx.write_csv("tie_points.csv", ["point", "image", "x_mm", "y_mm", "col_px", "row_px", "sigma_mm",
+                                         "correlation"], [])
+        return {"n_images": len(rows), "n_tie_points": 0, "note": "fewer than two oriented scans"}
+    cam = norm.camera
+    ids = [r["image"] for r in rows]
+    ds = norm.camera_info.get("data_strip_mm")
+    rects = ((ds[0], ds[2], ds[1], ds[3]),) if ds else ()
+    mask = FilmMask.from_camera(cam, margin_mm=conf.mask_margin_mm, fiducial_radius_mm=conf.fiducial_radius_mm,
+                                exclude_rects_mm=rects)
+    fopt = FeatureOptions(level=conf.level, tile_px=conf.tile_px, max_features=conf.max_features,
+                          contrast_threshold=conf.contrast_threshold, threads=1)
+    feats = ctx.map(_features, [_FeatureJob(r["image"], r["scan"], transforms[r["image"]], mask, fopt)
+                                for r in rows], "features")
+
+    # pairs from the POS (footprints on the mean terrain height), else spatial / exhaustive
+    pos = {r["image"]: r for r in (norm.pos or [])}
+    z_mean = float(np.mean([float(g["z_m"]) for g in norm.gcps])) if norm.gcps else 0.0
+    if pos:
+        C = np.array([[float(pos[i][k]) for k in ("x_m", "y_m", "z_m")] for i in ids])
+        A = np.array([[float(pos[i][k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for i in ids])
+        R = rotation_from_angles(A[:, 0], A[:, 1], A[:, 2], norm.frame.get("angles", "phi_omega_kappa"))
+        pairs = select_pairs(len(ids), centers_m=C, R=R, camera=cam, z_m=z_mean,
+                             options=PairOptions(min_overlap=conf.min_overlap), image_ids=ids)
+        sig_xyz = float(np.median([float(pos[i]["sigma_x_m"]) for i in ids]))
+        sig_ang = float(np.median([float(pos[i]["sigma_phi_rad"]) for i in ids]))
+        height = float(np.median(C[:, 2]) - z_mean)
+        tol = tolerance_from_pos(cam, height, sig_xyz, sig_ang, unmodelled_m=3.0,
+                                 unmodelled_rad=np.radians(conf.attitude_tolerance_deg))
+        half = 0.5 * conf.terrain_relief_m
+        preds = [PairPrediction(camera=cam, center_a_m=C[a], R_a=R[a], center_b_m=C[b], R_b=R[b],
+                                z_min_m=z_mean - half, z_max_m=z_mean + half, tolerance_mm=tol)
+                 for a, b in pairs.pairs]
+    else:
+        pairs = select_pairs(len(ids), image_ids=ids)
+        preds = [None] * len(pairs.pairs)
+    matches = ctx.map(_match, [(feats[a], feats[b], p, int(a), int(b)) for (a, b), p in zip(pairs.pairs, preds)],
+                      "pairs")
+    tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=tuple(conf.grid),
+                                                                            per_region=conf.per_region))
+    plan = plan_refinement(tracks, feats)
+    lopt = LsmOptions(half_window_px=conf.lsm_half_window_px)
+    scans = [r["scan"] for r in rows]
+    refs = ctx.map(_references, [(scans[i], plan.reference_positions(i)[1], lopt) for i in range(len(ids))],
+                   "reference patches")
+    patches = {}
+    for i in range(len(ids)):
+        patches.update({int(k): v for k, v in zip(plan.reference_positions(i)[0], refs[i])})
+    refined = ctx.map(_refine, [(scans[i], plan.search_jobs(i, patches), lopt) for i in range(len(ids))], "lsm")
+    tie = collect_tie_points(plan, dict(enumerate(refined)), [io_from_json(transforms[i]) for i in ids],
+                             max_sigma_px=conf.max_sigma_px)
+    px_mm = np.array([float(np.mean(io_from_json(transforms[i]).scale_um_per_px)) * 1e-3 for i in ids])
+    sigma = np.maximum(tie.sigma_mm, conf.min_sigma_px * px_mm[tie.obs_image])
+    ctx.write_csv("tie_points.csv", ["point", "image", "x_mm", "y_mm", "col_px", "row_px", "sigma_mm",
+                                     "lsm_sigma_px", "correlation"],
+                  [[f"M{int(t):06d}", ids[int(i)], *map(float, xy), *map(float, cr), float(s), float(sp), float(c)]
+                   for t, i, xy, cr, s, sp, c in zip(tie.obs_track, tie.obs_image, tie.xy_film_mm, tie.colrow_px,
+                                                     sigma, tie.sigma_px, tie.correlation)])
+    stats = image_statistics(tie, len(ids), cam.format_mm)
+    if conf.colmap_database:
+        from ..colmap_db import write_colmap_database
+
+        shapes = [(int(r["height_px"]), int(r["width_px"])) for r in rows]
+        write_colmap_database(ctx.path("matches.db"), ids, shapes, [f.colrow_px for f in feats], matches,
+                              focal_px=[cam.focal_mm * 1e3 / float(np.mean(io_from_json(transforms[i]).scale_um_per_px))
+                                        for i in ids])
+    rays = np.bincount(tie.obs_track, minlength=tie.n_tracks) if tie.n_tracks else np.zeros(0, int)
+    return {"n_images": len(ids), "n_pairs": len(pairs.pairs), "pair_method": pairs.method,
+            "n_tie_points": int(tie.n_tracks), "n_observations": int(len(tie.obs_track)),
+            "share_3_or_more_rays": float(np.mean(rays >= 3)) if rays.size else 0.0,
+            "median_sigma_px": float(np.median(tie.sigma_px)) if len(tie.sigma_px) else None,
+            "images": stats, "tie_stats": tie.stats}
+
+
+def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:
+    return {}
+
+
+STAGE = Stage(name="matching", config=MatchingConf, upstream=("import", "inner_orientation"), run=run,
+              inputs=_inputs, version="1", description="automatic tie-point transfer")
