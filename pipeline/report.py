@@ -231,6 +231,25 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
                                   _f(r["scale_x_um_per_px"]), _f(r["scale_y_um_per_px"]), _f(r["shear_deg"], 5),
                                   r["rejected"]] for r in rows]))
 
+    # tie points
+    mt = summaries.get("matching")
+    if mt and mt.get("images"):
+        st = mt["images"]
+        parts.append("<h2>Tie points</h2>")
+        parts.append(f"<p>{mt['n_tie_points']} tie points, {mt['n_observations']} observations from "
+                     f"{mt['n_pairs']} image pairs ({html.escape(str(mt.get('pair_method')))}); "
+                     f"{100 * mt['share_3_or_more_rays']:.0f}% seen in 3 or more images; median LSM sigma "
+                     f"{_fmt(mt.get('median_sigma_px'), 3)} px.</p>")
+        names = [r["image"] for r in norm.images if r["scan"]] if norm is not None else []
+        rows = []
+        for k, n in enumerate(st.get("points", [])):
+            reg = st["points_per_region"][k]
+            grid = " / ".join(" ".join(f"{v:3d}" for v in reg[r * 3:(r + 1) * 3]) for r in range(3))
+            rows.append([names[k] if k < len(names) else str(k), n, st["mean_rays_per_point"][k],
+                         f"&#8203;{html.escape(grid)}"])
+        parts.append(_table(["image", "points", "rays per point", "points per Gruber region (rows top to bottom)"],
+                            rows))
+
     # adjustment
     if adj:
         parts.append("<h2>Bundle block adjustment</h2>")
