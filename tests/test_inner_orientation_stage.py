@@ -20,7 +20,9 @@ def _copy_sample(sample_project: Path, dest: Path, keep: int = 7) -> Path:
     src = sample_project.parent
     shutil.copytree(src, dest, ignore=shutil.ignore_patterns("s02_*.tif", "s03_*.tif"))
     text = (dest / "project.toml").read_text()
-    lines = [ln if not ln.startswith("work_dir") else 'work_dir = "work"' for ln in text.splitlines()]
+    # the copy keeps one strip: the three-strip POS calibration of the sample does not apply to it
+    lines = [ln if not ln.startswith("work_dir") else 'work_dir = "work"' for ln in text.splitlines()
+             if not ln.startswith("calibration")]
     (dest / "project.toml").write_text("\n".join(lines) + "\n")
     # keep only the first strip's rows in the tables that list images
     for name in ("pos.csv", "observations_film.csv", "gcp_image_px.csv"):
