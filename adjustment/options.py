@@ -119,11 +119,15 @@ class AdjustmentOptions:
     snooping_mode: SnoopingMode = SnoopingMode.LOCAL  # "worst": one rejection per re-adjustment; "local": the
     #   worst of each neighbourhood (observations sharing no image or point cannot mask each other)
     snooping_groups: tuple[str, ...] = QC_GROUPS  # any of image, gnss, imu, gcp (fiducials: inner_orientation)
+    snooping_max_correlation: float = 0.95  # two rays of one point whose w-tests correlate above this cannot be
+    #   told apart (e.g. the x of a 3-ray point in one strip): the worst is rejected together with the other
     max_rejection_rounds: int = 60  # re-adjustments of the snooping at most (then the report says so)
     danish: DanishMode = DanishMode.AUTO  # iterative reweighting of many blunders before the snooping
     danish_auto_fraction: float = 0.005  # "auto" runs it when more observations than this fraction fail
     danish_c: float = 3.0  # |w| up to which the weight is kept; above, weight * exp(1 - (|w| / c)^2)
     danish_max_iterations: int = 10  # reweighting iterations at most
+    danish_groups: tuple[str, ...] = ("image", "gnss")  # reweighted groups (seed: image points, GNSS stations);
+    #   GCPs and IMU are left to the snooping: few and datum-defining, reweighting them all at once is unsafe
     vce: bool = True  # variance component estimation (Foerstner, iterated): the estimated sigmas become weights
     vce_groups: tuple[str, ...] = QC_GROUPS  # any of image, gnss, imu, gcp, ap (AP/interior priors), pos_prior
     vce_per_strip: bool = False  # one component per strip for the image points, GNSS and IMU
@@ -183,7 +187,7 @@ class AdjustmentOptions:
                                        f"{self.blas_threads}")
         if self.max_iterations < 1:
             raise AdjustmentInputError(f"AdjustmentOptions.max_iterations must be >= 1, got {self.max_iterations}")
-        for name, known in (("snooping_groups", QC_GROUPS), ("vce_groups", VCE_GROUPS)):
+        for name, known in (("snooping_groups", QC_GROUPS), ("danish_groups", QC_GROUPS), ("vce_groups", VCE_GROUPS)):
             v = tuple(getattr(self, name))
             bad = [g for g in v if g not in known]
             if bad:
@@ -197,6 +201,9 @@ class AdjustmentOptions:
         if not 0.5 <= self.reliability_power < 1:
             raise AdjustmentInputError(f"AdjustmentOptions.reliability_power must lie in [0.5, 1), got "
                                        f"{self.reliability_power}")
+        if not 0 < self.snooping_max_correlation <= 1:
+            raise AdjustmentInputError(f"AdjustmentOptions.snooping_max_correlation must lie in (0, 1], got "
+                                       f"{self.snooping_max_correlation}")
         if not 0 < self.ap_max_correlation <= 1:
             raise AdjustmentInputError(f"AdjustmentOptions.ap_max_correlation must lie in (0, 1], got "
                                        f"{self.ap_max_correlation}")

@@ -54,6 +54,10 @@ __all__ = ["GroupQuality", "Influence", "QualityReport", "adjust_with_quality", 
 MIN_TESTABLE = 1e-3  # an observation whose redundancy (or s_i) is below this cannot be tested
 UNCONTROLLED = 0.1  # redundancy numbers below this are reported as (nearly) uncontrolled
 AP_KINDS = ("ap", "interior")
+DANISH_STABLE = 0.05  # the reweighting has settled when at most a fraction DANISH_SETTLED of the weight
+DANISH_SETTLED = 0.001  # factors changes by more than DANISH_STABLE in an iteration
+DANISH_REJECT = 0.01  # the reweighting rejects what ends below this weight factor (|w_D| > 2.36 danish_c)
+GLOBAL_KEY = {"gnss": "gnss", "imu": "imu", "gcp": "control"}  # far-reaching groups: one rejection per round
 DEG = 180.0 / np.pi
 
 
@@ -74,6 +78,10 @@ class Influence:
     gcp_effect: np.ndarray
     prior_h: np.ndarray  # (n_prior,)
     Qgg: np.ndarray  # (n_g, n_g)
+    pair_a: np.ndarray  # (n_pairs,) problem image rows a (sorted) ...
+    pair_b: np.ndarray  # ... and b != a of the same point
+    pair_h: np.ndarray  # (n_pairs, 2, 2) a_a^T Q_xx a_b (the residual cofactor is its negative)
+    blocks: dict = field(default_factory=dict)  # group -> (n, c, c) a_i^T Q_xx a_i blocks (both coordinates)
 
 
 def _sym(M: np.ndarray) -> np.ndarray:
@@ -134,11 +142,26 @@ def compute_influence(internals: Internals, method: str = "banded") -> Influence
     image_h = np.einsum("nii->ni", H)
     image_effect = np.zeros((kk.size, 2))
     image_effect[has] = np.linalg.norm(E, axis=1)
+    # a_a^T Q_xx a_b between different rays a, b of one point (for the correlation of their w-tests)
+    off = pa != pb
+    a, b_ = pa[off], pb[off]
+    hr = np.flatnonzero(has)
+    ra, rb_ = hr[a], hr[b_]
+    Qab = Qee_u[inv[off]]
+    X = Ap[ra] @ Qpp[ne.obs_pt[a]] @ ApT[b_] + Ap[ra] @ Qpe[b_] @ AeT[rb_] \
+        + (Ap[rb_] @ Qpe[a] @ AeT[ra]).transpose(0, 2, 1) + Ae[ra] @ Qab @ AeT[rb_]
+    if k:
+        AgT = Ag.transpose(0, 2, 1)
+        Qpgc = Qpg[ne.obs_pt[a]][:, :, cols]
+        X += Ag[ra] @ Qgg[np.ix_(cols, cols)] @ AgT[rb_] + Ae[ra] @ Qeg[kk[ra]][:, :, cols] @ AgT[rb_] \
+            + (Ae[rb_] @ Qeg[kk[rb_]][:, :, cols] @ AgT[ra]).transpose(0, 2, 1) + Ap[ra] @ Qpgc @ AgT[rb_] \
+            + (Ap[rb_] @ Qpgc @ AgT[ra]).transpose(0, 2, 1)
+    order = np.argsort(ra, kind="stable")
 
     def rows(name):
         rb = lin.get(f"{name}_blocks")
         if rb is None:
-            return np.zeros((0, 3)), np.zeros((0, 3))
+            return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
         Ae_, Ag_, k_ = rb.j_eo, rb.j_glob, rb.image
         AeT_ = Ae_.transpose(0, 2, 1)
         H_ = Ae_ @ Qdiag[k_] @ AeT_
@@ -156,16 +179,18 @@ def compute_influence(internals: Internals, method: str = "banded") -> Influence
             if n_g:
                 Ef = Ef + Qpg[ne.obs_pt[s]] @ Ag_[t_rows[s]].transpose(0, 2, 1)
             np.maximum.at(eff, t_rows[s], np.linalg.norm(Ef, axis=1))
-        return np.einsum("nii->ni", H_), eff
+        return np.einsum("nii->ni", H_), eff, H_
 
-    gnss_h, gnss_eff = rows("gnss")
-    imu_h, imu_eff = rows("imu")
+    gnss_h, gnss_eff, gnss_H = rows("gnss")
+    imu_h, imu_eff, imu_H = rows("imu")
     gj = I.problem.gcp_unknown
     gcp_h = np.einsum("nii->ni", Qpp[gj]) if gj.size else np.zeros((0, 3))
     gcp_eff = np.linalg.norm(Qpp[gj], axis=1) if gj.size else np.zeros((0, 3))
     pc = np.asarray(lin["prior_cols"], int)
     prior_h = np.diag(Qgg)[pc] if pc.size else np.zeros(0)
-    return Influence(image_h, image_effect, gnss_h, gnss_eff, imu_h, imu_eff, gcp_h, gcp_eff, prior_h, Qgg)
+    return Influence(image_h, image_effect, gnss_h, gnss_eff, imu_h, imu_eff, gcp_h, gcp_eff, prior_h, Qgg,
+                     ra[order], rb_[order], X[order],
+                     {"image": H, "gnss": gnss_H, "imu": imu_H, "gcp": Qpp[gj] if gj.size else np.zeros((0, 3, 3))})
 
 
 # ------------------------------------------------------------------------------------------ groups
@@ -231,6 +256,7 @@ class _Stats:
     mdb: np.ndarray
     ext: np.ndarray
     dbar: np.ndarray
+    rank: np.ndarray | None = None  # (n,) -log p of the observation's joint test (identification order)
 
     def obs_w(self) -> np.ndarray:
         """Largest |w| over the coordinates (NaN when untestable)."""
@@ -245,6 +271,31 @@ def danish_weight(w_abs: np.ndarray, c: float) -> np.ndarray:
     """Danish-method weight factor: 1 for |w| <= c, exp(1 - (|w| / c)^2) above (continuous), floored at 1e-6."""
     w_abs = np.nan_to_num(np.asarray(w_abs, float), nan=0.0)
     return np.maximum(np.where(w_abs <= c, 1.0, np.exp(1.0 - (w_abs / c) ** 2)), 1e-6)
+
+
+def joint_test(v: np.ndarray, p: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """-log p-value of the joint test of all coordinates of each observation, T = v^T Q_vv^+ v ~ chi2(rank).
+
+    Q_vv = P^-1 - H (its block for the observation); directions with a redundancy below MIN_TESTABLE are left
+    out of T and of its degrees of freedom. Used to order the failing observations: for a blunder oblique to
+    the axes it identifies the observation better than the largest per-coordinate |w| (NaN when p = 0).
+    """
+    out = np.full(v.shape[0], np.nan)
+    ok = np.all(p > 0, axis=1)
+    if not ok.any():
+        return out
+    sp_ = np.sqrt(p[ok])
+    S = np.eye(v.shape[1])[None] - sp_[:, :, None] * H[ok] * sp_[:, None, :]
+    lam, U = np.linalg.eigh(0.5 * (S + S.transpose(0, 2, 1)))
+    z = np.einsum("nij,ni->nj", U, v[ok] * sp_)
+    keep = lam > MIN_TESTABLE
+    T = np.sum(np.where(keep, z**2 / np.where(keep, lam, 1.0), 0.0), axis=1)
+    dof = keep.sum(axis=1)
+    res = np.full(T.size, np.nan)
+    has = dof > 0
+    res[has] = -stats.chi2.logsf(T[has], dof[has])
+    out[ok] = res
+    return out
 
 
 def observation_statistics(v, p, p0, f, h, effect, delta0: float) -> tuple:
@@ -359,6 +410,7 @@ class _QC:
         self.k = float(stats.norm.ppf(1.0 - options.snooping_alpha / 2.0))
         self.delta0 = self.k + float(stats.norm.ppf(options.reliability_power))
         self.rejected: list[dict] = []
+        self._partner: dict = {}  # (group, row) -> (label of the observation it cannot be told from, correlation)
         self.fixed: dict[str, str] = {}
         self.log: list[dict] = []
         self.round = 0
@@ -379,12 +431,16 @@ class _QC:
                            imu=np.repeat(fac["imu"][:, None], 3, 1), gcp=np.repeat(fac["gcp"][:, None], 3, 1),
                            prior=prior, start=start, fixed=dict(self.fixed))
 
-    def adjust(self, final: bool = False):
-        """Re-adjust from the last solution with the current factors; computes the statistics."""
+    def adjust(self, final: bool = False, influence: bool = True):
+        """Re-adjust from the last solution with the current factors; computes the statistics (with the
+        residuals of this adjustment and, without ``influence``, the redundancy of the previous one)."""
         opts = self.options if final else self.fast
         self.result, self.internals = adjust_internal(self.block, opts, self._reweighting(self.result))
-        self.influence = compute_influence(self.internals, opts.covariance_method)
-        self.stats = self._statistics()
+        if influence:
+            self.influence = compute_influence(self.internals, opts.covariance_method)
+            self.stats = self._statistics()
+        else:
+            self._update_residuals()
 
     def run(self) -> AdjustmentResult:
         t0 = time.perf_counter()
@@ -434,6 +490,7 @@ class _QC:
         gi = np.asarray(b.ground.point_index, int)
         L = P.layout
         self.global_names = list(L.names)
+        self.control_ray = np.isin(op, np.flatnonzero(np.isin(res.point_status, ["control", "fixed"])))
         self.global_kinds = list(L.kinds)
         strip_of_image = -np.ones(len(b.image_ids), int)
         if b.pos is not None:
@@ -545,20 +602,38 @@ class _QC:
             V, Pw, Hh, Ef = full(v), full(p, 0.0), full(h), full(eff)
             r, w, mdb, ext, dbar = observation_statistics(V, Pw, np.where(inp[:, None], p0, 0.0), f, Hh, Ef,
                                                           self.delta0)
-            out[name] = _Stats(inp, V, Pw, p0, Hh, r, w, mdb, ext, dbar)
+            rank = np.full(R.n, np.nan)
+            Hb = infl.blocks.get(name)
+            if Hb is not None and np.size(rows):
+                rank[rows] = joint_test(np.asarray(v, float).reshape(len(rows), c), np.asarray(p, float).reshape(
+                    len(rows), c), Hb)
+            out[name] = _Stats(inp, V, Pw, p0, Hh, r, w, mdb, ext, dbar, rank)
         return out
 
-    def _failing(self, est: np.ndarray | None = None) -> "_Failing":
+    def _update_residuals(self) -> None:
+        """Only the residuals of the last adjustment into the statistics (rows must not have changed)."""
+        P, lin = self.internals.problem, self.internals.lin
+        for name, rows, v in (("image", P.obs_rows, -lin["image"]), ("gnss", P.gnss_rows, -lin.get("gnss", 0)),
+                              ("imu", P.imu_rows, -lin.get("imu", 0)), ("gcp", P.gcp_rows, -lin["gcp"])):
+            st = self.stats[name]
+            inp = np.zeros(st.in_problem.size, bool)
+            inp[rows] = True
+            if not np.array_equal(inp, st.in_problem):
+                raise RuntimeError("the observations in the adjustment changed during the reweighting")
+            if np.size(rows):
+                st.v[rows] = np.asarray(v, float).reshape(len(rows), -1)
+
+    def _failing(self, est: np.ndarray | None = None, groups=None) -> "_Failing":
         """Mask per snooped group of the accepted observations whose |w| exceeds the critical value (with the
         w-values scaled to variance factors ``est`` about to be applied)."""
         out, ws = {}, {}
-        for g in self.options.snooping_groups:
+        for g in (self.options.snooping_groups if groups is None else groups):
             s, R = self.stats[g], self.rows[g]
             wmax = s.obs_w()
             if est is not None and est.size:
                 wmax = wmax / np.sqrt(np.where(R.vce >= 0, est[np.maximum(R.vce, 0)], 1.0))
             out[g] = R.accepted & s.in_problem & np.isfinite(wmax) & (wmax > self.k)
-            ws[g] = wmax
+            ws[g] = np.where(np.isfinite(s.rank), s.rank, 0.0) if s.rank is not None else wmax
         return _Failing(out, sum(int(m.sum()) for m in out.values()), ws)
 
     def _log(self, action: str, n: int, **kw) -> None:
@@ -609,32 +684,63 @@ class _QC:
 
     # ---- Danish method
     def _danish(self, n_fail: int, n_tested: int) -> None:
+        """Iterative reweighting (Danish method) of the danish_groups, then rejection of what still fails.
+
+        The statistic is w_D = v sqrt(p0) / sqrt(r0) with r0 the redundancy numbers of the full-weight adjustment
+        before the reweighting (as in the classical method; with the current ones, two rays of a point that are
+        both down-weighted would look consistent again and the weights would oscillate). Rays of control points
+        are left to the snooping: their residuals carry errors of the control itself.
+        """
         o = self.options
-        it = 0
-        change = np.inf
+        groups = self._danish_groups()
+        r0 = {g: self.stats[g].r.copy() for g in groups}
+
+        def eligible(g):
+            R, st = self.rows[g], self.stats[g]
+            m = R.accepted & st.in_problem
+            return m & ~self.control_ray if g == "image" else m
+
+        def w_d(g):
+            st = self.stats[g]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                w = np.where(r0[g] > MIN_TESTABLE, np.abs(st.v) * np.sqrt(st.p0) / np.sqrt(r0[g]), np.nan)
+            out = np.full(w.shape[0], np.nan)
+            ok = np.any(np.isfinite(w), axis=1)
+            out[ok] = np.nanmax(w[ok], axis=1)
+            return out
+
+        it, n_changed = 0, -1
+        n_eligible = sum(int(eligible(g).sum()) for g in groups)
         for it in range(1, o.danish_max_iterations + 1):
-            change = 0.0
-            for g in o.snooping_groups:
-                R, s = self.rows[g], self.stats[g]
-                f = np.where(R.accepted & s.in_problem, danish_weight(s.obs_w(), o.danish_c), 1.0)
-                change = max(change, float(np.max(np.abs(f - R.danish))) if f.size else 0.0)
+            n_changed = 0
+            for g in groups:
+                R = self.rows[g]
+                f = np.where(eligible(g), danish_weight(w_d(g), o.danish_c), 1.0)
+                n_changed += int(np.sum(np.abs(f - R.danish) > DANISH_STABLE))
                 R.danish = f
-            if change < 0.01:
+            if n_changed <= DANISH_SETTLED * n_eligible:
                 break
             self.round += 1
-            self.adjust()
-            self._log("danish", sum(int(np.sum(self.rows[g].danish < 1)) for g in o.snooping_groups))
-        fail = self._failing()
-        picked = self._select(fail, local=True)
+            self.adjust(influence=False)  # w_D needs the residuals only
+            self._log("danish", sum(int(np.sum(self.rows[g].danish < 1)) for g in groups), n_changed=n_changed)
+        masks, ws = {}, {}
+        for g in groups:
+            ws[g] = w_d(g)
+            # only the clear ones: the borderline are left to the snooping, which identifies them better
+            masks[g] = eligible(g) & np.isfinite(ws[g]) & (ws[g] > self.k) & (self.rows[g].danish < DANISH_REJECT)
+        picked = self._select(_Failing(masks, sum(int(m.sum()) for m in masks.values()), ws), local=True)
         self._reject(picked, "danish")
-        for g in o.snooping_groups:
+        for g in self.rows:
             self.rows[g].danish[:] = 1.0
-        self.danish_info = {"ran": True, "iterations": it, "converged": bool(change < 0.01),
+        self.danish_info = {"ran": True, "iterations": it, "converged": n_changed <= DANISH_SETTLED * n_eligible,
                             "n_failing_first_test": n_fail, "n_tested": n_tested,
                             "n_rejected": int(sum(m.sum() for m in picked.values()))}
         self.round += 1
         self.adjust()
         self._log("danish rejections", self.danish_info["n_rejected"])
+
+    def _danish_groups(self) -> list[str]:
+        return [g for g in self.options.danish_groups if g in self.options.snooping_groups]
 
     # ---- snooping
     def _select(self, fail: "_Failing", local: bool) -> dict:
@@ -658,10 +764,55 @@ class _QC:
         for _, _, w, im, pt in cand:
             np.maximum.at(best_img, np.where(im >= 0, im, n_img), w)
             np.maximum.at(best_pt, np.where(pt >= 0, pt, n_pt), w)
+        # POS and control residuals spread through shifts, drifts and the datum: per round only the worst of
+        # the GNSS, of the IMU, and of the control (GCP coordinates and the image rays of control points)
+        best_key: dict[str, float] = {}
+        keys = []
         for g, idx, w, im, pt in cand:
+            key = np.full(idx.size, GLOBAL_KEY.get(g, ""), dtype=object)
+            if g == "image":
+                key[self.control_ray[idx]] = "control"
+            keys.append(key)
+            for kname in set(key) - {""}:
+                best_key[kname] = max(best_key.get(kname, 0.0), float(w[key == kname].max()))
+        for (g, idx, w, im, pt), key in zip(cand, keys):
             ok = ((im < 0) | (w >= best_img[np.maximum(im, 0)])) & ((pt < 0) | (w >= best_pt[np.maximum(pt, 0)]))
+            glob = key != ""
+            if glob.any():
+                ok[glob] &= w[glob] >= np.array([best_key[kk] for kk in key[glob]])
             picked[g][idx[ok]] = True
+        if "image" in picked:
+            for i in np.flatnonzero(picked["image"]):
+                for j, rho in self._inseparable(i, fail.w["image"][i]):
+                    if not picked["image"][j]:
+                        picked["image"][j] = True
+                        self._partner[("image", j)] = (self.rows["image"].labels[i], rho)
         return picked
+
+    def _inseparable(self, i: int, w_judged: float) -> list[tuple[int, float]]:
+        """Rays of the same point whose w-test correlates with the failing coordinate(s) of image row i by more
+        than snooping_max_correlation (Q_vv(i, j) = -a_i^T Q_xx a_j)."""
+        infl, P, st = self.influence, self.internals.problem, self.stats["image"]
+        ba = P.obs_rows[infl.pair_a]
+        lo, hi = np.searchsorted(ba, [i, i + 1])
+        if hi <= lo:
+            return []
+        with np.errstate(invalid="ignore", divide="ignore"):
+            qi = 1.0 / st.p[i] - st.h[i]
+            fail_c = np.flatnonzero(np.abs(st.w[i]) > self.k) if np.isfinite(st.w[i]).any() else []
+        out = []
+        for idx in range(lo, hi):
+            j = int(P.obs_rows[infl.pair_b[idx]])
+            if not (self.rows["image"].accepted[j] and st.in_problem[j]):
+                continue
+            with np.errstate(invalid="ignore", divide="ignore"):
+                qj = 1.0 / st.p[j] - st.h[j]
+                rho = -infl.pair_h[idx] / np.sqrt(np.outer(qi, qj))
+            ok = (st.r[i] > MIN_TESTABLE)[:, None] & (st.r[j] > MIN_TESTABLE)[None, :]
+            rho = np.where(ok, rho, 0.0)[list(fail_c)] if len(fail_c) else np.zeros((0, 2))
+            if rho.size and np.nanmax(np.abs(rho)) >= self.options.snooping_max_correlation:
+                out.append((j, float(rho.flat[np.nanargmax(np.abs(rho))])))
+        return out
 
     def _reject(self, picked: dict, reason: str) -> int:
         n = 0
@@ -673,7 +824,10 @@ class _QC:
                 self.rejected.append({"group": g, "row": int(i), "observation": R.labels[i],
                                       "point": self.block.point_ids[R.point[i]] if R.point[i] >= 0 else "",
                                       "image": self.block.image_ids[R.image[i]] if R.image[i] >= 0 else "",
-                                      "component": R.comps[c], "reason": reason, "round": self.round + 1,
+                                      "component": R.comps[c], "round": self.round + 1,
+                                      "reason": reason if (g, i) not in self._partner else
+                                      f"{reason}: not separable from {self._partner[(g, i)][0]} (correlation of "
+                                      f"the w-tests {self._partner[(g, i)][1]:+.3f})",
                                       "w_at_rejection": float(w[c]),
                                       "v_at_rejection": float(s.v[i, c] * R.scale), "unit": R.unit})
                 R.accepted[i] = False
