@@ -131,7 +131,7 @@ class AdjustmentOptions:
     vce: bool = True  # variance component estimation (Foerstner, iterated): the estimated sigmas become weights
     vce_groups: tuple[str, ...] = QC_GROUPS  # any of image, gnss, imu, gcp, ap (AP/interior priors), pos_prior
     vce_per_strip: bool = False  # one component per strip for the image points, GNSS and IMU
-    vce_image_by_sigma: bool = True  # one image component per a-priori sigma class (manual vs automatic points)
+    vce_image_by_sigma: bool = False  # one image component per a-priori sigma class (e.g. manual vs automatic)
     vce_min_redundancy: float = 30.0  # a group with less redundancy keeps its a-priori sigma (reported)
     vce_tolerance: float = 0.01  # converged when every estimated variance factor is within 1 +- this
     vce_max_iterations: int = 20  # VCE iterations at most

@@ -273,6 +273,17 @@ def danish_weight(w_abs: np.ndarray, c: float) -> np.ndarray:
     return np.maximum(np.where(w_abs <= c, 1.0, np.exp(1.0 - (w_abs / c) ** 2)), 1e-6)
 
 
+def readmission_w(v: np.ndarray, p0: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """w-values a left-out observation would have if re-admitted, from its predicted residual v (n, c), its
+    weight p0 and H = a^T Q_xx a of the adjustment without it (n, c, c): with z = P^1/2 v and
+    B = I + P^1/2 H P^1/2 (the cofactor of z), w = (B^-1 z)_c / sqrt((B^-1)_cc)."""
+    sp_ = np.sqrt(p0)
+    B = np.eye(v.shape[1])[None] + sp_[:, :, None] * H * sp_[:, None, :]
+    Bi = np.linalg.inv(B)
+    z = np.einsum("nij,nj->ni", Bi, sp_ * v)
+    return z / np.sqrt(np.einsum("nii->ni", Bi))
+
+
 def joint_test(v: np.ndarray, p: np.ndarray, H: np.ndarray) -> np.ndarray:
     """-log p-value of the joint test of all coordinates of each observation, T = v^T Q_vv^+ v ~ chi2(rank).
 
@@ -411,6 +422,8 @@ class _QC:
         self.delta0 = self.k + float(stats.norm.ppf(options.reliability_power))
         self.rejected: list[dict] = []
         self._partner: dict = {}  # (group, row) -> (label of the observation it cannot be told from, correlation)
+        self.readmitted: dict = {}  # (group, row) -> its rejection record, with the predicted |w| that passed
+        self.stopped = False
         self.fixed: dict[str, str] = {}
         self.log: list[dict] = []
         self.round = 0
@@ -455,8 +468,8 @@ class _QC:
         self.first_rows = {n: s.in_problem.copy() for n, s in self.stats.items()}
         if o.vce and self.vce_labels:
             est = self._robust_estimates()
-            if np.any(np.abs(est - 1.0) > 0.1):
-                self._apply_vce(est)
+            if np.any(self._grossly_off(est)):
+                self._apply_vce(np.where(self._grossly_off(est), est, 1.0))
                 self.round += 1
                 self.adjust()
                 self._log("vce (robust start)", int(self.vce_estimated.sum()), factors=self._vce_factors())
@@ -571,6 +584,10 @@ class _QC:
                     nm[nm == g] = ""
             assign(R, nm)
         self.vce_labels = labels
+        self.vce_count = np.zeros(len(labels))
+        for R in self.rows.values():
+            ok = R.vce >= 0
+            np.add.at(self.vce_count, R.vce[ok], (R.base[ok] > 0).sum(axis=1))
         self.vce_var = np.ones(len(labels))
         self.vce_estimated = np.zeros(len(labels), bool)
         self.vce_redundancy = np.zeros(len(labels))
@@ -604,6 +621,11 @@ class _QC:
                                                           self.delta0)
             rank = np.full(R.n, np.nan)
             Hb = infl.blocks.get(name)
+            rej = inp & (f[:, 0] == 0) & (p0[:, 0] > 0)
+            if Hb is not None and rej.any():
+                where = -np.ones(R.n, int)
+                where[rows] = np.arange(len(rows))
+                w[rej] = readmission_w(V[rej], p0[rej], Hb[where[rej]])
             if Hb is not None and np.size(rows):
                 rank[rows] = joint_test(np.asarray(v, float).reshape(len(rows), c), np.asarray(p, float).reshape(
                     len(rows), c), Hb)
@@ -835,44 +857,89 @@ class _QC:
         return n
 
     def _snoop_and_vce(self) -> None:
-        """Alternate VCE and snooping until the variance factors are 1 and no accepted observation fails.
+        """Snooping, VCE and re-admission until the variance factors are 1 and nothing fails or comes back.
 
-        A re-adjustment either updates the components alone (while one is more than 10 % off) or rejects with
-        the w-values predicted for the updated components (w / sqrt(factor)) and updates them too.
+        While observations fail, the components are corrected only when the robust estimate (median |w|) says
+        they are more than 10 % off; else the failing observations are rejected. Foerstner's estimate, which
+        blunders would inflate, runs once nothing fails. Then every rejected observation is re-tested with its
+        predicted residual under the final weights and re-admitted (once) when it passes.
         """
         o = self.options
         vce_run = 0
         while True:
-            est = self._vce_estimates() if o.vce and self.vce_labels else np.ones(len(self.vce_labels))
-            vce_due = bool(np.any(np.abs(est - 1.0) > o.vce_tolerance)) and vce_run < o.vce_max_iterations
-            if o.vce and not vce_due:
-                self.vce_converged = bool(np.all(np.abs(est - 1.0) <= o.vce_tolerance))
-            if vce_due and np.any(np.abs(est - 1.0) > 0.1):
-                self._apply_vce(est)
-                vce_run += 1
-                self.round += 1
-                self.adjust()
-                self._log("vce", int(self.vce_estimated.sum()), factors=self._vce_factors())
-                continue
-            fail = self._failing(est) if o.snooping else _Failing({}, 0)
+            fail = self._failing() if o.snooping else _Failing({}, 0)
             if fail.total and self._snoop_rounds() >= o.max_rejection_rounds:
                 self._log("snooping stopped: max_rejection_rounds reached", fail.total)
+                self.stopped = True
                 fail = _Failing({}, 0)
-            if fail.total == 0 and not vce_due:
-                return
-            n = 0
             if fail.total:
+                if o.vce and self.vce_labels and vce_run < o.vce_max_iterations:
+                    est = self._robust_estimates()
+                    if np.any(self._grossly_off(est)):
+                        self._apply_vce(np.where(self._grossly_off(est), est, 1.0))
+                        vce_run += 1
+                        self.round += 1
+                        self.adjust()
+                        self._log("vce (robust)", int(self.vce_estimated.sum()), factors=self._vce_factors())
+                        continue
                 n = self._reject(self._select(fail, local=o.snooping_mode == SnoopingMode.LOCAL), "w-test")
                 vce_run = 0
-            if vce_due:
-                self._apply_vce(est)
-                vce_run += 1
-            self.round += 1
-            self.adjust()
-            if n:
-                self._log("w-test rejections", n, **({"factors": self._vce_factors()} if vce_due else {}))
-            else:
-                self._log("vce", int(self.vce_estimated.sum()), factors=self._vce_factors())
+                self.round += 1
+                self.adjust()
+                self._log("w-test rejections", n)
+                continue
+            if not self.stopped and self._readmit():
+                continue
+            if o.vce and self.vce_labels and vce_run < o.vce_max_iterations:
+                est = self._vce_estimates()
+                if np.any(np.abs(est - 1.0) > self._vce_tolerance()):
+                    self._apply_vce(est)
+                    vce_run += 1
+                    self.round += 1
+                    self.adjust()
+                    self._log("vce", int(self.vce_estimated.sum()), factors=self._vce_factors())
+                    continue
+                self.vce_converged = True
+            return
+
+    def _vce_tolerance(self) -> np.ndarray:
+        """Convergence band of every component: vce_tolerance, or a tenth of the estimate's own standard
+        deviation sqrt(2 / r_g) where that is wider (a group of little redundancy need not converge further)."""
+        r = np.maximum(self.vce_redundancy, 1e-9)
+        return np.maximum(self.options.vce_tolerance, 0.1 * np.sqrt(2.0 / r))
+
+    def _grossly_off(self, est: np.ndarray) -> np.ndarray:
+        """Components whose robust estimate is more than 10 % and more than two of its standard deviations
+        (2.33 / sqrt(n) for a median-based variance, n observations) away from 1."""
+        n = np.maximum(self.vce_count, 1)
+        return self.vce_estimated & (np.abs(est - 1.0) > np.maximum(0.1, 2.0 * 2.33 / np.sqrt(n)))
+
+    def _readmit(self) -> bool:
+        """Re-admit (once) the rejected observations whose standardised predicted residual now passes."""
+        back = []
+        for d in self.rejected:
+            g, i = d["group"], d["row"]
+            key = (g, i)
+            if key in self.readmitted or self.rows[g].accepted[i]:
+                continue
+            st = self.stats[g]
+            if not st.in_problem[i]:
+                continue
+            w = np.abs(st.w[i])
+            if np.isfinite(w).any() and np.nanmax(w) <= self.k:
+                back.append(d)
+        if not back:
+            return False
+        for d in back:
+            self.rows[d["group"]].accepted[d["row"]] = True
+            self.readmitted[(d["group"], d["row"])] = dict(d, w_predicted=float(np.nanmax(np.abs(
+                self.stats[d["group"]].w[d["row"]]))))
+        ids = {id(d) for d in back}
+        self.rejected = [d for d in self.rejected if id(d) not in ids]
+        self.round += 1
+        self.adjust()
+        self._log("re-admitted", len(back))
+        return True
 
     def _snoop_rounds(self) -> int:
         return sum(1 for e in self.log if e["action"] == "w-test rejections")
