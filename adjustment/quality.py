@@ -43,6 +43,9 @@ import numpy as np
 from scipy import stats
 
 from .block import Block
+from .intersection import intersect_points
+from .jacobians import image_model
+from .rotation import rotation_derivatives, rotation_from_angles
 from .bundle import AdjustmentResult, Internals, Reweighting, adjust_internal
 from .options import AdjustmentOptions, DanishMode, SnoopingMode
 from .solver import Factor, aggregator, pairs_within, reduce, segment_sum, selected_inverse
@@ -205,7 +208,8 @@ class GroupQuality:
     labels: list[str]  # "point @ image", image id, point id or parameter name
     point: list[str]  # point id ("" when none)
     image: list[str]  # image id ("" when none)
-    status: np.ndarray  # (n,) used / rejected / dropped (its point lost its rays) / not used / check ray
+    status: np.ndarray  # (n,) used / rejected / dropped (its point lost its rays) / not used / check ray /
+    #   check point / fixed control
     sigma: np.ndarray  # (n, c) sigma of the observation with the final weights (NaN when not in the adjustment)
     v: np.ndarray  # (n, c) residual adjusted - observed
     redundancy: np.ndarray  # (n, c) r_i (NaN unless used)
@@ -805,13 +809,13 @@ class _QC:
             picked[g][idx[ok]] = True
         if "image" in picked:
             for i in np.flatnonzero(picked["image"]):
-                for j, rho in self._inseparable(i, fail.w["image"][i]):
+                for j, rho in self._inseparable(i):
                     if not picked["image"][j]:
                         picked["image"][j] = True
                         self._partner[("image", j)] = (self.rows["image"].labels[i], rho)
         return picked
 
-    def _inseparable(self, i: int, w_judged: float) -> list[tuple[int, float]]:
+    def _inseparable(self, i: int) -> list[tuple[int, float]]:
         """Rays of the same point whose w-test correlates with the failing coordinate(s) of image row i by more
         than snooping_max_correlation (Q_vv(i, j) = -a_i^T Q_xx a_j)."""
         infl, P, st = self.influence, self.internals.problem, self.stats["image"]
@@ -1010,10 +1014,14 @@ class _QC:
             status[~R.accepted] = "rejected"
             lost = first & ~s.in_problem & R.accepted
             status[lost] = "dropped"
+            ps = self.result.point_status
             if name == "image":
-                chk = np.isin(np.asarray(b.observations.point_index, int),
-                              np.flatnonzero(self.result.point_status == "check"))
+                chk = np.isin(np.asarray(b.observations.point_index, int), np.flatnonzero(ps == "check"))
                 status[chk & (status == "not used")] = "check ray"
+            if name == "gcp" and R.n:
+                role = ps[R.point]
+                status[(role == "check") & (status == "not used")] = "check point"
+                status[(role == "fixed") & (status == "not used")] = "fixed control"
             for i in np.flatnonzero(lost):
                 dropped_now.append({"group": name, "row": int(i), "observation": R.labels[i],
                                     "point": b.point_ids[R.point[i]] if R.point[i] >= 0 else "",
@@ -1033,6 +1041,7 @@ class _QC:
                 w=np.where(s.in_problem[:, None], s.w, np.nan), mdb=s.mdb * scale, ext_point_m=s.ext,
                 ext_factor=s.dbar, weight_factor=wf,
                 vce_group=[self.vce_labels[g] if g >= 0 else "" for g in R.vce])
+        self._residuals_of_lost_points(groups["image"])
         # final residuals and w of the rejected observations
         for d in self.rejected:
             g = groups[d["group"]]
@@ -1076,6 +1085,33 @@ class _QC:
                              rejected=rejected, variance_components=vc, additional_parameters=aps,
                              t_critical=tcrit, high_correlations=corr, redundancy_sum=red_sum, log=self.log,
                              settings=settings)
+
+    def _residuals_of_lost_points(self, G: GroupQuality) -> None:
+        """Residuals (um) of the rejected and dropped rays whose point left the adjustment, against the point
+        intersected from all its rays with the final orientations (no w-value: nothing tests them)."""
+        b, res, P = self.block, self.result, self.internals.problem
+        obs = b.observations
+        rows = np.flatnonzero(np.isin(G.status, ["rejected", "dropped"]) & ~np.all(np.isfinite(G.v), axis=1))
+        if rows.size == 0:
+            return
+        pts = np.unique(np.asarray(obs.point_index, int)[rows])
+        sel = np.flatnonzero(np.isin(obs.point_index, pts))
+        L = P.layout
+        ap = res.global_values[L.ap_idx] if L.ap_idx.size else np.zeros(0)
+        interior = res.global_values[L.interior_idx] if L.interior_idx is not None else np.zeros(3)
+        oi, op = np.asarray(obs.image_index, int)[sel], np.asarray(obs.point_index, int)[sel]
+        X, _ = intersect_points(oi, op, obs.xy_film_mm[sel], obs.sigma_mm[sel], len(b.point_ids), res.centers_m,
+                                res.angles_rad, res.convention, P.camera, P.aps, ap, interior)
+        R = rotation_from_angles(*res.angles_rad.T, conv=res.convention)
+        dR = rotation_derivatives(*res.angles_rad.T, conv=res.convention)
+        k = np.flatnonzero(np.isin(sel, rows))
+        ok = np.all(np.isfinite(X[op[k]]), axis=1)
+        k = k[ok]
+        if k.size == 0:
+            return
+        J = image_model(P.camera, P.aps, ap, interior, res.centers_m[oi[k]], R[oi[k]],
+                        tuple(d[oi[k]] for d in dR), X[op[k]])
+        G.v[sel[k]] = (J.xy_film_mm - obs.xy_film_mm[sel[k]]) * 1e3
 
     def _component_info(self, g: int) -> tuple[int, str, float]:
         """(number of observations, unit, median a-priori sigma in the unit) of a variance component."""

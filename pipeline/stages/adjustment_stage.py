@@ -1,8 +1,12 @@
 """Stage `adjustment`: the POS-supported self-calibrating bundle block adjustment (seed section 2).
 
 Reads the image observations (film-mm measurements when the project gives them; scan-pixel measurements
-through the inner orientation), the POS and the GCPs from the upstream stages, calls `adjustment.bundle.adjust`
-and writes orientations, points, residuals and parameters (CSV) and summary.json (seed Table 2 figures)."""
+through the inner orientation), the POS and the GCPs from the upstream stages, runs the adjustment with its
+quality control (`adjustment.quality.adjust_with_quality`: data snooping, VCE, reliability; the options'
+defaults) and writes orientations, points, residuals and parameters (CSV), rejected.csv and reliability.csv
+(every observation's redundancy, w-value, MDB and external reliability) and summary.json (seed Table 2
+figures, and under "quality" the counts per group and the variance components). Fiducial marks are snooped in
+the inner_orientation stage."""
 
 from __future__ import annotations
 
@@ -12,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from adjustment.bundle import AdjustmentResult, adjust
+from adjustment.bundle import AdjustmentResult
 from adjustment.errors import AdjustmentError as MathAdjustmentError
 from adjustment.options import AdjustmentOptions, PosMode
 from adjustment.posmodel import PosCalibration
+from adjustment.quality import adjust_with_quality
 
 from ..config import option
 from ..errors import AdjustmentError, InputError
@@ -108,7 +113,7 @@ def run(ctx: StageContext) -> dict:
     norm, block, obs_report = load_block(ctx.project, ctx.upstream, conf)
     cal = load_calibration(ctx.project, conf, block) if conf.pos_mode == PosMode.CALIBRATED else None
     try:
-        result = adjust(block, options_from_conf(conf, cal))
+        result = adjust_with_quality(block, options_from_conf(conf, cal))
     except MathAdjustmentError as e:
         raise AdjustmentError(f"adjustment failed: {e}") from None
     write_result(ctx, result, norm, block)
@@ -153,7 +158,37 @@ def write_result(ctx: StageContext, r: AdjustmentResult, norm, block) -> None:
                         *map(float, np.degrees(r.v_imu_rad[k]))] for k in range(len(block.pos.image_index))])
     ctx.write_json("correlation.json", {"parameters": list(r.global_free_names),
                                         "correlation": np.round(r.global_correlation, 6).tolist()})
+    if r.quality is not None:
+        write_quality(ctx, r.quality)
+
+
+def write_quality(ctx: StageContext, q) -> None:
+    """rejected.csv (every rejected or dropped observation with residual, w-value and reason) and
+    reliability.csv (one row per observation coordinate: status, residual, redundancy, w, MDB, external
+    reliability). Units per row: um (image points), m (GNSS, GCP), deg (IMU), the parameter's (priors)."""
+    ctx.write_csv("rejected.csv", ["group", "observation", "point", "image", "component", "reason", "round",
+                                   "w_at_rejection", "v_at_rejection", "w_final", "v_final", "sigma", "unit"],
+                  [[d["group"], d["observation"], d["point"], d["image"], d["component"], d["reason"],
+                    "" if d["round"] is None else d["round"], *(_num(d[k]) for k in (
+                        "w_at_rejection", "v_at_rejection", "w_final", "v_final", "sigma")), d["unit"]]
+                   for d in q.rejected])
+    rows = []
+    for g in q.groups.values():
+        for i in range(len(g)):
+            if g.status[i] == "not used" and g.name == "prior":
+                continue
+            for c, comp in enumerate(g.components):
+                rows.append([g.name, g.labels[i], g.point[i], g.image[i], comp, g.status[i], float(g.v[i, c]),
+                             float(g.sigma[i, c]), float(g.redundancy[i, c]), float(g.w[i, c]), float(g.mdb[i, c]),
+                             float(g.ext_point_m[i, c]), float(g.ext_factor[i, c]), g.vce_group[i], g.unit])
+    ctx.write_csv("reliability.csv", ["group", "observation", "point", "image", "component", "status", "v", "sigma",
+                                      "redundancy", "w", "mdb", "ext_point_m", "ext_factor", "vce_group", "unit"],
+                  rows)
+
+
+def _num(v):
+    return "" if v is None else float(v)
 
 
 STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation", "matching"), run=run, inputs=_inputs,
-              version="1", description="POS-supported self-calibrating bundle block adjustment")
+              version="2", description="POS-supported self-calibrating bundle block adjustment with quality control")
