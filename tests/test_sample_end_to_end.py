@@ -58,11 +58,20 @@ def test_sample_runs_then_reuses_everything(sample_project):
                      ["scan_params"]["pixel_um"]) * 1e-3
     assert worst < 0.2 * pixel_mm, worst
 
-    # the adjustment uses the GCP and check-point measurements of the scans
+    # the adjustment uses the matched tie points and the GCP / check-point measurements of the scans
     adj = first["stages"][names.index("adjustment")]["summary"]
     assert adj["n_check"] == 12 and adj["n_control"] == 5
-    assert adj["observations"]["scan_pixel_measurements"] > 0
-    assert abs(adj["sigma0_um"] / 6.0 - 1) < 0.3, adj["sigma0_um"]
+    assert adj["observations"]["scan_pixel_measurements"] > 0 and adj["observations"]["matched_tie_points"] > 1000
+    # tie-point residuals after the adjustment (blunders rejected) are a fraction of a scan pixel (issue 6)
+    rejected = {(r[2], r[3]) for r in _rows(work / "adjustment" / "rejected.csv")[1:]}
+    res = [r for r in _rows(work / "adjustment" / "residuals.csv")[1:]
+           if r[0].startswith("M") and (r[0], r[1]) not in rejected]
+    v = np.array([[float(r[2]), float(r[3])] for r in res])
+    v = v[np.all(np.isfinite(v), axis=1)]
+    assert np.sqrt(np.mean(v ** 2)) < 0.3 * pixel_mm * 1e3
+    # check points as accurate as the adjustment says they should be (survey noise included)
+    assert adj["check_rmse_xy_m"] < 1.3 * adj["check_expected_xy_m"]
+    assert adj["check_rmse_z_m"] < 1.3 * adj["check_expected_z_m"]
 
 
 def test_sample_products(sample_project):
@@ -73,8 +82,9 @@ def test_sample_products(sample_project):
     first = json.loads(_cli("--json", "run", str(sample_project)).stdout)
     work = Path(first["work_dir"])
     dg = json.loads((work / "dg" / "summary.json").read_text())["comparison"]["orientations"]
-    noise = np.sqrt(2) * 6.0  # y-parallax of two rays with 6 um image noise each
-    assert dg["adjusted"]["y_parallax_rms_um"] < 1.5 * noise
+    # adjusted models: y-parallax a fraction of the 80 um scan pixel (the manual GCP measurements, 0.3 px,
+    # dominate it); DG models without calibration: the POS errors show as ten times more
+    assert dg["adjusted"]["y_parallax_rms_um"] < 0.5 * 80.0
     assert dg["dg_uncalibrated"]["y_parallax_rms_um"] > 10 * dg["adjusted"]["y_parallax_rms_um"]
     assert dg["dg_calibrated"]["y_parallax_rms_um"] < dg["dg_uncalibrated"]["y_parallax_rms_um"]
     assert dg["adjusted"]["check_points"]["rmse_xy_m"] < dg["dg_uncalibrated"]["check_points"]["rmse_xy_m"]

@@ -53,6 +53,52 @@ class MatchingConf:
             raise ValueError("grid must be at least 3 x 3 (the Gruber positions)")
 
 
+class _ViewTransform:
+    """Pixel <-> film of a scan seen through a left-right flip (mirrored scans: SIFT is not mirror-invariant,
+    so a scanned-emulsion-down frame is matched through a flipped view that shows the film the right way)."""
+
+    def __init__(self, io, width: int, flip: bool):
+        self.io, self.width, self.flip = io, width, flip
+
+    def _view(self, colrow):
+        c = np.array(colrow, float).reshape(-1, 2)
+        if self.flip:
+            c[:, 0] = self.width - 1 - c[:, 0]
+        return c
+
+    def film_from_pixel(self, colrow_px):
+        return self.io.film_from_pixel(self._view(colrow_px))
+
+    def pixel_from_film(self, xy_film_mm):
+        return self._view(self.io.pixel_from_film(np.asarray(xy_film_mm, float).reshape(-1, 2)))
+
+
+class _ViewReader:
+    """A window reader of the scan (flipped left-right when `flip`), opened in the worker process."""
+
+    def __init__(self, path: str, flip: bool):
+        self.reader = WindowReader(Path(path))
+        self.flip = flip
+        self.shape = self.reader.shape
+
+    def __call__(self, row0, col0, height, width):
+        if not self.flip:
+            return self.reader(row0, col0, height, width)
+        w = self.shape[1]
+        return self.reader(row0, w - col0 - width, height, width)[:, ::-1]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.reader.close()
+
+
+def _view_transform(t: dict, width: int) -> _ViewTransform:
+    io = io_from_json(t)
+    return _ViewTransform(io, width, bool(io.mirrored))
+
+
 @dataclass(frozen=True)
 class _FeatureJob:
     image: str
@@ -63,8 +109,10 @@ class _FeatureJob:
 
 
 def _features(job: _FeatureJob):
-    with WindowReader(Path(job.scan)) as r:
-        return extract_features(r, r.shape, io_from_json(job.transform), job.mask, job.options, job.image)
+    io = io_from_json(job.transform)
+    with _ViewReader(job.scan, bool(io.mirrored)) as r:
+        return extract_features(r, r.shape, _ViewTransform(io, r.shape[1], bool(io.mirrored)), job.mask,
+                                job.options, job.image)
 
 
 def _match(args):
@@ -73,14 +121,14 @@ def _match(args):
 
 
 def _references(args):
-    scan, at, lopt = args
-    with WindowReader(Path(scan)) as r:
+    scan, flip, at, lopt = args
+    with _ViewReader(scan, flip) as r:
         return reference_patches(r, at, lopt)
 
 
 def _refine(args):
-    scan, jobs, lopt = args
-    with WindowReader(Path(scan)) as r:
+    scan, flip, jobs, lopt = args
+    with _ViewReader(scan, flip) as r:
         return jobs, refine_points(r, jobs.ref_patches, jobs.colrow_init_px, jobs.affine_init, lopt, shape_px=r.shape)
 
 
@@ -133,27 +181,41 @@ def run(ctx: StageContext) -> dict:
     plan = plan_refinement(tracks, feats)
     lopt = LsmOptions(half_window_px=conf.lsm_half_window_px)
     scans = [r["scan"] for r in rows]
-    refs = ctx.map(_references, [(scans[i], plan.reference_positions(i)[1], lopt) for i in range(len(ids))],
-                   "reference patches")
+    views = [_view_transform(transforms[i], int(r["width_px"])) for i, r in zip(ids, rows)]
+    flips = [v.flip for v in views]
+    refs = ctx.map(_references, [(scans[i], flips[i], plan.reference_positions(i)[1], lopt)
+                                 for i in range(len(ids))], "reference patches")
     patches = {}
     for i in range(len(ids)):
         patches.update({int(k): v for k, v in zip(plan.reference_positions(i)[0], refs[i])})
-    refined = ctx.map(_refine, [(scans[i], plan.search_jobs(i, patches), lopt) for i in range(len(ids))], "lsm")
-    tie = collect_tie_points(plan, dict(enumerate(refined)), [io_from_json(transforms[i]) for i in ids],
-                             max_sigma_px=conf.max_sigma_px)
+    refined = ctx.map(_refine, [(scans[i], flips[i], plan.search_jobs(i, patches), lopt) for i in range(len(ids))],
+                      "lsm")
+    tie = collect_tie_points(plan, dict(enumerate(refined)), views, max_sigma_px=conf.max_sigma_px)
+    # scan pixels of the original (unflipped) scans
+    colrow = np.array(tie.colrow_px, float)
+    for k, v in enumerate(views):
+        if v.flip:
+            sel = tie.obs_image == k
+            colrow[sel, 0] = v.width - 1 - colrow[sel, 0]
     px_mm = np.array([float(np.mean(io_from_json(transforms[i]).scale_um_per_px)) * 1e-3 for i in ids])
     sigma = np.maximum(tie.sigma_mm, conf.min_sigma_px * px_mm[tie.obs_image])
     ctx.write_csv("tie_points.csv", ["point", "image", "x_mm", "y_mm", "col_px", "row_px", "sigma_mm",
                                      "lsm_sigma_px", "correlation"],
                   [[f"M{int(t):06d}", ids[int(i)], *map(float, xy), *map(float, cr), float(s), float(sp), float(c)]
-                   for t, i, xy, cr, s, sp, c in zip(tie.obs_track, tie.obs_image, tie.xy_film_mm, tie.colrow_px,
+                   for t, i, xy, cr, s, sp, c in zip(tie.obs_track, tie.obs_image, tie.xy_film_mm, colrow,
                                                      sigma, tie.sigma_px, tie.correlation)])
     stats = image_statistics(tie, len(ids), cam.format_mm)
     if conf.colmap_database:
         from ..colmap_db import write_colmap_database
 
         shapes = [(int(r["height_px"]), int(r["width_px"])) for r in rows]
-        write_colmap_database(ctx.path("matches.db"), ids, shapes, [f.colrow_px for f in feats], matches,
+        kps = []
+        for f, v in zip(feats, views):
+            c = np.array(f.colrow_px, float)
+            if v.flip:
+                c[:, 0] = v.width - 1 - c[:, 0]
+            kps.append(c)
+        write_colmap_database(ctx.path("matches.db"), ids, shapes, kps, matches,
                               focal_px=[cam.focal_mm * 1e3 / float(np.mean(io_from_json(transforms[i]).scale_um_per_px))
                                         for i in ids])
     rays = np.bincount(tie.obs_track, minlength=tie.n_tracks) if tie.n_tracks else np.zeros(0, int)

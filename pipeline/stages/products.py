@@ -43,8 +43,25 @@ def adjusted_eo(adj_dir: Path, image_ids: list[str], conv) -> tuple[np.ndarray, 
     return c, rotation_from_angles(a[:, 0], a[:, 1], a[:, 2], conv)
 
 
+def _without_rejected(block, adj_dir: Path):
+    """The block without the image observations the adjustment rejected as blunders (its rejected.csv)."""
+    p = adj_dir / "rejected.csv"
+    if not p.is_file():
+        return block
+    bad = {(r["point"], r["image"]) for r in _rows(p) if r.get("group") == "image"}
+    if not bad:
+        return block
+    o = block.observations
+    keep = np.array([(block.point_ids[pi], block.image_ids[ii]) not in bad
+                     for pi, ii in zip(o.point_index, o.image_index)], bool)
+    obs = replace(o, image_index=o.image_index[keep], point_index=o.point_index[keep],
+                  xy_film_mm=o.xy_film_mm[keep], sigma_mm=o.sigma_mm[keep])
+    return replace(block, observations=obs)
+
+
 def _orientation_sets(project: Project, upstream: dict, conf_adj: AdjustmentConf):
     norm, block, _ = load_block(project, upstream, conf_adj)
+    block = _without_rejected(block, upstream["adjustment"])
     conv = conf_adj.angle_convention or block.convention
     sets = {"adjusted": adjusted_eo(upstream["adjustment"], block.image_ids, conv)}
     if block.pos is not None:
@@ -219,7 +236,7 @@ def _ortho_inputs(project: Project, conf: OrthophotoConf) -> dict[str, Path]:
 
 
 DG_STAGE = Stage(name="dg", config=DgConf, upstream=("import", "inner_orientation", "adjustment"), run=run_dg,
-                 inputs=_no_inputs, version="1", description="direct-georeferencing stereo models vs adjusted")
+                 inputs=_no_inputs, version="2", description="direct-georeferencing stereo models vs adjusted")
 ORTHO_STAGE = Stage(name="orthophoto", config=OrthophotoConf, upstream=("import", "inner_orientation", "adjustment"),
-                    run=run_orthophoto, inputs=_ortho_inputs, version="1",
+                    run=run_orthophoto, inputs=_ortho_inputs, version="2",
                     description="orthophotos and mosaic (COG)")
