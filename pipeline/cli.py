@@ -21,7 +21,8 @@ def _runner(path: str, quiet: bool) -> Runner:
 
 def _headline(stage: str, summary: dict) -> str:
     keys = [k for k in ("n_images", "n_scans", "n_pos", "n_control", "n_check", "n_film_observations",
-                        "sigma0_um", "check_rmse_xy_m", "check_rmse_z_m", "n_ok", "n_failed", "rms_um")
+                        "sigma0_um", "check_rmse_xy_m", "check_rmse_z_m", "n_ok", "n_failed", "rms_um", "n_pairs",
+                        "n_tie_points", "n_models", "epipolar_pairs", "megapixels")
             if k in summary and not isinstance(summary[k], (dict, list))]
     return ", ".join(f"{k}={summary[k]:.4g}" if isinstance(summary[k], float) else f"{k}={summary[k]}"
                      for k in keys)
@@ -46,6 +47,9 @@ def cmd_run(args) -> int:
             what = f"ran in {r['seconds']:.1f} s" if r["ran"] else "reused"
             print(f"  {r['stage']:<18} {what:<16} {_headline(r['stage'], summary)}")
             print(f"  {'':<18} {p.stage_dir(r['stage'])}")
+        report = p.stage_dir("report") / "report.html"
+        if report.is_file():
+            print(f"\nopen the report: {report}")
     return 0
 
 
