@@ -275,10 +275,28 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
             parts.append(f'<p class="warn">{html.escape(", ".join(d.get("parameters", [])))}: '
                          f'{html.escape(d.get("reason", d.get("message", "")))} &rarr; '
                          f'{html.escape(d.get("action", ""))}</p>')
-        for key in ("variance_components", "blunders"):
-            if adj.get(key):
-                parts.append(f"<h3>{key.replace('_', ' ')}</h3><pre>{html.escape(json.dumps(adj[key], indent=1))}"
-                             f"</pre>")
+        q = adj.get("quality") or {}
+        if q.get("variance_components"):
+            parts.append("<h3>Variance components</h3>")
+            parts.append(_table(["group", "observations", "redundancy", "a-priori sigma", "estimated sigma", "unit",
+                                 "estimated", "note"],
+                                [[v["group"], v["n"], v["redundancy"], v["sigma_apriori"], v["sigma_estimated"],
+                                  v["unit"], str(v["estimated"]), v.get("note", "")] for v in q["variance_components"]]))
+        if q.get("groups"):
+            parts.append("<h3>Blunder detection and reliability</h3>")
+            parts.append(f"<p>Data snooping at alpha {q.get('settings', {}).get('alpha')} (critical |w| "
+                         f"{_fmt(q.get('critical_w'), 2)}); {q.get('n_rejected', 0)} observations rejected, every one "
+                         f"kept in rejected.csv with its residual, w-value and reason.</p>")
+            parts.append(_table(["group", "used", "rejected", "max |w|", "mean redundancy", "mean MDB",
+                                 "max MDB", "max effect on points (m)", "unit"],
+                                [[g, v["n_used"], v["n_rejected"], v["max_abs_w"], v["mean_redundancy"],
+                                  v["mean_mdb"], v["max_mdb"], v["max_ext_point_m"], v["unit"]]
+                                 for g, v in q["groups"].items() if v["n"]]))
+            rej = q.get("rejected", [])[:20]
+            if rej:
+                parts.append(_table(["observation", "group", "component", "w", "residual", "unit", "reason"],
+                                    [[r["observation"], r["group"], r["component"], r.get("w_at_rejection"),
+                                      r.get("v_at_rejection"), r["unit"], r["reason"]] for r in rej]))
         # residual sketches of the control and check points (the seed's Fig. 6)
         pts = {r["point"]: r for r in _rows(stage_dirs["adjustment"] / "points.csv")}
         chk = _rows(stage_dirs["adjustment"] / "check_points.csv")
