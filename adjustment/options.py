@@ -123,7 +123,8 @@ class AdjustmentOptions:
     #   told apart (e.g. the x of a 3-ray point in one strip): the worst is rejected together with the other
     max_rejection_rounds: int = 60  # re-adjustments of the snooping at most (then the report says so)
     danish: DanishMode = DanishMode.AUTO  # iterative reweighting of many blunders before the snooping
-    danish_auto_fraction: float = 0.005  # "auto" runs it when more observations than this fraction fail
+    danish_auto_fraction: float = 0.005  # "auto" runs it when more observations than this fraction fail ...
+    danish_auto_min: int = 10  # ... and more than this many
     danish_c: float = 3.0  # |w| up to which the weight is kept; above, weight * exp(1 - (|w| / c)^2)
     danish_max_iterations: int = 10  # reweighting iterations at most
     danish_groups: tuple[str, ...] = ("image", "gnss")  # reweighted groups (seed: image points, GNSS stations);
@@ -210,7 +211,7 @@ class AdjustmentOptions:
         for name in ("danish_c", "vce_tolerance", "danish_auto_fraction"):
             if not getattr(self, name) > 0:
                 raise AdjustmentInputError(f"AdjustmentOptions.{name} must be positive, got {getattr(self, name)}")
-        for name in ("max_rejection_rounds", "danish_max_iterations", "vce_max_iterations"):
+        for name in ("max_rejection_rounds", "danish_max_iterations", "vce_max_iterations", "danish_auto_min"):
             if getattr(self, name) < 1:
                 raise AdjustmentInputError(f"AdjustmentOptions.{name} must be >= 1, got {getattr(self, name)}")
         if self.vce_min_redundancy < 0:

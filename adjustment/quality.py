@@ -18,20 +18,34 @@ observing it
     Q_pg(j)    = -N_pp^-1 (sum_k' N_pe(j, k') Q_eg(k') + N_pg Q_gg),
     Q_pp(j)    = N_pp^-1 - (sum_k Q_pe(j, k) N_ep(k, j) + Q_pg N_gp) N_pp^-1,
 
-which need Q_ee only for the image pairs that share a point (as the point covariances do).
+which need Q_ee only for the image pairs that share a point (as the point covariances do); the cross terms
+a_a^T Q_xx a_b between rays of one point come from the same blocks.
 
 Test statistics (a-priori sigma of unit weight 1): w_i = v_i sqrt(p0_i) / sqrt(s_i) with p0_i the weight the
 observation has when accepted, f_i the factor applied (1 accepted, 0 rejected, in (0, 1) while reweighted) and
-s_i = 1 + p0 h (1 - 2 f) - f (1 - f) (p0 h)^2, h = a_i^T Q_xx a_i: the standardised residual of Baarda's w-test
-for f = 1 (s = r) and the standardised predicted residual of a left-out observation for f = 0 (s = 1 + p0 h).
-Minimal detectable blunder (internal reliability) nabla0_i = delta0 sigma_i / sqrt(r_i), delta0 = z(1 - alpha/2)
-+ z(beta0); its effect on the object point(s) (external reliability) |Q_px a_i p_i nabla0_i| in m, and Baarda's
-factor delta0_bar = delta0 sqrt((1 - r_i) / r_i).
+s_i = 1 + p0 h (1 - 2 f) - f (1 - f) (p0 h)^2, h = a_i^T Q_xx a_i: Baarda's w-test for f = 1 (s = r). For a
+rejected observation the w-values it would have if re-admitted (`readmission_w`, exact for its 2 or 3
+coordinates). Minimal detectable blunder (internal reliability) nabla0_i = delta0 sigma_i / sqrt(r_i), delta0 =
+z(1 - alpha/2) + z(beta0); its effect on the object point(s) (external reliability) |Q_px a_i p_i nabla0_i| in m
+(the own point for image points and GCPs, the worst point of the image for GNSS and IMU), and Baarda's factor
+delta0_bar = delta0 sqrt((1 - r_i) / r_i).
 
-Variance components (Foerstner's estimator, iterated; at convergence the iterated Helmert/BIQUE estimate):
-sigma_g^2 = v_g^T P_g v_g / r_g with r_g the sum of the group's redundancy numbers; the weights of the group are
-divided by it until every estimate is 1. The first step is robust (1.4826 x the median |w| of the group), so
-that blunders do not inflate it before they are found.
+The procedure (`_QC.run`):
+
+1. adjustment with the a-priori weights; the variance components are corrected at once where the robust
+   estimate (1.4826 x the median |w| of the group) says they are grossly wrong;
+2. Danish method (`danish` "auto": when many observations fail): weights of image points and GNSS positions
+   times exp(1 - (w_D / c)^2) above c, w_D = v sqrt(p0) / sqrt(r0) with the r0 of step 1, re-adjusting until
+   the weights settle; what ends below weight 0.01 is rejected;
+3. data snooping: the failing observation with the largest joint test of its coordinates is rejected in every
+   neighbourhood (observations sharing an image or a point; one per round for the GNSS, the IMU and the
+   control: GCPs with the rays of control points), together with the rays of its point whose w-test it cannot
+   be told from (correlation above snooping_max_correlation); re-adjust; repeat;
+4. once nothing fails: rejected observations whose w would now pass are re-admitted (once), then Foerstner's
+   variance components (sigma_g^2 = v_g^T P_g v_g / r_g, iterated; at convergence the iterated Helmert/BIQUE
+   estimate) become the weights, and 3-4 repeat until nothing changes;
+5. AP t-tests and correlations; with drop_aps the worst AP is fixed and 3-5 repeat;
+6. the final adjustment with covariances.
 """
 
 from __future__ import annotations
@@ -43,16 +57,16 @@ import numpy as np
 from scipy import stats
 
 from .block import Block
+from .bundle import AdjustmentResult, Internals, Reweighting, adjust_internal
 from .intersection import intersect_points
 from .jacobians import image_model
-from .rotation import rotation_derivatives, rotation_from_angles
-from .bundle import AdjustmentResult, Internals, Reweighting, adjust_internal
 from .options import AdjustmentOptions, DanishMode, SnoopingMode
+from .rotation import rotation_derivatives, rotation_from_angles
 from .solver import Factor, aggregator, pairs_within, reduce, segment_sum, selected_inverse
 from .threads import blas_threads
 
 __all__ = ["GroupQuality", "Influence", "QualityReport", "adjust_with_quality", "compute_influence",
-           "danish_weight", "observation_statistics"]
+           "danish_weight", "joint_test", "observation_statistics", "readmission_w"]
 
 MIN_TESTABLE = 1e-3  # an observation whose redundancy (or s_i) is below this cannot be tested
 UNCONTROLLED = 0.1  # redundancy numbers below this are reported as (nearly) uncontrolled
@@ -91,8 +105,18 @@ def _sym(M: np.ndarray) -> np.ndarray:
     return M + M.transpose(0, 2, 1)
 
 
-def compute_influence(internals: Internals, method: str = "banded") -> Influence:
-    """a_i^T Q_xx a_i of every observation from the Schur-complement blocks (module docstring), O(sum of rays^2)."""
+def _chunks(n: int, size: int):
+    for c0 in range(0, n, size):
+        yield slice(c0, min(n, c0 + size))
+
+
+def compute_influence(internals: Internals, method: str = "banded", chunk: int = 100_000) -> Influence:
+    """a_i^T Q_xx a_i of every observation from the Schur-complement blocks (module docstring).
+
+    Work O(sum over points of rays^2) with the blocks of the image pairs that share a point; memory bounded by
+    processing the ray pairs in chunks of ``chunk``. Q_pg is formed only for the image-related globals (APs,
+    interior); the POS Jacobians' few global columns are used where the POS effect on points needs the rest.
+    """
     I = internals
     ne, lin = I.normals, I.lin
     n_img, n_pt, n_g = ne.n_img, ne.n_pt, ne.n_g
@@ -105,83 +129,107 @@ def compute_influence(internals: Internals, method: str = "banded") -> Influence
     cols = np.asarray(ne.pg_cols, int)
     k = cols.size
     n_o = ne.obs_pt.size
+    Qeg_c = Qeg[:, :, cols]  # (n_img, 6, k) the image-related globals
+    Qgg_cc = Qgg[np.ix_(cols, cols)]
     NpeT = ne.Nep.transpose(0, 2, 1)  # (n_o, 3, 6) = N_pe of each (point, image) observation
-    # Q_pe for every observation (j, k): pairs of rays of the same point
-    T = segment_sum(aggregator(pb, n_o), NpeT[pa] @ Qee_u[inv]) if n_o else np.zeros((0, 3, 6))
+    # Q_pe for every observation (j, k), summed over the pairs of rays of the same point
+    T = np.zeros((n_o, 3, 6))
+    for s in _chunks(pa.size, chunk):
+        T += segment_sum(aggregator(pb[s], n_o), NpeT[pa[s]] @ Qee_u[inv[s]])
     if k:
-        T = T + ne.Npg[ne.obs_pt] @ Qeg[ne.obs_img][:, :, cols].transpose(0, 2, 1)
+        T += ne.Npg[ne.obs_pt] @ Qeg_c[ne.obs_img].transpose(0, 2, 1)
     Qpe = -Pinv[ne.obs_pt] @ T
+    del T
     agg_p = aggregator(ne.obs_pt, n_pt)
-    if n_g:
-        Tg = segment_sum(agg_p, NpeT @ Qeg[ne.obs_img])
-        if k:
-            Tg = Tg + ne.Npg @ Qgg[cols, :]
-        Qpg = -Pinv @ Tg  # (n_pt, 3, n_g)
+    if k:
+        Qpg_c = -Pinv @ (segment_sum(agg_p, NpeT @ Qeg_c[ne.obs_img]) + ne.Npg @ Qgg_cc)  # (n_pt, 3, k)
     else:
-        Qpg = np.zeros((n_pt, 3, 0))
+        Qpg_c = np.zeros((n_pt, 3, 0))
     Sp = segment_sum(agg_p, Qpe @ ne.Nep)
     if k:
-        Sp = Sp + Qpg[:, :, cols] @ ne.Npg.transpose(0, 2, 1)
+        Sp = Sp + Qpg_c @ ne.Npg.transpose(0, 2, 1)
     Qpp = Pinv - Sp @ Pinv
     Qpp = 0.5 * (Qpp + Qpp.transpose(0, 2, 1))
 
     # image observations
     ib = lin["image_blocks"]
     Ae, Ap, Ag, kk = ib.j_eo, ib.j_point, ib.j_glob, ib.image
-    AeT = Ae.transpose(0, 2, 1)
+    AeT, ApT, AgT = Ae.transpose(0, 2, 1), Ap.transpose(0, 2, 1), Ag.transpose(0, 2, 1)
     H = Ae @ Qdiag[kk] @ AeT
     if k:
-        AgT = Ag.transpose(0, 2, 1)
-        H += _sym(Ae @ Qeg[kk][:, :, cols] @ AgT) + Ag @ Qgg[np.ix_(cols, cols)] @ AgT
+        H += _sym(Ae @ Qeg_c[kk] @ AgT) + Ag @ Qgg_cc @ AgT
     has = ib.point >= 0
+    hr = np.flatnonzero(has)
     j = ib.point[has]
-    Aph, ApT = Ap[has], Ap[has].transpose(0, 2, 1)
-    H[has] += Aph @ Qpp[j] @ ApT + _sym(Aph @ Qpe @ AeT[has])
-    E = Qpp[j] @ ApT + Qpe @ AeT[has]  # (n_o, 3, 2) effect on the own point of a unit p v
+    Aph = Ap[hr]
+    H[hr] += Aph @ Qpp[j] @ ApT[hr] + _sym(Aph @ Qpe @ AeT[hr])
+    E = Qpp[j] @ ApT[hr] + Qpe @ AeT[hr]  # (n_o, 3, 2) effect on the own point of a unit p v
     if k:
-        QpgA = Qpg[j][:, :, cols] @ Ag[has].transpose(0, 2, 1)
-        H[has] += _sym(Aph @ QpgA)
+        QpgA = Qpg_c[j] @ AgT[hr]
+        H[hr] += _sym(Aph @ QpgA)
         E = E + QpgA
     image_h = np.einsum("nii->ni", H)
     image_effect = np.zeros((kk.size, 2))
-    image_effect[has] = np.linalg.norm(E, axis=1)
+    image_effect[hr] = np.linalg.norm(E, axis=1)
+    del E
     # a_a^T Q_xx a_b between different rays a, b of one point (for the correlation of their w-tests)
-    off = pa != pb
-    a, b_ = pa[off], pb[off]
-    hr = np.flatnonzero(has)
-    ra, rb_ = hr[a], hr[b_]
-    Qab = Qee_u[inv[off]]
-    X = Ap[ra] @ Qpp[ne.obs_pt[a]] @ ApT[b_] + Ap[ra] @ Qpe[b_] @ AeT[rb_] \
-        + (Ap[rb_] @ Qpe[a] @ AeT[ra]).transpose(0, 2, 1) + Ae[ra] @ Qab @ AeT[rb_]
-    if k:
-        AgT = Ag.transpose(0, 2, 1)
-        Qpgc = Qpg[ne.obs_pt[a]][:, :, cols]
-        X += Ag[ra] @ Qgg[np.ix_(cols, cols)] @ AgT[rb_] + Ae[ra] @ Qeg[kk[ra]][:, :, cols] @ AgT[rb_] \
-            + (Ae[rb_] @ Qeg[kk[rb_]][:, :, cols] @ AgT[ra]).transpose(0, 2, 1) + Ap[ra] @ Qpgc @ AgT[rb_] \
-            + (Ap[rb_] @ Qpgc @ AgT[ra]).transpose(0, 2, 1)
-    order = np.argsort(ra, kind="stable")
+    off = np.flatnonzero(pa != pb)
+    X = np.empty((off.size, 2, 2))
+    for s in _chunks(off.size, chunk):
+        o = off[s]
+        a, b_ = pa[o], pb[o]
+        ra, rb_ = hr[a], hr[b_]
+        x = Ap[ra] @ Qpp[ne.obs_pt[a]] @ ApT[rb_] + Ap[ra] @ Qpe[b_] @ AeT[rb_] \
+            + (Ap[rb_] @ Qpe[a] @ AeT[ra]).transpose(0, 2, 1) + Ae[ra] @ Qee_u[inv[o]] @ AeT[rb_]
+        if k:
+            Qj = Qpg_c[ne.obs_pt[a]]
+            x += Ag[ra] @ Qgg_cc @ AgT[rb_] + Ae[ra] @ Qeg_c[kk[ra]] @ AgT[rb_] \
+                + (Ae[rb_] @ Qeg_c[kk[rb_]] @ AgT[ra]).transpose(0, 2, 1) + Ap[ra] @ Qj @ AgT[rb_] \
+                + (Ap[rb_] @ Qj @ AgT[ra]).transpose(0, 2, 1)
+        X[s] = x
+    ra_all, rb_all = hr[pa[off]], hr[pb[off]]
+    order = np.argsort(ra_all, kind="stable")
 
     def rows(name):
+        """H blocks of a POS group and the largest effect on the points of its image."""
         rb = lin.get(f"{name}_blocks")
         if rb is None:
             return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
         Ae_, Ag_, k_ = rb.j_eo, rb.j_glob, rb.image
+        m = k_.size
         AeT_ = Ae_.transpose(0, 2, 1)
         H_ = Ae_ @ Qdiag[k_] @ AeT_
-        if n_g:
-            AgT_ = Ag_.transpose(0, 2, 1)
-            H_ += _sym(Ae_ @ Qeg[k_] @ AgT_) + Ag_ @ Qgg @ AgT_
-        eff = np.zeros((k_.size, 3))
+        # the few global columns each row depends on (lever/boresight, its group's shift and drift)
+        nzm = np.any(Ag_ != 0, axis=1) if n_g else np.zeros((m, 0), bool)
+        K = int(nzm.sum(axis=1).max()) if nzm.size else 0
+        nz = np.argsort(~nzm, axis=1, kind="stable")[:, :K]  # (m, K) nonzero columns first
+        vals = np.take_along_axis(Ag_, nz[:, None, :], axis=2) if K else np.zeros((m, 3, 0))  # (m, 3, K)
+        if K:
+            QegA = np.einsum("mrk,mck->mrc", np.take_along_axis(Qeg[k_], nz[:, None, :], axis=2), vals)
+            GgA = np.einsum("mkl,mcl->mkc", Qgg[nz[:, :, None], nz[:, None, :]], vals)  # Qgg[nz, nz] Ag^T
+            H_ += _sym(Ae_ @ QegA) + vals @ GgA
         row_of = -np.ones(n_img, int)
-        row_of[k_] = np.arange(k_.size)
+        row_of[k_] = np.arange(m)
         t_rows = row_of[ne.obs_img]
         sel = np.flatnonzero(t_rows >= 0)
-        for c0 in range(0, sel.size, 20000):  # chunks bound the (n, 3, n_g) gathers
-            s = sel[c0:c0 + 20000]
-            Ef = Qpe[s] @ AeT_[t_rows[s]]
-            if n_g:
-                Ef = Ef + Qpg[ne.obs_pt[s]] @ Ag_[t_rows[s]].transpose(0, 2, 1)
-            np.maximum.at(eff, t_rows[s], np.linalg.norm(Ef, axis=1))
+        E_ = np.zeros((n_o, 3, 3))
+        E_[sel] = Qpe[sel] @ AeT_[t_rows[sel]]
+        if K:
+            # Q_pg(j) Ag^T = -N_pp^-1 (sum_t' N_pe(t') Q_eg(k_t') Ag^T + N_pg Q_gg[cols, :] Ag^T)
+            S = np.zeros((n_o, 3, 3))
+            use = np.flatnonzero(t_rows[pb] >= 0)
+            for s in _chunks(use.size, chunk):
+                u = use[s]
+                rr = t_rows[pb[u]]
+                Y = np.einsum("pkr,pck->prc", Qeg[ne.obs_img[pa[u]][:, None], :, nz[rr]], vals[rr])  # (p, 6, 3)
+                S += segment_sum(aggregator(pb[u], n_o), NpeT[pa[u]] @ Y)
+            if k:
+                rr = t_rows[sel]
+                Gc = np.einsum("pjk,pck->pjc", Qgg[cols[None, :, None], nz[rr][:, None, :]], vals[rr])
+                S[sel] += ne.Npg[ne.obs_pt[sel]] @ Gc
+            E_[sel] -= Pinv[ne.obs_pt[sel]] @ S[sel]
+        eff = np.zeros((m, 3))
+        np.maximum.at(eff, t_rows[sel], np.linalg.norm(E_[sel], axis=1))
         return np.einsum("nii->ni", H_), eff, H_
 
     gnss_h, gnss_eff, gnss_H = rows("gnss")
@@ -192,7 +240,7 @@ def compute_influence(internals: Internals, method: str = "banded") -> Influence
     pc = np.asarray(lin["prior_cols"], int)
     prior_h = np.diag(Qgg)[pc] if pc.size else np.zeros(0)
     return Influence(image_h, image_effect, gnss_h, gnss_eff, imu_h, imu_eff, gcp_h, gcp_eff, prior_h, Qgg,
-                     ra[order], rb_[order], X[order],
+                     ra_all[order], rb_all[order], X[order],
                      {"image": H, "gnss": gnss_H, "imu": imu_H, "gcp": Qpp[gj] if gj.size else np.zeros((0, 3, 3))})
 
 
@@ -452,7 +500,11 @@ class _QC:
         """Re-adjust from the last solution with the current factors; computes the statistics (with the
         residuals of this adjustment and, without ``influence``, the redundancy of the previous one)."""
         opts = self.options if final else self.fast
-        self.result, self.internals = adjust_internal(self.block, opts, self._reweighting(self.result))
+        rw = self._reweighting(self.result)
+        self.internals = None  # free the last linearisation before the next
+        if influence:
+            self.influence = None
+        self.result, self.internals = adjust_internal(self.block, opts, rw)
         if influence:
             self.influence = compute_influence(self.internals, opts.covariance_method)
             self.stats = self._statistics()
@@ -480,7 +532,7 @@ class _QC:
         if o.snooping and o.danish != DanishMode.OFF:
             n_fail = self._failing().total
             n_tested = sum(int(np.sum(self.rows[g].accepted & self.stats[g].in_problem)) for g in o.snooping_groups)
-            if o.danish == DanishMode.ON or n_fail > o.danish_auto_fraction * n_tested:
+            if o.danish == DanishMode.ON or n_fail > max(o.danish_auto_min, o.danish_auto_fraction * n_tested):
                 self._danish(n_fail, n_tested)
             else:
                 self.danish_info = {"ran": False, "n_failing_first_test": n_fail, "n_tested": n_tested}

@@ -98,6 +98,18 @@ def test_redundancy_numbers_match_the_dense_formula_and_sum_to_the_redundancy(op
     for c in range(2):
         eff = np.array([np.linalg.norm(Q[n_r + 3 * j:n_r + 3 * j + 3] @ A[2 * t + c]) for t, j in zip(rows, pt)])
         np.testing.assert_allclose(infl.image_effect[has, c], eff, rtol=1e-7, atol=1e-12)
+    # ... and of a POS observation on the points of its image (the largest)
+    ib = I.lin["image_blocks"]
+    row = 2 * ib.image.size
+    for name, effect in (("gnss", infl.gnss_effect), ("imu", infl.imu_effect)):
+        rb = I.lin[f"{name}_blocks"]
+        for t in range(rb.image.size):
+            pts = np.unique(ib.point[(ib.image == rb.image[t]) & (ib.point >= 0)])
+            for c in range(3):
+                col = Q @ A[row + 3 * t + c]
+                exp_e = max(np.linalg.norm(col[n_r + 3 * j:n_r + 3 * j + 3]) for j in pts)
+                assert abs(effect[t, c] / exp_e - 1) < 1e-7, (name, t, c)
+        row += 3 * rb.image.size
     # and the quality report sums them over every weighted observation
     q = adjust_with_quality(sim.block, AdjustmentOptions(lever_arm_m=tuple(sim.truth.lever_arm_m), snooping=False,
                                                          vce=False, **opts)).quality
@@ -180,6 +192,7 @@ def test_blunders_in_every_group_are_found_and_reported():
     assert q.groups["gcp"].status[k_gcp] == "rejected", report
     assert q.groups["gnss"].status[k_gnss] == "rejected", report
     assert q.groups["imu"].status[k_imu] == "rejected", report
+    assert q.settings["danish_run"]["ran"] and q.settings["danish_run"]["n_rejected"] > 0  # many blunders
     assert rate_det >= 0.95, report
     assert rate_all >= 0.80, report  # the rest cannot be seen: no redundancy along the blunder
     assert good_flagged <= 0.01 * n_good, report
@@ -248,16 +261,16 @@ def test_variance_components_recover_the_simulated_sigmas_from_weights_wrong_by_
 
 def test_noise_only_test1_quality_control_is_fast_and_rejects_few(test1):
     opts = AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(test1.truth.lever_arm_m))
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU time: the machine may be shared
     plain = adjust(test1.block, opts)
-    t_plain = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t_plain = time.process_time() - t0
+    t0 = time.process_time()
     res = adjust_with_quality(test1.block, opts)
-    t_qc = time.perf_counter() - t0
+    t_qc = time.process_time() - t0
     q = res.quality
     n_rej = sum(int(np.sum(g.status == "rejected")) for g in q.groups.values())
     n_obs = sum(int(np.sum(g.status != "not used")) for g in q.groups.values())
-    print(f"Test 1 QC {t_qc:.2f} s (plain adjustment {t_plain:.2f} s), {q.settings['rounds']} re-adjustments, "
+    print(f"Test 1 QC {t_qc:.2f} s CPU (plain adjustment {t_plain:.2f} s), {q.settings['rounds']} re-adjustments, "
           f"{n_rej} of {n_obs} rejected")
     # a few seconds: a handful of re-adjustments, each about one plain adjustment plus the redundancy numbers
     assert t_qc < 12 * t_plain + 1.0, (t_qc, t_plain)
@@ -287,7 +300,9 @@ def test_ap_significance_correlations_and_dropping():
     b = replace(sim.block, camera=replace(sim.block.camera, radial_k=(0.0, 0.0, 0.0)))
     base = dict(control_plan="all", lever_arm_m=tuple(sim.truth.lever_arm_m), additional_parameters=("brown",),
                 ap_sigma_um=20.0)
-    keep = adjust_with_quality(b, AdjustmentOptions(**base)).quality
+    keep = adjust_with_quality(b, AdjustmentOptions(vce_groups=("image", "gnss", "imu", "gcp", "ap"), **base)).quality
+    ap_vc = next(v for v in keep.variance_components if v["group"] == "ap")
+    assert ap_vc["n"] == 7 and (ap_vc["estimated"] or "vce_min_redundancy" in ap_vc["note"])
     t = {a["name"]: a for a in keep.additional_parameters}
     assert all(a["status"] == "estimated" for a in t.values()) and len(t) == 7
     pairs = {frozenset((c["a"], c["b"])) for c in keep.high_correlations}
@@ -323,3 +338,41 @@ def test_quality_options_are_checked():
         AdjustmentOptions(danish="sometimes")
     o = AdjustmentOptions()
     assert o.snooping and o.snooping_alpha == 0.001 and o.vce and o.danish == "auto" and not o.drop_aps
+
+
+def test_variance_components_per_strip(test1):
+    res = adjust_with_quality(test1.block, AdjustmentOptions(control_plan="corners4", vce_per_strip=True,
+                                                             lever_arm_m=tuple(test1.truth.lever_arm_m)))
+    vc = {v["group"]: v for v in res.quality.variance_components}
+    for g in ("image", "gnss", "imu"):
+        names = {f"{g} strip {s}" for s in range(9)}
+        assert names <= set(vc), sorted(vc)
+        for n in names:
+            v = vc[n]
+            assert v["estimated"], v  # ~50 redundancy per strip for the POS, ~800 for the image points
+            assert abs(v["factor"] - 1) < 3 * v["relative_precision"], v  # one simulated sigma for every strip
+    assert not vc["gcp"]["estimated"] and "vce_min_redundancy" in vc["gcp"]["note"]
+    G = res.quality.groups["gnss"]
+    assert {G.vce_group[i] for i in range(len(G))} == {f"gnss strip {s}" for s in range(9)}
+
+
+def test_strict_snooping_rejects_one_observation_per_readjustment():
+    sim = simulate_block(SMALL)
+    b = sim.block
+    obs = b.observations
+    counts = np.bincount(obs.point_index)
+    rows = [k for k in range(len(obs)) if counts[obs.point_index[k]] >= 4 and b.point_ids[obs.point_index[k]][0] == "T"]
+    k1, k2 = rows[10], rows[-10]
+    xy = obs.xy_film_mm.copy()
+    xy[k1] += (0.06, 0.0)
+    xy[k2] += (0.0, -0.07)
+    bad = replace(b, observations=replace(obs, xy_film_mm=xy))
+    opts = dict(lever_arm_m=tuple(sim.truth.lever_arm_m), control_plan="all")
+    strict = adjust_with_quality(bad, AdjustmentOptions(snooping_mode="worst", **opts)).quality
+    local = adjust_with_quality(bad, AdjustmentOptions(**opts)).quality
+    assert not strict.settings["danish_run"]["ran"]  # two blunders are not "many"
+    for q in (strict, local):
+        assert {k1, k2} <= set(np.flatnonzero(q.groups["image"].status == "rejected"))
+    assert all(e["n"] == 1 for e in strict.log if e["action"] == "w-test rejections")
+    assert sum(1 for e in strict.log if e["action"] == "w-test rejections") >= 2
+    assert sum(1 for e in local.log if e["action"] == "w-test rejections") == 1  # both in one re-adjustment
