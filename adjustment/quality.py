@@ -421,6 +421,8 @@ class QualityReport:
                 "max_ext_point_m": _f(np.nanmax(ext)) if np.isfinite(ext).any() else None,
             }
             if name == "prior":
+                if not np.isin(g.status, ["used", "rejected"]).any():
+                    del groups[name]  # no prior on any estimated parameter
                 continue
             e = np.where(np.isfinite(g.ext_point_m), g.ext_point_m, -1.0).max(axis=1)
             for i in np.argsort(-e)[:10]:
