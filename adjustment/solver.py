@@ -39,6 +39,8 @@ def tmv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
 def segment_sum(agg: sp.csr_matrix, values: np.ndarray) -> np.ndarray:
     """Sum of ``values`` (m, ...) per bin of the aggregator: (n, ...)."""
     shape = values.shape
+    if shape[0] == 0:  # nothing to sum (e.g. no usable ray): every bin is zero
+        return np.zeros((agg.shape[0],) + shape[1:], dtype=values.dtype)
     return np.asarray(agg @ values.reshape(shape[0], -1)).reshape((agg.shape[0],) + shape[1:])
 
 
