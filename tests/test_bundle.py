@@ -25,7 +25,7 @@ SMALL = BlockParams(seed=11, n_strips=3, images_per_strip=7, n_check=12)
 
 
 @pytest.fixture(scope="module")
-def test1():
+def sim_test1():
     return simulate_block(TEST1)
 
 
@@ -52,9 +52,9 @@ def _assert_within_3_sigma(est, sig, truth, what):
     assert np.abs(z).max() < 3.0, (what, np.round(z, 2))
 
 
-def test_noise_only_per_strip_pos_model(test1):
+def test_noise_only_per_strip_pos_model(sim_test1):
     """TEST1, 4 corner GCPs, GNSS and IMU shift + drift per strip, boresight: sigma0, POS parameters, checks."""
-    sim = test1
+    sim = sim_test1
     t = sim.truth
     res = adjust(sim.block, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(t.lever_arm_m)))
     s = res.summary()
@@ -129,8 +129,8 @@ def test_noise_only_block_pos_model_estimates_lever_arm_and_boresight():
         assert s[f"check_rmse_{k}_m"] <= 1.3 * s[f"check_expected_{k}_m"], k
 
 
-def test_no_ground_control_drops_the_gnss_shift_and_says_why(test1):
-    sim = test1
+def test_no_ground_control_drops_the_gnss_shift_and_says_why(sim_test1):
+    sim = sim_test1
     opts = dict(control_plan="none", lever_arm_m=tuple(sim.truth.lever_arm_m))
     res = adjust(sim.block, AdjustmentOptions(**opts))
     dropped = [d for d in res.diagnosis if d["kind"] == "observations"]
@@ -289,8 +289,8 @@ def test_levenberg_marquardt_fallback_from_poor_approximations():
     np.testing.assert_allclose(res.centers_m, good.centers_m, atol=1e-3 * np.nanmin(good.sigma_centers_m) + 1e-6)
 
 
-def test_summary_has_the_table_2_figures_and_pos_parameters(test1):
-    res = adjust(test1.block, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(test1.truth.lever_arm_m)))
+def test_summary_has_the_table_2_figures_and_pos_parameters(sim_test1):
+    res = adjust(sim_test1.block, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(sim_test1.truth.lever_arm_m)))
     s = res.summary()
     for k in ("sigma0_um", "iterations", "n_observations", "n_unknowns", "redundancy", "n_check", "check_rmse_x_m",
               "check_rmse_y_m", "check_rmse_xy_m", "check_rmse_z_m", "check_max_xy_m", "check_max_z_m",
@@ -307,7 +307,7 @@ def test_summary_has_the_table_2_figures_and_pos_parameters(test1):
     assert 2 * n_img_obs + 6 * len(res.image_ids) + 3 * len(res.control_ids) == res.n_observations
     assert np.all(np.isfinite(res.v_gnss_m)) and np.all(np.isfinite(res.v_imu_rad))
     # eq. 9: sigma0^2 = v^T P v / r with every group's a-priori sigma
-    b = test1.block
+    b = sim_test1.block
     w_img = np.nansum(res.v_image_mm**2 / b.observations.sigma_mm[:, None] ** 2)
     w_pos = np.sum(res.v_gnss_m**2 / b.pos.sigma_xyz_m**2) + np.sum(res.v_imu_rad**2 / b.pos.sigma_angles_rad**2)
     gi = [list(b.ground.point_index).index(b.point_ids.index(c)) for c in res.control_ids]
@@ -315,12 +315,12 @@ def test_summary_has_the_table_2_figures_and_pos_parameters(test1):
     assert abs(np.sqrt((w_img + w_pos + w_gcp) / res.redundancy) / res.sigma0 - 1) < 1e-6
 
 
-def test_control_plans_pick_the_candidates_nearest_the_corners_and_centre(test1):
+def test_control_plans_pick_the_candidates_nearest_the_corners_and_centre(sim_test1):
     from adjustment.bundle import select_control
 
-    b = test1.block
+    b = sim_test1.block
     names = np.array([b.point_ids[p] for p in b.ground.point_index])
-    C = test1.truth.centers_m
+    C = sim_test1.truth.centers_m
     picked = {plan: set(names[select_control(b, plan, C)]) for plan in ("all", "corners4", "diagonal2", "centre1",
                                                                          "none")}
     assert picked["corners4"] == {"GCP_NW", "GCP_NE", "GCP_SW", "GCP_SE"}

@@ -39,7 +39,7 @@ def pos_priors(p) -> dict:
 
 
 @pytest.fixture(scope="module")
-def test1_runs():
+def runs_test1():
     sim = simulate_block(TEST1)
     lever = tuple(sim.truth.lever_arm_m)
     plan = "corners4"
@@ -62,16 +62,16 @@ def test1_runs():
     return sim, {k: r.summary() for k, r in runs.items()}
 
 
-def test_test1_uncalibrated_equals_calibrated_with_the_same_model(test1_runs):
-    sim, s = test1_runs
+def test_test1_uncalibrated_equals_calibrated_with_the_same_model(runs_test1):
+    sim, s = runs_test1
     u, c = s["uncalibrated"], s["calibrated_selfcal"]
     for k in ("xy", "z"):  # planimetry and height, as in the seed's Table 2
         assert abs(u[f"check_rmse_{k}_m"] / c[f"check_rmse_{k}_m"] - 1) <= 0.10, k
     assert abs(u["sigma0_um"] / c["sigma0_um"] - 1) < 0.01
 
 
-def test_test1_self_calibration_eliminates_the_pos_errors(test1_runs):
-    sim, s = test1_runs
+def test_test1_self_calibration_eliminates_the_pos_errors(runs_test1):
+    sim, s = runs_test1
     for name in ("uncalibrated", "truth_calibrated", "uncal_imu_block"):
         r = s[name]
         assert abs(r["sigma0_um"] / sim.params.image_sigma_um - 1) < 0.05, name
@@ -79,8 +79,8 @@ def test_test1_self_calibration_eliminates_the_pos_errors(test1_runs):
             assert r[f"check_rmse_{k}_m"] <= 1.3 * r[f"check_expected_{k}_m"], (name, k)
 
 
-def test_test1_without_drift_and_boresight_is_clearly_worse(test1_runs):
-    sim, s = test1_runs
+def test_test1_without_drift_and_boresight_is_clearly_worse(runs_test1):
+    sim, s = runs_test1
     full, reduced = s["uncal_imu_block"], s["uncal_imu_block_no_drift_boresight"]
     assert reduced["sigma0_um"] > 2.0 * full["sigma0_um"]
     assert reduced["check_rmse_z_m"] > 1.5 * full["check_rmse_z_m"]

@@ -21,7 +21,7 @@ def _pos_inputs(sim):
 
 
 @pytest.fixture(scope="module")
-def test1():
+def sim_test1():
     return simulate_block(TEST1)
 
 
@@ -42,13 +42,13 @@ def _neighbours(sim):
     return along, across
 
 
-def test_footprints_pairs_test1_layout(test1):
-    centers, R = _pos_inputs(test1)
+def test_footprints_pairs_test1_layout(sim_test1):
+    centers, R = _pos_inputs(sim_test1)
     n = len(centers)
-    ps = select_pairs(n, centers_m=centers, R=R, camera=test1.block.camera, z_m=TEST1.terrain_mean_m)
+    ps = select_pairs(n, centers_m=centers, R=R, camera=sim_test1.block.camera, z_m=TEST1.terrain_mean_m)
     assert ps.method == "pos_footprints"
     got = {tuple(p) for p in ps.pairs.tolist()}
-    along, across = _neighbours(test1)
+    along, across = _neighbours(sim_test1)
     assert along <= got, f"missing along-strip pairs {sorted(along - got)[:5]}"
     assert across <= got, f"missing cross-strip pairs {sorted(across - got)[:5]}"
     per_image = ps.pairs_per_image(n)
@@ -56,16 +56,16 @@ def test_footprints_pairs_test1_layout(test1):
     assert per_image.max() <= 12
     assert per_image.min() >= 4
     # overlap of consecutive images is the forward overlap (61 %, less the random tilts and crab)
-    first = test1.strips[0]
+    first = sim_test1.strips[0]
     i = np.flatnonzero((ps.pairs[:, 0] == min(first[3], first[4])) & (ps.pairs[:, 1] == max(first[3], first[4])))
     assert ps.overlap[i[0]] == pytest.approx(TEST1.forward_overlap, abs=0.06)
 
 
-def test_pairs_grow_linearly(test1):
+def test_pairs_grow_linearly(sim_test1):
     """Twice the strips and images: the pairs per image and the candidates per image stay the same."""
     big = simulate_block(replace(TEST1, n_strips=18, images_per_strip=42, seed=3, points_per_footprint=2, n_check=4))
     counts = []
-    for sim in (test1, big):
+    for sim in (sim_test1, big):
         centers, R = _pos_inputs(sim)
         ps = select_pairs(len(centers), centers_m=centers, R=R, camera=sim.block.camera, z_m=50.0)
         counts.append((len(centers), len(ps), ps.n_candidates))
@@ -76,9 +76,9 @@ def test_pairs_grow_linearly(test1):
     assert c2 < 0.02 * n2 * (n2 - 1) / 2  # nothing like all pairs was tested
 
 
-def test_footprint_on_dem_and_plane_agree_for_flat_dem(test1):
-    centers, R = _pos_inputs(test1)
-    cam = test1.block.camera
+def test_footprint_on_dem_and_plane_agree_for_flat_dem(sim_test1):
+    centers, R = _pos_inputs(sim_test1)
+    cam = sim_test1.block.camera
     flat = ground_footprints(centers[:5], R[:5], cam, z_m=50.0)
     dem = ground_footprints(centers[:5], R[:5], cam, dem=lambda x, y: np.full(np.shape(x), 50.0))
     np.testing.assert_allclose(dem, flat, atol=1e-9)
@@ -95,8 +95,8 @@ def test_polygon_clipping_known_area():
     assert len(clip_convex(sq, sq + [5.0, 0.0])) == 0
 
 
-def test_fallbacks_say_so(test1):
-    centers, _ = _pos_inputs(test1)
+def test_fallbacks_say_so(sim_test1):
+    centers, _ = _pos_inputs(sim_test1)
     ps = select_pairs(len(centers), centers_m=centers, options=PairOptions(spatial_neighbours=6))
     assert ps.method == "spatial" and "no POS attitudes" in ps.note
     assert ps.pairs_per_image(len(centers)).min() >= 6
@@ -106,10 +106,10 @@ def test_fallbacks_say_so(test1):
         select_pairs(500)
 
 
-def test_bad_attitude_names_the_image(test1):
-    centers, R = _pos_inputs(test1)
+def test_bad_attitude_names_the_image(sim_test1):
+    centers, R = _pos_inputs(sim_test1)
     R = R.copy()
     R[3] = rotation_from_angles(np.radians(80.0), 0.0, 0.0)
-    ids = test1.block.image_ids
+    ids = sim_test1.block.image_ids
     with pytest.raises(PairSelectionError, match=ids[3]):
-        select_pairs(len(centers), centers_m=centers, R=R, camera=test1.block.camera, z_m=50.0, image_ids=ids)
+        select_pairs(len(centers), centers_m=centers, R=R, camera=sim_test1.block.camera, z_m=50.0, image_ids=ids)

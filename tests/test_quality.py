@@ -28,7 +28,7 @@ SMALL = BlockParams(seed=7, n_strips=3, images_per_strip=6, photo_scale=8000.0, 
 
 
 @pytest.fixture(scope="module")
-def test1():
+def sim_test1():
     return simulate_block(TEST1)
 
 
@@ -224,10 +224,10 @@ def _unit(rng) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
-def test_variance_components_recover_the_simulated_sigmas_from_weights_wrong_by_3(test1):
+def test_variance_components_recover_the_simulated_sigmas_from_weights_wrong_by_3(sim_test1):
     """Image, GNSS, IMU and GCP weights off by a factor 3 (alternately too large and too small); 200 surveyed
     tie points join the 5 GCPs so that the GCP component has redundancy."""
-    sim = test1
+    sim = sim_test1
     b, t, prm = sim.block, sim.truth, sim.params
     rng = np.random.default_rng(5)
     extra = rng.choice(np.setdiff1d(np.arange(len(b.point_ids)), b.ground.point_index), 200, replace=False)
@@ -259,13 +259,13 @@ def test_variance_components_recover_the_simulated_sigmas_from_weights_wrong_by_
     assert abs(res.summary()["sigma0_um"] / prm.image_sigma_um - 1) < 0.05
 
 
-def test_noise_only_test1_quality_control_is_fast_and_rejects_few(test1):
-    opts = AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(test1.truth.lever_arm_m))
+def test_noise_only_test1_quality_control_is_fast_and_rejects_few(sim_test1):
+    opts = AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(sim_test1.truth.lever_arm_m))
     t0 = time.process_time()  # CPU time: the machine may be shared
-    plain = adjust(test1.block, opts)
+    plain = adjust(sim_test1.block, opts)
     t_plain = time.process_time() - t0
     t0 = time.process_time()
-    res = adjust_with_quality(test1.block, opts)
+    res = adjust_with_quality(sim_test1.block, opts)
     t_qc = time.process_time() - t0
     q = res.quality
     n_rej = sum(int(np.sum(g.status == "rejected")) for g in q.groups.values())
@@ -340,9 +340,9 @@ def test_quality_options_are_checked():
     assert o.snooping and o.snooping_alpha == 0.001 and o.vce and o.danish == "auto" and not o.drop_aps
 
 
-def test_variance_components_per_strip(test1):
-    res = adjust_with_quality(test1.block, AdjustmentOptions(control_plan="corners4", vce_per_strip=True,
-                                                             lever_arm_m=tuple(test1.truth.lever_arm_m)))
+def test_variance_components_per_strip(sim_test1):
+    res = adjust_with_quality(sim_test1.block, AdjustmentOptions(control_plan="corners4", vce_per_strip=True,
+                                                             lever_arm_m=tuple(sim_test1.truth.lever_arm_m)))
     vc = {v["group"]: v for v in res.quality.variance_components}
     for g in ("image", "gnss", "imu"):
         names = {f"{g} strip {s}" for s in range(9)}
