@@ -34,7 +34,10 @@ browser:
 test: $(STAMP) browser
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q
 
+# orthority is a reference tool for the orthophoto benchmark only, in a venv of its own (it pulls opencv-python)
 bench: $(STAMP)
+	test -x .venv-orthority/bin/python || { $(PYTHON) -m venv .venv-orthority && \
+	  .venv-orthority/bin/pip install --quiet orthority; } || echo "orthority not installed: its comparison is skipped"
 	$(PY) -m benchmarks
 
 clean:
