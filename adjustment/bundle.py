@@ -211,6 +211,23 @@ def _group_values(state_g: np.ndarray, idx: np.ndarray, groups: PosGroups | None
     return state_g[idx][groups.index[rows]]
 
 
+def _image_global_jacobian(L, J, fpos: np.ndarray, n_obs: int) -> tuple[np.ndarray, np.ndarray]:
+    """Image-observation Jacobian (n, 2, k) on the free interior and AP parameters, and their reduced columns."""
+    cols_all, jac = [], []
+    if L.interior_idx is not None:
+        cols_all.append(L.interior_idx)
+        jac.append(J.interior)
+    if L.ap_idx.size:
+        cols_all.append(L.ap_idx)
+        jac.append(J.ap)
+    if not cols_all:
+        return np.zeros((n_obs, 2, 0)), np.zeros(0, int)
+    ca = np.concatenate(cols_all)
+    jg = np.concatenate(jac, axis=2)
+    keep = fpos[ca] >= 0
+    return jg[:, :, keep], fpos[ca][keep]
+
+
 def _linearize(P: _Problem, s: _State):
     """Residuals (observed - computed) and Jacobian blocks of every observation group at state s."""
     L = P.layout
@@ -225,21 +242,7 @@ def _linearize(P: _Problem, s: _State):
     interior = s.g[L.interior_idx] if L.interior_idx is not None else np.zeros(3)
     J = image_model(P.camera, P.aps, ap, interior, s.C[ii], R[ii], tuple(d[ii] for d in dR), X)
     l_img = P.obs_xy - J.xy_film_mm
-    img_cols_all = []
-    img_jac = []
-    if L.interior_idx is not None:
-        img_cols_all.append(L.interior_idx)
-        img_jac.append(J.interior)
-    if L.ap_idx.size:
-        img_cols_all.append(L.ap_idx)
-        img_jac.append(J.ap)
-    if img_cols_all:
-        cols_all = np.concatenate(img_cols_all)
-        jg = np.concatenate(img_jac, axis=2)
-        keep = fpos[cols_all] >= 0
-        jg, cols = jg[:, :, keep], fpos[cols_all][keep]
-    else:
-        jg, cols = np.zeros((len(ii), 2, 0)), np.zeros(0, int)
+    jg, cols = _image_global_jacobian(L, J, fpos, len(ii))
     image = ImageBlocks(ii, P.obs_unknown, P.obs_w, l_img, J.eo, J.point, jg, cols)
     rows = []
     out = {"image": l_img}
@@ -852,20 +855,7 @@ def _check_normals(P: _Problem, state: _State, chk_rows, block, sigma_mm, points
     interior = state.g[L.interior_idx] if L.interior_idx is not None else np.zeros(3)
     J = image_model(P.camera, P.aps, ap, interior, state.C[oi], R[oi], tuple(d[oi] for d in dR), points[op])
     fpos = L.free_position()
-    cols_all, jac = [], []
-    if L.interior_idx is not None:
-        cols_all.append(L.interior_idx)
-        jac.append(J.interior)
-    if L.ap_idx.size:
-        cols_all.append(L.ap_idx)
-        jac.append(J.ap)
-    if cols_all:
-        ca = np.concatenate(cols_all)
-        jg = np.concatenate(jac, axis=2)
-        keep = fpos[ca] >= 0
-        jg, cols = jg[:, :, keep], fpos[ca][keep]
-    else:
-        jg, cols = np.zeros((oi.size, 2, 0)), np.zeros(0, int)
+    jg, cols = _image_global_jacobian(L, J, fpos, oi.size)
     pts, local = np.unique(op, return_inverse=True)
     image = ImageBlocks(oi, local, 1.0 / sigma_mm[rows] ** 2, np.zeros((oi.size, 2)), J.eo, J.point, jg, cols)
     ne = assemble(P.n_img, pts.size, L.n_free, image, [], np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)),

@@ -20,7 +20,7 @@ from adjustment.camera import ideal_from_film, project
 from adjustment.posmodel import PosCalibration, apply_pos_calibration, eo_from_pos
 from adjustment.rotation import rotation_from_angles
 from adjustment.threads import blas_threads
-from sample_data.block import TEST1, TEST2, BlockParams, Terrain, imu_angles, make_camera, simulate_block
+from sample_data.block import TEST1, TEST2, BlockParams, Terrain, imu_angles, make_camera, multi_ray, simulate_block
 
 DEG = np.pi / 180.0
 LARGE = BlockParams(seed=3, n_strips=40, images_per_strip=50, points_per_footprint=14, n_check=100)
@@ -111,12 +111,7 @@ def simulate_large_block(p: BlockParams) -> LargeSim:
             pp_l.append(near[ok])
             xy_l.append(f[ok])
     ii, pp, xy_ideal = np.concatenate(ii_l), np.concatenate(pp_l), np.vstack(xy_l)
-    rays = np.bincount(pp, minlength=len(pts))
-    keep = rays >= 2
-    remap = -np.ones(len(pts), int)
-    remap[keep] = np.arange(keep.sum())
-    sel = keep[pp]
-    ii, pp, xy_ideal = ii[sel], remap[pp[sel]], xy_ideal[sel]
+    ii, pp, xy_ideal, keep = multi_ray(ii, pp, xy_ideal, len(pts))
     pts = pts[keep]
     names = [n for n, k in zip(names, keep) if k]
     sig = p.image_sigma_um * 1e-3

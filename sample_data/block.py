@@ -172,6 +172,15 @@ def imu_angles(R: np.ndarray, boresight_rad: np.ndarray,
     return np.stack(angles_from_rotation(R @ RB.T, conv=conv), axis=-1)
 
 
+def multi_ray(ii: np.ndarray, pp: np.ndarray, xy: np.ndarray, n_points: int):
+    """Measurements of the points seen in 2 or more images, point indices renumbered; and the kept-point mask."""
+    keep = np.bincount(pp, minlength=n_points) >= 2
+    remap = -np.ones(n_points, int)
+    remap[keep] = np.arange(keep.sum())
+    sel = keep[pp]
+    return ii[sel], remap[pp[sel]], xy[sel], keep
+
+
 def simulate_block(p: BlockParams = TEST1) -> SimBlock:
     """Simulate a block with known truth and noisy observations (image, GNSS, IMU, GCP)."""
     rng = np.random.default_rng(p.seed)
@@ -246,12 +255,7 @@ def simulate_block(p: BlockParams = TEST1) -> SimBlock:
     xy_ideal = project(points[pp], centers[ii], R[ii], camera)
     inside = np.all(np.abs(xy_ideal) < half, axis=1)
     ii, pp, xy_ideal = ii[inside], pp[inside], xy_ideal[inside]
-    rays = np.bincount(pp, minlength=len(points))
-    keep_pt = rays >= 2
-    remap = -np.ones(len(points), int)
-    remap[keep_pt] = np.arange(keep_pt.sum())
-    sel = keep_pt[pp]
-    ii, pp, xy_ideal = ii[sel], remap[pp[sel]], xy_ideal[sel]
+    ii, pp, xy_ideal, keep_pt = multi_ray(ii, pp, xy_ideal, len(points))
     points = points[keep_pt]
     point_ids = [n for n, k in zip(all_names, keep_pt) if k]
     order = np.lexsort((ii, pp))

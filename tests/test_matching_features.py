@@ -12,6 +12,7 @@ from matching.features import (FeatureError, FeatureOptions, FilmMask, PixelFilm
 from matching.matchers import (MatchOptions, PairPrediction, match_pair, predict_segments, segment_distance,
                                tolerance_from_pos)
 from matching.tracks import keypoint_affine
+from conftest import array_reader as _reader
 
 N = 1024  # scan size (px) of the synthetic pair
 PIXEL_MM = 0.2
@@ -27,15 +28,6 @@ def _texture(n=N, seed=1):
     return np.clip(128 + 0.6 * img, 0, 255).astype(np.uint8)
 
 
-def _reader(img):
-    def read_window(row0, col0, height, width):
-        out = np.zeros((height, width), img.dtype)
-        rs, cs = max(row0, 0), max(col0, 0)
-        re, ce = min(row0 + height, img.shape[0]), min(col0 + width, img.shape[1])
-        if re > rs and ce > cs:
-            out[rs - row0:re - row0, cs - col0:ce - col0] = img[rs:re, cs:ce]
-        return out
-    return read_window
 
 
 def _film_matrix(angle_deg=0.3):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from matching.lsm import OUTSIDE, LsmError, LsmOptions, bicubic, reference_patches, refine_points
+from conftest import array_reader as _reader
 
 N_FREQ = 50
 
@@ -24,15 +25,6 @@ def _texture(seed=3, max_freq=0.16):
     return T
 
 
-def _reader(img):
-    def read_window(row0, col0, height, width):
-        out = np.zeros((height, width), img.dtype)
-        rs, cs = max(row0, 0), max(col0, 0)
-        re, ce = min(row0 + height, img.shape[0]), min(col0 + width, img.shape[1])
-        if re > rs and ce > cs:
-            out[rs - row0:re - row0, cs - col0:ce - col0] = img[rs:re, cs:ce]
-        return out
-    return read_window
 
 
 def _pair(noise_dn=0.0, seed=5):

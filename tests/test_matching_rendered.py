@@ -20,21 +20,13 @@ from sample_data.block import BlockParams, simulate_block
 from sample_data.generate import ground_extent_m
 from sample_data.render import FilmStyle, ScanParams, ground_from_film, render_scan, scan_geometry
 from sample_data.texture import TextureParams, make_texture
+from conftest import array_reader as _reader
 
 PIXEL_UM = 110.0
 PARAMS = BlockParams(seed=2, n_strips=2, images_per_strip=3, photo_scale=6000.0, forward_overlap=0.6,
                      side_overlap=0.3, n_check=4, points_per_footprint=4)
 
 
-def _reader(img):
-    def read_window(row0, col0, height, width):
-        out = np.zeros((height, width), img.dtype)
-        rs, cs = max(row0, 0), max(col0, 0)
-        re, ce = min(row0 + height, img.shape[0]), min(col0 + width, img.shape[1])
-        if re > rs and ce > cs:
-            out[rs - row0:re - row0, cs - col0:ce - col0] = img[rs:re, cs:ce]
-        return out
-    return read_window
 
 
 @pytest.fixture(scope="module")
