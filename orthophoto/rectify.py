@@ -305,6 +305,54 @@ def _ground_object_offsets(win: Grid, heights: np.ndarray, center_m: np.ndarray,
     return tuple(a_full[..., k] + heights * s_full[..., k] for k in range(3))
 
 
+def _pixel_maps_projective(image: OrientedImage, win: Grid, heights: np.ndarray, frame: GroundFrame
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """pixel_maps for an affine pixel<->film transformation and a camera without distortion.
+
+    Collinearity (seed eq. 1) followed by the affine film -> pixel is a ratio of two linear forms of
+    d = X - X_S: col = (u . d) / (w . d), row = (v . d) / (w . d), with w = R[:, 2] (the camera z_c) and u, v
+    the rows of the film -> pixel affine applied to -f R[:, 0:2] and the principal point. With the identity
+    ground frame, u . d = u_x dX(col) + u_y dY(row) + u_z dZ: an outer sum of a row and a column vector plus
+    u_z times the heights, so each map costs a few array operations (exact, not interpolated).
+    """
+    R = image.R
+    f = float(image.camera.focal_mm)
+    m = image.pf.affine_inverse  # (col, row) = m @ (x, y, 1), film mm
+    ppx, ppy = (float(v) for v in image.camera.pp_mm)
+    # x = -f Xc / zc + ppx, y = -f Yc / zc + ppy  ->  col = (m00 (-f Xc + ppx zc) + m01 (...) + m02 zc) / zc
+    lin = np.array([[-f * m[0, 0], -f * m[0, 1], m[0, 0] * ppx + m[0, 1] * ppy + m[0, 2]],
+                    [-f * m[1, 0], -f * m[1, 1], m[1, 0] * ppx + m[1, 1] * ppy + m[1, 2]]])
+    # coefficient vectors in the object frame: u = R @ lin[0] (u . d = lin[0] . (R^T d)), v likewise, w = R[:, 2]
+    coef = np.stack([R @ lin[0], R @ lin[1], R[:, 2]])  # (3 forms, 3 object axes)
+    h, w = heights.shape
+    if frame.identity:
+        dx = win.x_of_col(np.arange(w)) - image.center_m[0]
+        dy = win.y_of_row(np.arange(h)) - image.center_m[1]
+        forms = []
+        for k in range(3):  # float64 vectors, one float32 outer sum, plus the heights' term
+            base = np.add.outer((coef[k, 1] * dy - coef[k, 2] * image.center_m[2]).astype(np.float32),
+                                (coef[k, 0] * dx).astype(np.float32))
+            forms.append(cv2.scaleAdd(np.ascontiguousarray(heights), float(coef[k, 2]), base))
+    else:
+        dX, dY, dZ = _ground_object_offsets(win, heights, image.center_m, frame)
+        forms = [(np.float32(coef[k, 0]) * dX + np.float32(coef[k, 1]) * dY + np.float32(coef[k, 2]) * dZ)
+                 for k in range(3)]
+    num_c, num_r, zc = forms
+    with np.errstate(divide="ignore", invalid="ignore"):
+        col = cv2.divide(num_c, zc)
+        row = cv2.divide(num_r, zc)
+    ws, hs = image.size_px
+    # NaN heights give NaN maps, which fail every comparison: invalid without a separate test
+    valid = (zc < 0) & (col >= -0.5) & (col <= ws - 0.5) & (row >= -0.5) & (row <= hs - 0.5)
+    if image.film_bounds_mm is not None:
+        a = image.pf.affine.astype(np.float32)
+        x = a[0, 0] * col + a[0, 1] * row + a[0, 2]
+        y = a[1, 0] * col + a[1, 1] * row + a[1, 2]
+        fx0, fy0, fx1, fy1 = image.film_bounds_mm
+        valid &= (x >= fx0) & (x <= fx1) & (y >= fy0) & (y <= fy1)
+    return col, row, valid
+
+
 def pixel_maps(image: OrientedImage, win: Grid, heights: np.ndarray, frame: GroundFrame = IDENTITY
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scan (col, row) float32 maps (h, w) of the cells of a grid window at the given heights, and validity.
@@ -312,9 +360,11 @@ def pixel_maps(image: OrientedImage, win: Grid, heights: np.ndarray, frame: Grou
     Valid: finite height, in front of the camera, inside the usable film area and inside the scan.
     """
     heights = np.asarray(heights, np.float32)
+    cam = image.camera
+    if image.pf.affine_inverse is not None and not (any(cam.radial_k) or any(cam.decentering_p)):
+        return _pixel_maps_projective(image, win, heights, frame)
     dx, dy, dz = _ground_object_offsets(win, heights, image.center_m, frame)
     R = image.R.astype(np.float32)
-    cam = image.camera
     # camera frame: (x_c, y_c, z_c) = R^T (X - X_S); z_c < 0 in front of the camera
     zc = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -368,11 +418,13 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
     interp = Interp(interp)
     pad = _PAD[interp]
     w, h = image.size_px
-    cv, rv = col[valid], row[valid]
-    c0 = max(int(np.floor(cv.min())) - pad, 0)
-    r0 = max(int(np.floor(rv.min())) - pad, 0)
-    c1 = min(int(np.ceil(cv.max())) + pad + 1, w)
-    r1 = min(int(np.ceil(rv.max())) + pad + 1, h)
+    vmask = np.asarray(valid, bool).view(np.uint8)
+    cmin, cmax = cv2.minMaxLoc(col, vmask)[:2]  # one pass each, no copy of the valid values
+    rmin, rmax = cv2.minMaxLoc(row, vmask)[:2]
+    c0 = max(int(np.floor(cmin)) - pad, 0)
+    r0 = max(int(np.floor(rmin)) - pad, 0)
+    c1 = min(int(np.ceil(cmax)) + pad + 1, w)
+    r1 = min(int(np.ceil(rmax)) + pad + 1, h)
     # scan pixels per output cell along the map's rows and columns (median over the valid cells)
     step = 1.0
     if col.shape[1] > 1 and col.shape[0] > 1:
@@ -420,13 +472,15 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
             src = dst.reshape(dst.shape[:2] + src.shape[2:])
             mx = (mx - np.float32(0.5 * (k - 1))) / np.float32(k)
             my = (my - np.float32(0.5 * (k - 1))) / np.float32(k)
-    mx[~valid] = -10.0
-    my[~valid] = -10.0
+    invalid = None if valid.all() else ~valid
+    if invalid is not None:  # far outside the window (any finite value would do: the cells are masked below)
+        np.copyto(mx, -10.0, where=invalid)
+        np.copyto(my, -10.0, where=invalid)
     out = cv2.remap(src, mx, my, _CV_INTERP[interp], borderMode=cv2.BORDER_REPLICATE)
     if out.ndim == 2 and src.ndim == 3:
         out = out[..., None]
-    if not valid.all():
-        out[~valid] = nodata
+    if invalid is not None:
+        out[invalid] = nodata
     return out
 
 
