@@ -47,6 +47,7 @@ class BlockParams:
     terrain_relief_m: float = 38.0  # peak-to-peak
     # points
     points_per_footprint: int = 7  # tie-point grid: this many points along each side of a footprint
+    min_tie_rays: int = 2  # tie points seen in fewer images are not measured (3: an automatic AT's multi-ray set)
     frame_margin_mm: float = 8.0  # points closer than this to the frame edge are not measured
     n_check: int = 60
     # observation noise
@@ -172,9 +173,10 @@ def imu_angles(R: np.ndarray, boresight_rad: np.ndarray,
     return np.stack(angles_from_rotation(R @ RB.T, conv=conv), axis=-1)
 
 
-def multi_ray(ii: np.ndarray, pp: np.ndarray, xy: np.ndarray, n_points: int):
-    """Measurements of the points seen in 2 or more images, point indices renumbered; and the kept-point mask."""
-    keep = np.bincount(pp, minlength=n_points) >= 2
+def multi_ray(ii: np.ndarray, pp: np.ndarray, xy: np.ndarray, n_points: int, min_rays=2):
+    """Measurements of the points seen in `min_rays` or more images (a number or one per point), point indices
+    renumbered; and the kept-point mask."""
+    keep = np.bincount(pp, minlength=n_points) >= np.maximum(np.asarray(min_rays), 2)
     remap = -np.ones(n_points, int)
     remap[keep] = np.arange(keep.sum())
     sel = keep[pp]
@@ -255,7 +257,8 @@ def simulate_block(p: BlockParams = TEST1) -> SimBlock:
     xy_ideal = project(points[pp], centers[ii], R[ii], camera)
     inside = np.all(np.abs(xy_ideal) < half, axis=1)
     ii, pp, xy_ideal = ii[inside], pp[inside], xy_ideal[inside]
-    ii, pp, xy_ideal, keep_pt = multi_ray(ii, pp, xy_ideal, len(points))
+    min_rays = np.where([n.startswith("T") for n in all_names], p.min_tie_rays, 2)
+    ii, pp, xy_ideal, keep_pt = multi_ray(ii, pp, xy_ideal, len(points), min_rays)
     points = points[keep_pt]
     point_ids = [n for n, k in zip(all_names, keep_pt) if k]
     order = np.lexsort((ii, pp))

@@ -116,9 +116,9 @@ def test_redundancy_numbers_match_the_dense_formula_and_sum_to_the_redundancy(op
     assert abs(q.redundancy_sum - res.redundancy) < 1e-6
 
 
-def _blunder_block(seed: int):
-    """TEST1 with 20 of its check points turned into GCPs (25 GCPs, 41 check points)."""
-    sim = simulate_block(replace(TEST1, seed=seed))
+def _blunder_block(params: BlockParams):
+    """A simulated block with 20 of its check points turned into GCPs (25 GCPs, 41 check points)."""
+    sim = simulate_block(params)
     g = sim.block.ground
     is_check = g.is_check.copy()
     chk = np.flatnonzero(is_check)
@@ -126,11 +126,12 @@ def _blunder_block(seed: int):
     return sim, replace(sim.block, ground=replace(g, is_check=is_check))
 
 
-def test_blunders_in_every_group_are_found_and_reported():
+def _blunder_run(params: BlockParams) -> dict:
     """1 % of the tie-point observations off by 5-20 sigma in a random direction, one GCP off by 1 m, one GNSS
-    position off by 1 m, one IMU attitude off by 0.05 deg (10 sigma), drawn from a seed."""
-    seed = 1
-    sim, block = _blunder_block(seed)
+    position off by 1 m, one IMU attitude off by 0.05 deg (10 sigma), drawn from the block's seed; asserts what
+    every run must show and returns the counts."""
+    seed = params.seed
+    sim, block = _blunder_block(params)
     opts = AdjustmentOptions(control_plan="all", lever_arm_m=tuple(sim.truth.lever_arm_m))
     clean = adjust(block, opts)
     rng = np.random.default_rng(seed)
@@ -175,26 +176,28 @@ def test_blunders_in_every_group_are_found_and_reported():
     injected = np.zeros(len(obs), bool)
     injected[bl] = True
     good = ~injected & (G.status != "check ray") & (G.status != "not used")
-    rate_all = flagged[bl].mean()
-    rate_det = flagged[bl][detectable].mean()
     n_good = good.sum() + sum(int(np.sum(q.groups[n].status != "not used")) for n in ("gnss", "imu")) + \
         int(np.sum(np.isin(q.groups["gcp"].status, ["used", "rejected"]))) - 3
     good_flagged = int(flagged[good].sum()) + sum(
         int(np.sum(q.groups[n].status == "rejected")) for n in ("gnss", "imu", "gcp")) - 3
+    rays = np.bincount(obs.point_index, minlength=len(block.point_ids))[obs.point_index[tie]]
     chk0, chk1 = clean.summary(), res.summary()
-    report = (f"seed {seed}: {bl.size} image blunders, flagged {flagged[bl].sum()} ({rate_all:.1%}); detectable "
-              f"{detectable.sum()}, flagged {flagged[bl][detectable].sum()} ({rate_det:.1%}); good observations "
-              f"flagged {good_flagged} of {n_good} ({good_flagged / n_good:.2%}); check RMSE x/y/z "
+    out = dict(n=bl.size, flagged=int(flagged[bl].sum()), n_det=int(detectable.sum()),
+               flagged_det=int(flagged[bl][detectable].sum()), good=int(n_good), good_flagged=good_flagged)
+    report = (f"seed {seed}, {params.forward_overlap:.0%}/{params.side_overlap:.0%} overlap, tie points in >= "
+              f"{params.min_tie_rays} images (mean {rays.mean():.1f} rays): {bl.size} image blunders, flagged "
+              f"{out['flagged']} ({out['flagged'] / bl.size:.1%}); detectable {out['n_det']}, flagged "
+              f"{out['flagged_det']} ({out['flagged_det'] / max(out['n_det'], 1):.1%}); good observations flagged "
+              f"{good_flagged} of {n_good} ({good_flagged / n_good:.2%}); check RMSE x/y/z "
               + "/".join(f"{chk1[f'check_rmse_{k}_m']:.4f}" for k in "xyz") + " m vs blunder-free "
               + "/".join(f"{chk0[f'check_rmse_{k}_m']:.4f}" for k in "xyz") + f" m; {elapsed:.1f} s, "
               f"{q.settings['rounds']} re-adjustments")
     print(report)
+    out["report"] = report
     assert q.groups["gcp"].status[k_gcp] == "rejected", report
     assert q.groups["gnss"].status[k_gnss] == "rejected", report
     assert q.groups["imu"].status[k_imu] == "rejected", report
     assert q.settings["danish_run"]["ran"] and q.settings["danish_run"]["n_rejected"] > 0  # many blunders
-    assert rate_det >= 0.95, report
-    assert rate_all >= 0.80, report  # the rest cannot be seen: no redundancy along the blunder
     assert good_flagged <= 0.01 * n_good, report
     for k in "xyz":
         assert chk1[f"check_rmse_{k}_m"] <= 1.10 * chk0[f"check_rmse_{k}_m"], report
@@ -217,6 +220,37 @@ def test_blunders_in_every_group_are_found_and_reported():
     assert s["groups"]["image"]["n_rejected"] == int(np.sum(G.status == "rejected"))
     assert s["groups"]["gcp"]["n_rejected"] >= 1 and "inner_orientation" in s["fiducials"]
     json.dumps(res.summary(), allow_nan=False)
+    return out
+
+
+# An automatic aerial triangulation delivers tie points in three or more images (its thinning keeps the points
+# seen in the most images, see matching/thinning.py); flown with 60 % side overlap (the layout recommended for
+# a POS calibration), every ground point is in two strips.
+MULTI_RAY = replace(TEST1, side_overlap=0.6, min_tie_rays=3)
+
+
+def test_blunders_in_every_group_are_found_on_a_multi_ray_block():
+    """The issue's criterion on a block whose geometry lets a w-test see the blunders: pooled over three seeds,
+    >= 95 % of the injected image blunders are flagged (and in every run <= 1 % of the good observations, the
+    GCP, GNSS and IMU blunders, the check RMSE within 10 % of the blunder-free adjustment)."""
+    runs = [_blunder_run(replace(MULTI_RAY, seed=seed)) for seed in (1, 2, 3)]
+    n, flagged = sum(r["n"] for r in runs), sum(r["flagged"] for r in runs)
+    n_det, flagged_det = sum(r["n_det"] for r in runs), sum(r["flagged_det"] for r in runs)
+    report = "\n".join(r["report"] for r in runs) + (
+        f"\npooled: {flagged} of {n} blunders flagged ({flagged / n:.1%}), {flagged_det} of {n_det} detectable "
+        f"({flagged_det / n_det:.1%})")
+    print(report)
+    assert flagged >= 0.95 * n, report
+    assert flagged_det >= 0.95 * n_det, report
+
+
+def test_blunders_on_the_test1_layout_are_found_where_the_geometry_shows_them():
+    """The seed's Test 1 layout (61/32 % overlap, tie points on a grid, half of them in two images only): a
+    coordinate of a two-ray point along its base has no redundancy, so only the detectable blunders (expected
+    |w| >= delta0) must be found; the rest is reported."""
+    r = _blunder_run(replace(TEST1, seed=1))
+    assert r["flagged_det"] >= 0.95 * r["n_det"], r["report"]
+    assert r["flagged"] >= 0.80 * r["n"], r["report"]  # the rest cannot be seen: no redundancy along the blunder
 
 
 def _unit(rng) -> np.ndarray:

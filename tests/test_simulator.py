@@ -624,3 +624,18 @@ def test_sample_config_sizes_the_sample_as_planned():
     assert all(2500 <= n <= 3500 for n in g.shape_px)
     rot, mir = generate.scan_layout(cfg.generate, len(sim.block.image_ids))
     assert {90, 180} <= set(rot) and sum(mir) == 1
+
+
+def test_min_tie_rays_keeps_only_multi_ray_tie_points_and_every_surveyed_point():
+    """min_tie_rays = 3 drops the tie points seen in two images only; control and check points stay."""
+    base = BlockParams(seed=3, n_strips=2, images_per_strip=5, points_per_footprint=6, n_check=6)
+    two, three = simulate_block(base), simulate_block(replace(base, min_tie_rays=3))
+    for sim, k in ((two, 2), (three, 3)):
+        b = sim.block
+        rays = np.bincount(b.observations.point_index, minlength=len(b.point_ids))
+        tie = np.array([n.startswith("T") for n in b.point_ids])
+        assert rays[tie].min() == k
+        assert rays[~tie].min() >= 2
+    assert sum(n.startswith(("GCP", "CHK")) for n in three.block.point_ids) == \
+        sum(n.startswith(("GCP", "CHK")) for n in two.block.point_ids)
+    assert 0 < sum(n.startswith("T") for n in three.block.point_ids) < sum(n.startswith("T") for n in two.block.point_ids)
