@@ -7,9 +7,22 @@ Model, for the reference patch ``f(u)`` sampled on the integer offsets ``u = (du
 
 with the search position ``t`` (scan px, col and row) of the reference point, the affine ``A`` (2 x 2) and
 the linear radiometry ``r0, r1``: 8 parameters per point, Gauss-Newton on the linearised model with the
-analytic gradients of Keys' bicubic interpolation (a = -0.5). The a-posteriori sigma of ``t`` is
-``sigma0 * sqrt(diag(N^-1))`` (scan px), the usual LSM precision: it ignores the correlation of the
-residuals and is therefore optimistic for blurred images.
+analytic gradients of Keys' bicubic interpolation (a = -0.5).
+
+Both scans are smoothed with a Gaussian of ``prefilter_sigma_px`` before matching: detail near the Nyquist
+frequency (film grain, texture aliased by the scan) differs between two scans of one ground patch and pulls
+LSM off in a way its residuals do not show. On the sample block (80 um scans) 0.7 px halves the worst
+errors against the truth (max 0.48 -> 0.21 px, rms 0.096 -> 0.055 px) and leaves them close to normal.
+
+Precision: the usual LSM sigma ``sigma0 * sqrt(diag(N^-1))`` assumes white residuals; blur and the prefilter
+correlate them, so it is optimistic by a factor that is nearly the same for every point of a scan. The sandwich
+``N^-1 (J^T S J) N^-1``, with S estimated from the residuals' cross products up to ``correlation_lag_px``
+apart (Bartlett weights, Newey-West in two dimensions), measures that factor per point (``sigma_factor``,
+about 1.5 on the sample); being a noisy estimate from one patch, its median over the points matched together
+scales their white-noise sigma, which keeps the white sigma's point-to-point differences (these follow the
+true errors: normalised errors with a kurtosis of 3.1 on the sample). What neither sees (appearance
+differences that bias every pixel alike) leaves the sigma optimistic by another ~1.7 on the sample; the
+adjustment's variance components estimate that.
 
 Window reading goes through ``read_window(row0, col0, height, width) -> ndarray`` (zero outside the scan).
 """
@@ -19,6 +32,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from adjustment.threads import blas_threads
@@ -49,6 +63,8 @@ class LsmOptions:
     max_shift_px: float = 4.0  # reject a point that moves further than this from its start position
     min_correlation: float = 0.85  # reject a point whose final correlation is lower (below, errors of ~1 px)
     min_std_dn: float = 1.0  # reject a reference patch flatter than this (grey-value std)
+    prefilter_sigma_px: float = 0.7  # Gaussian smoothing of both scans before matching; 0: none (see module)
+    correlation_lag_px: int = 3  # residual autocorrelation in the sigma up to this lag; 0: white noise (module)
     batch: int = 256  # points solved together (memory ~ batch * (2h+1)^2 * 16 * 12 bytes)
     blas_threads: int | None = 1  # OpenBLAS threads while solving (small batched systems); None: unchanged
 
@@ -58,6 +74,9 @@ class LsmOptions:
                            f"{self.half_window_px}")
         if self.max_iterations < 1 or self.tolerance_px <= 0 or self.max_shift_px <= 0:
             raise LsmError("max_iterations, tolerance_px and max_shift_px must be positive")
+        if self.prefilter_sigma_px < 0 or not 0 <= self.correlation_lag_px <= self.half_window_px:
+            raise LsmError(f"prefilter_sigma_px must be >= 0 and correlation_lag_px within 0..half_window_px, got "
+                           f"{self.prefilter_sigma_px} and {self.correlation_lag_px}")
 
 
 @dataclass(kw_only=True)
@@ -73,6 +92,7 @@ class LsmResult:
     correlation: np.ndarray  # (k,) correlation coefficient of f and the resampled g
     iterations: np.ndarray  # (k,) int
     status: np.ndarray  # (k,) int, OK = 0
+    sigma_factor: np.ndarray  # (k,) sigma with the residuals' autocorrelation / white-noise sigma, per point
 
     @property
     def ok(self) -> np.ndarray:
@@ -228,26 +248,65 @@ def lsm_windows(ref_patches: np.ndarray, windows: np.ndarray, start_colrow: np.n
     Ns = N / (s[:, :, None] * s[:, None, :])
     Qs = np.linalg.pinv(Ns)
     q = np.einsum("kii->ki", Qs)[:, :2] / s[:, :2] ** 2
-    sig = sigma0[:, None] * np.sqrt(np.maximum(q, 0.0))
+    sig = sigma0[:, None] * np.sqrt(np.maximum(q, 0.0))  # white-noise sigma
+    factor = np.ones(k)
+    if options.correlation_lag_px > 0 and k:
+        Qt = Qs[:, :2, :] / (s[:, :2, None] * s[:, None, :])  # rows of N^-1 for the shift
+        cov = _sandwich_shift(Qt, J, v, n, options.correlation_lag_px) * (p / (p - 8))
+        white = np.sum(sig**2, axis=1)
+        factor = np.sqrt(np.einsum("kii->k", cov) / np.where(white > 0, white, np.nan))
+        use = np.isfinite(factor) & (status == OK)
+        if not use.any():
+            use = np.isfinite(factor)
+        if use.any():
+            sig = sig * max(float(np.median(factor[use])), 1.0)
     fc = f - f.mean(axis=1, keepdims=True)
     gc = g - g.mean(axis=1, keepdims=True)
     corr = np.sum(fc * gc, axis=1) / np.maximum(np.sqrt(np.sum(fc * fc, axis=1) * np.sum(gc * gc, axis=1)), 1e-12)
     status[(status == OK) & (corr < options.min_correlation)] = LOW_CORRELATION
     return LsmResult(colrow_px=t, affine=A, radiometry=np.column_stack([r0, r1]),
                      sigma_px=np.sqrt(np.mean(sig**2, axis=1)), sigma_colrow_px=sig, sigma0_dn=sigma0,
-                     correlation=corr, iterations=iterations, status=status)
+                     correlation=corr, iterations=iterations, status=status, sigma_factor=factor)
 
 
-def _read_square(read_window: ReadWindow, colrow_px: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
-    """Windows (k, 2r+1, 2r+1) float32 centred on the rounded positions, and their origins (k, 2) (col, row)."""
+def _sandwich_shift(Qt: np.ndarray, J: np.ndarray, v: np.ndarray, n: int, lag: int) -> np.ndarray:
+    """Covariance (k, 2, 2) of the shift, px^2: N^-1 (J^T S J) N^-1 with the residual covariance S estimated from
+    the residuals' own cross products up to `lag` px apart, Bartlett-weighted (Newey-West in two dimensions).
+
+    Qt (k, 2, 8) are the shift rows of N^-1, J (k, p, 8) the Jacobian and v (k, p) the residuals on the n x n patch.
+    """
+    k = len(v)
+    a = (np.einsum("kij,kpj->kpi", Qt, J) * v[..., None]).reshape(k, n, n, 2)  # influence of each pixel on t
+    cov = np.einsum("kxyi,kxyj->kij", a, a)
+    for dr in range(0, lag + 1):
+        for dc in range(-lag, lag + 1):
+            if dr == 0 and dc <= 0:
+                continue  # each pair of lags (d, -d) once
+            w = (1.0 - abs(dr) / (lag + 1)) * (1.0 - abs(dc) / (lag + 1))
+            a0 = a[:, :n - dr, max(0, -dc):n - max(0, dc)]
+            a1 = a[:, dr:, max(0, dc):n - max(0, -dc)]
+            c = np.einsum("kxyi,kxyj->kij", a0, a1)
+            cov += w * (c + c.transpose(0, 2, 1))
+    return cov
+
+
+def _read_square(read_window: ReadWindow, colrow_px: np.ndarray, radius: int, smooth_px: float = 0.0
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Windows (k, 2r+1, 2r+1) float32 centred on the rounded positions, and their origins (k, 2) (col, row);
+    smoothed with a Gaussian of smooth_px (read with a margin, so the window is smoothed as the whole scan)."""
     c = np.round(np.asarray(colrow_px, float)).astype(np.int64)
     size = 2 * radius + 1
+    m = int(np.ceil(3.0 * smooth_px)) if smooth_px > 0 else 0
     out = np.empty((len(c), size, size), np.float32)
     for i, (cc, rr) in enumerate(c):
-        w = np.asarray(read_window(int(rr - radius), int(cc - radius), size, size))
-        if w.shape != (size, size):
-            raise LsmError(f"read_window returned shape {w.shape} for a {size} x {size} window; it must return "
-                           "band 1 of exactly the requested window (zero-padded outside the scan)")
+        w = np.asarray(read_window(int(rr - radius - m), int(cc - radius - m), size + 2 * m, size + 2 * m))
+        if w.shape != (size + 2 * m, size + 2 * m):
+            raise LsmError(f"read_window returned shape {w.shape} for a {size + 2 * m} x {size + 2 * m} window; it "
+                           "must return band 1 of exactly the requested window (zero-padded outside the scan)")
+        if m:
+            w = cv2.GaussianBlur(w.astype(np.float32), (2 * m + 1, 2 * m + 1), smooth_px,
+                                 borderType=cv2.BORDER_REPLICATE)
+            w = w[m:m + size, m:m + size]
         out[i] = w
     return out, (c - radius).astype(float)
 
@@ -261,7 +320,7 @@ def reference_patches(read_window: ReadWindow, colrow_px: np.ndarray, options: L
     u = patch_offsets(h)
     for s in range(0, len(colrow_px), options.batch):
         pts = colrow_px[s:s + options.batch]
-        win, origin = _read_square(read_window, pts, h + 3)
+        win, origin = _read_square(read_window, pts, h + 3, options.prefilter_sigma_px)
         pos = (pts - origin)[:, None, :] + u
         val, *_ = bicubic(win, pos[..., 0], pos[..., 1], gradients=False)
         out[s:s + len(pts)] = val.reshape(-1, 2 * h + 1, 2 * h + 1)
@@ -289,7 +348,7 @@ def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, option
         sl = slice(s, s + options.batch)
         reach = float(np.abs(A0[sl]).sum(axis=2).max()) * h * 1.5 if k else h
         radius = int(np.ceil(reach + options.max_shift_px + 4))
-        win, origin = _read_square(read_window, init[sl], radius)
+        win, origin = _read_square(read_window, init[sl], radius, options.prefilter_sigma_px)
         r = lsm_windows(ref_patches[sl], win, init[sl] - origin, A0[sl], options)
         r.colrow_px = r.colrow_px + origin
         if shape_px is not None:
@@ -302,5 +361,5 @@ def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, option
         z = np.zeros(0)
         return LsmResult(colrow_px=np.zeros((0, 2)), affine=np.zeros((0, 2, 2)), radiometry=np.zeros((0, 2)),
                          sigma_px=z, sigma_colrow_px=np.zeros((0, 2)), sigma0_dn=z, correlation=z,
-                         iterations=np.zeros(0, int), status=np.zeros(0, int))
+                         iterations=np.zeros(0, int), status=np.zeros(0, int), sigma_factor=z)
     return LsmResult(**{f: np.concatenate([getattr(r, f) for r in parts]) for f in LsmResult.__dataclass_fields__})

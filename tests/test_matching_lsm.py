@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -56,12 +57,13 @@ def test_bicubic_gradients_match_finite_differences():
     assert inside.all()
 
 
-def test_lsm_recovers_shift_and_affine_without_noise():
+@pytest.mark.parametrize("prefilter_sigma_px", [0.0, LsmOptions().prefilter_sigma_px])
+def test_lsm_recovers_shift_and_affine_without_noise(prefilter_sigma_px):
     I1, I2, B, d = _pair(noise_dn=0.0)
     rng = np.random.default_rng(1)
     p = rng.uniform(80, 280, (150, 2))
     q = (p - d) @ np.linalg.inv(B).T  # the search position of each reference point
-    opt = LsmOptions(half_window_px=10)
+    opt = LsmOptions(half_window_px=10, prefilter_sigma_px=prefilter_sigma_px)
     ref = reference_patches(_reader(I1), p, opt)
     start = q + rng.uniform(-1.5, 1.5, q.shape)  # ~ the SIFT positions at pyramid level 1
     res = refine_points(_reader(I2), ref, start, None, opt)
@@ -70,7 +72,8 @@ def test_lsm_recovers_shift_and_affine_without_noise():
     assert err.max() < 0.05
     np.testing.assert_allclose(res.affine[res.ok], np.broadcast_to(np.linalg.inv(B), (res.ok.sum(), 2, 2)),
                                atol=5e-3)
-    np.testing.assert_allclose(res.radiometry[res.ok, 1], 1 / 0.8, rtol=5e-3)
+    if prefilter_sigma_px == 0:  # smoothing each scan in its own pixels changes the contrast by the scale ratio
+        np.testing.assert_allclose(res.radiometry[res.ok, 1], 1 / 0.8, rtol=5e-3)
 
 
 def test_lsm_with_noise_sigma_is_honest():
@@ -100,3 +103,82 @@ def test_lsm_flags_windows_outside_and_bad_options():
     assert res.status[0] == OUTSIDE and not res.ok[0]
     with pytest.raises(LsmError, match="half_window_px"):
         LsmOptions(half_window_px=2)
+
+
+def _noisy_pair(noise_dn, noise_blur_px, seed=5):
+    """The _pair geometry with independent noise in each scan, white or blurred (correlated) by noise_blur_px."""
+    T = _texture()
+    size = 360
+    cc, rr = np.meshgrid(np.arange(size, dtype=float), np.arange(size, dtype=float))
+    B = np.array([[0.96, 0.11], [-0.08, 1.05]])
+    d = np.array([11.3721, -6.6183])
+    rng = np.random.default_rng(seed)
+
+    def noise():
+        n = rng.normal(0, 1, cc.shape).astype(np.float32)
+        if noise_blur_px:
+            n = cv2.GaussianBlur(n, (0, 0), noise_blur_px)
+            n /= n.std()
+        return noise_dn * n
+
+    I1 = T(cc, rr) + noise()
+    I2 = 20.0 + 0.8 * T(B[0, 0] * cc + B[0, 1] * rr + d[0], B[1, 0] * cc + B[1, 1] * rr + d[1]) + noise()
+    return I1.astype(np.float32), I2.astype(np.float32), B, d
+
+
+def _match(I1, I2, B, d, opt, seed=2):
+    """Errors (k, 2) against the known search positions, the LsmResult and the ok mask."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(80, 280, (150, 2))
+    q = (p - d) @ np.linalg.inv(B).T
+    res = refine_points(_reader(I2), reference_patches(_reader(I1), p, opt), q + rng.uniform(-1.0, 1.0, q.shape),
+                        None, opt)
+    return res.colrow_px - q, res
+
+
+def _z_rms(err, res):
+    return float(np.sqrt(np.mean((err[res.ok] / res.sigma_colrow_px[res.ok]) ** 2)))
+
+
+def test_sigma_takes_the_residual_correlation_into_account():
+    """Noise blurred by 1 px (as scanner optics and the prefilter make it): the white-noise sigma is optimistic by
+    almost 3; the sigma with the residuals' autocorrelation by at most ~1.5 (the reference patch's own noise),
+    whatever the prefilter, so the errors / sigma stay comparable between scans smoothed differently."""
+    I1, I2, B, d = _noisy_pair(3.0, 1.0)
+    err, res = _match(I1, I2, B, d, LsmOptions(half_window_px=10, correlation_lag_px=0))
+    assert res.ok.mean() >= 0.95 and np.all(res.sigma_factor == 1.0)
+    white = _z_rms(err, res)
+    assert white > 2.2, white
+    for prefilter in (0.0, 0.7, 1.0):
+        err, res = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=prefilter))
+        assert res.ok.mean() >= 0.95
+        z = _z_rms(err, res)
+        assert 0.8 < z < 1.7, (prefilter, z)
+        f = float(np.median(res.sigma_factor[res.ok]))
+        assert 1.5 < f < 2.5, (prefilter, f)
+        # the per-point factor is noisy: its median over the points matched together scales their white sigma
+        _, white = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=prefilter,
+                                                   correlation_lag_px=0))
+        np.testing.assert_allclose(res.sigma_colrow_px[res.ok], f * white.sigma_colrow_px[res.ok], rtol=1e-9)
+
+
+def test_prefilter_reduces_the_errors_of_grain_that_differs_between_scans():
+    """7 DN of independent grain per pixel: smoothing both scans by 0.7 px before matching makes LSM more
+    accurate (rms and worst error), and the sigma describes the errors with or without it."""
+    I1, I2, B, d = _noisy_pair(7.0, 0.0)
+    err0, res0 = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=0.0))
+    err1, res1 = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=0.7))
+    ok = res0.ok & res1.ok
+    assert ok.mean() >= 0.95
+    rms0, rms1 = (float(np.sqrt(np.mean(e[ok] ** 2))) for e in (err0, err1))
+    assert rms1 < 0.93 * rms0, (rms0, rms1)
+    assert np.abs(err1[ok]).max() < np.abs(err0[ok]).max()
+    for err, res in ((err0, res0), (err1, res1)):
+        assert 0.8 < _z_rms(err, res) < 1.7
+
+
+def test_lsm_options_check_the_prefilter_and_lag():
+    with pytest.raises(LsmError, match="prefilter_sigma_px"):
+        LsmOptions(prefilter_sigma_px=-1.0)
+    with pytest.raises(LsmError, match="correlation_lag_px"):
+        LsmOptions(half_window_px=5, correlation_lag_px=6)
