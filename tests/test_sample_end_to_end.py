@@ -69,6 +69,26 @@ def test_sample_runs_then_reuses_everything(sample_project):
     v = np.array([[float(r[2]), float(r[3])] for r in res])
     v = v[np.all(np.isfinite(v), axis=1)]
     assert np.sqrt(np.mean(v ** 2)) < 0.3 * pixel_mm * 1e3
+    # issue 6: the adjustment rejects at most 0.5% of the matched tie-point observations (and of all image
+    # observations, the manual GCP measurements included) as blunders, and the a-posteriori sigma of a tie-point
+    # coordinate, sqrt(sum v^2 / sum r) over the used ones, is at most 0.3 scan px
+    tie_obs = {(r[0], r[1]) for r in _rows(work / "matching" / "tie_points.csv")[1:]}
+    rel = [r for r in _rows(work / "adjustment" / "reliability.csv")[1:] if r[0] == "image"]
+    image_obs = {(r[2], r[3]) for r in rel}
+    rejected_image = {(r[2], r[3]) for r in _rows(work / "adjustment" / "rejected.csv")[1:] if r[0] == "image"}
+    share_tie = len(rejected_image & tie_obs) / len(tie_obs)
+    share_image = len(rejected_image) / len(image_obs)
+    used = [r for r in rel if (r[2], r[3]) in tie_obs and r[5] == "used"]
+    vr = np.array([[float(r[6]), float(r[8])] for r in used])
+    vr = vr[np.all(np.isfinite(vr), axis=1)]
+    sigma0_tie_px = float(np.sqrt(np.sum(vr[:, 0] ** 2) / np.sum(vr[:, 1]))) / (pixel_mm * 1e3)
+    rays = np.bincount(np.unique([int(p[1:]) for p, _ in tie_obs], return_inverse=True)[1])
+    print(f"\nsample: {len(rays)} tie points, {np.mean(rays >= 3):.1%} with >= 3 rays; rejected {share_tie:.2%} of "
+          f"{len(tie_obs)} tie-point and {share_image:.2%} of {len(image_obs)} image observations; tie-point "
+          f"sigma0 {sigma0_tie_px:.3f} scan px")
+    assert share_tie <= 0.005, f"{share_tie:.2%} of the tie-point observations rejected"
+    assert share_image <= 0.005, f"{share_image:.2%} of the image observations rejected"
+    assert sigma0_tie_px <= 0.3, sigma0_tie_px
     # check points as accurate as the adjustment says they should be (survey noise included)
     assert adj["check_rmse_xy_m"] < 1.3 * adj["check_expected_xy_m"]
     assert adj["check_rmse_z_m"] < 1.3 * adj["check_expected_z_m"]

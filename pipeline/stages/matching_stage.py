@@ -39,9 +39,11 @@ class MatchingConf:
     grid: tuple[int, int] = option((5, 5), "thinning regions per image (at least the 3 x 3 Gruber positions)")
     per_region: int = option(4, "tie points kept per region")
     lsm_half_window_px: int = option(10, "least-squares matching window half-size (scan px)")
+    lsm_prefilter_sigma_px: float = option(0.7, "Gaussian smoothing of the scans before least-squares matching "
+                                                "(scan px): grain and aliased detail differ between scans")
     max_sigma_px: float = option(0.5, "tie-point observations with a larger LSM sigma are dropped (scan px)")
-    min_sigma_px: float = option(0.1, "floor of the tie-point sigma given to the adjustment (scan px): LSM's own "
-                                      "sigma is optimistic")
+    min_sigma_px: float = option(0.01, "floor of the tie-point sigma given to the adjustment (scan px): 8-bit "
+                                       "scans and interpolation limit LSM to about this")
     attitude_tolerance_deg: float = option(0.3, "unmodelled POS attitude error allowed by the match prediction")
     terrain_relief_m: float = option(100.0, "terrain relief around the mean height, for the match prediction")
     mask_margin_mm: float = option(3.0, "film border excluded from features (mm)")
@@ -179,7 +181,7 @@ def run(ctx: StageContext) -> dict:
     tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=tuple(conf.grid),
                                                                             per_region=conf.per_region))
     plan = plan_refinement(tracks, feats)
-    lopt = LsmOptions(half_window_px=conf.lsm_half_window_px)
+    lopt = LsmOptions(half_window_px=conf.lsm_half_window_px, prefilter_sigma_px=conf.lsm_prefilter_sigma_px)
     scans = [r["scan"] for r in rows]
     views = [_view_transform(transforms[i], int(r["width_px"])) for i, r in zip(ids, rows)]
     flips = [v.flip for v in views]
@@ -231,4 +233,4 @@ def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:
 
 
 STAGE = Stage(name="matching", config=MatchingConf, upstream=("import", "inner_orientation"), run=run,
-              inputs=_inputs, version="1", description="automatic tie-point transfer")
+              inputs=_inputs, version="2", description="automatic tie-point transfer")
