@@ -480,7 +480,11 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
     if out.ndim == 2 and src.ndim == 3:
         out = out[..., None]
     if invalid is not None:
-        out[invalid] = nodata
+        if out.ndim == 3 and out.shape[2] <= 4:  # OpenCV's masked copy onto nodata
+            dst = np.full_like(out, nodata)
+            out = cv2.copyTo(out, vmask, dst).reshape(out.shape)
+        else:
+            out[invalid] = nodata
     return out
 
 

@@ -213,8 +213,13 @@ class _Overviews:
             return out, None
         v = cv2.resize(v, size, interpolation=cv2.INTER_AREA).reshape(h // 2, w // 2, -1)
         wgt = cv2.resize(wgt, size, interpolation=cv2.INTER_AREA)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = v / np.maximum(wgt, 1e-12)[..., None]
+        mean = v * (np.float32(1) / np.maximum(wgt, np.float32(1e-12)))[..., None]
+        if self.dtype == np.uint8 and self.nodata == 0 and mean.shape[2] <= 4:
+            # OpenCV's rounding, saturating conversion; valid zeros nudged to 1, no-image cells 0
+            out = cv2.convertScaleAbs(mean).reshape(mean.shape)
+            out = cv2.copyTo(np.maximum(out, np.uint8(1)), (wgt > 0).view(np.uint8)).reshape(mean.shape)
+            ds.write(np.moveaxis(out, -1, 0), window=Window(c0, r0, out.shape[1], out.shape[0]))
+            return v, wgt
         if self.dtype.kind in "ui":
             info = np.iinfo(self.dtype)
             mean = np.clip(np.rint(mean), info.min, info.max)
@@ -227,10 +232,14 @@ class _Overviews:
 
     def add(self, r0: int, c0: int, a: np.ndarray, valid: np.ndarray) -> None:
         """Average a level-0 tile (h, w, bands) with its validity into every streamed level."""
+        valid = np.asarray(valid, bool)
         if valid.all() and a.dtype.kind in "uif" and a.shape[2] <= 4:
             v, wgt = a, None
+        elif a.shape[2] <= 4 and a.dtype.kind in "uif":  # OpenCV's masked copy: zeros where not valid
+            v, wgt = cv2.copyTo(a, valid.view(np.uint8)).reshape(a.shape).astype(np.float32), \
+                valid.astype(np.float32)
         else:
-            v, wgt = a.astype(np.float32) * valid[..., None], valid.astype(np.float32)
+            v, wgt = a.astype(np.float32) * valid.astype(np.float32)[..., None], valid.astype(np.float32)
         for f, ds in zip(self.streamed, self.ds):
             v, wgt = self._reduce(ds, r0 // f, c0 // f, v, wgt)
 
@@ -249,6 +258,13 @@ class _Overviews:
 def _bump(a: np.ndarray, valid: np.ndarray, nodata, dt: np.dtype) -> None:
     """Valid pixels equal to nodata move one step away from it (in place), so nodata means "no image"."""
     if nodata is None or (isinstance(nodata, float) and np.isnan(nodata)):
+        return
+    if nodata == 0 and dt.kind == "u" and a.ndim == 3 and a.shape[2] <= 4 and a.flags.c_contiguous:
+        # unsigned with nodata 0: max(a, 1) where valid (OpenCV's masked copy, in place)
+        if valid is None:
+            np.maximum(a, 1, out=a)
+        else:
+            cv2.copyTo(np.maximum(a, dt.type(1)), np.asarray(valid, bool).view(np.uint8), a)
         return
     top = np.iinfo(dt).max if dt.kind in "ui" else np.inf
     bump = nodata + 1 if nodata < top else nodata - 1
@@ -402,34 +418,63 @@ def write_epipolar_pair(folder: str | Path, name: str, left: np.ndarray, right: 
     return {"left": lp, "right": rp, "json": jp}
 
 
-def _ortho_job(job, crs, interp, frame, nodata, window_cells, cog, level) -> Path:
+WHOLE_SCAN_BYTES = 128 << 20  # scans up to this size are read once per image, larger ones window by window
+
+
+class _WholeScan:
+    """``read_window`` over a scan read once into memory (views, no copies)."""
+
+    def __init__(self, pixels: np.ndarray):
+        self.pixels = pixels
+
+    def __call__(self, row0: int, col0: int, height: int, width: int) -> np.ndarray:
+        return self.pixels[row0:row0 + height, col0:col0 + width]
+
+
+def _read_once(image):
+    """The image with its scan read whole when it is a file no larger than WHOLE_SCAN_BYTES: every output
+    window then resamples from memory instead of decoding its scan window again."""
+    import dataclasses
+
+    r = image.read_window
+    if not isinstance(r, RasterWindowReader):
+        return image
+    w, h = r.size_px
+    if w * h * len(r.bands) * r.dtype.itemsize > WHOLE_SCAN_BYTES:
+        return image
+    return dataclasses.replace(image, read_window=_WholeScan(r(0, 0, h, w)))
+
+
+def _ortho_job(job, crs, interp, frame, nodata, window_cells, cog, level, compress="deflate") -> Path:
     """Rectify one image onto its grid and write it (one job of write_orthophotos)."""
     from orthophoto.rectify import rectify_image
 
     image, grid, surface, path = job
+    image = _read_once(image)
     probe = np.asarray(image.read_window(0, 0, 1, 1))
     bands = 1 if probe.ndim == 2 else probe.shape[2]
     tiles = rectify_image(image, grid, surface, interp=interp, frame=frame, window_cells=window_cells,
                           nodata=nodata)
     return write_geotiff(path, grid, crs, tiles, count=bands, dtype=probe.dtype, nodata=nodata, cog=cog,
-                         block=window_cells, level=level)
+                         compress=compress, block=window_cells, level=level)
 
 
 def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "cubic", frame=None,
-                      nodata: int = 0, window_cells: int = 512, cog: bool = True, level: int | None = None
-                      ) -> list[Path]:
+                      nodata: int = 0, window_cells: int = 512, cog: bool = True, level: int | None = None,
+                      compress: str = "deflate") -> list[Path]:
     """Orthorectify and write several images at once: jobs of (OrientedImage, Grid, Surface, path).
 
     Up to ``workers`` images are processed concurrently (threads: numpy, OpenCV and GDAL release the GIL),
     each rectifying and writing its own file, so that the compression of one file overlaps the
-    rectification of another. ``level``: the deflate level (None: GDAL's 6). Memory: per worker one window,
-    its scan window and GDAL's write buffers.
+    rectification of another. ``compress``: the GeoTIFF compression (deflate, zstd, lzw, none); ``level``: its
+    level (None: GDAL's default, 6 for deflate). Memory: per worker one window, the scan (read once when it
+    is at most WHOLE_SCAN_BYTES, else the scan window of each output window) and GDAL's write buffers.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     from orthophoto.rectify import IDENTITY, single_threaded_opencv
 
-    args = (crs, interp, IDENTITY if frame is None else frame, nodata, window_cells, cog, level)
+    args = (crs, interp, IDENTITY if frame is None else frame, nodata, window_cells, cog, level, compress)
     if workers <= 1 or len(jobs) <= 1:
         return [_ortho_job(j, *args) for j in jobs]
     with single_threaded_opencv(), ThreadPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
