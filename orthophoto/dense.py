@@ -3,6 +3,10 @@
 Per model: semi-global matching of the normalised pair (left-right consistency checked), triangulation
 of every matched left pixel (orthophoto/epipolar.py), binning into the DSM grid (mean per cell). Over the
 models: per-cell median and count of contributing models; holes filled from their surroundings.
+
+``dense_model`` does one model's whole chain from the two oriented scans and returns only the window of
+the DSM grid the model covers (a picklable result, small beside the images: one job of an executor);
+``fuse_windows`` fuses such windows tile by tile, so that memory is the DSM plus one tile's stack.
 """
 
 from __future__ import annotations
@@ -12,9 +16,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .epipolar import EpipolarGeometry, triangulate_disparity
-from .grid import Grid, GridError, Surface, fill_holes, median_fuse
-from .rectify import GroundFrame, IDENTITY
+from .epipolar import (EpipolarGeometry, disparity_of_height, epipolar_image, oversampling_for,
+                       triangulate_disparity)
+from .grid import Grid, GridError, Surface, fill_from_reference, fill_holes, median_fuse
+from .rectify import GroundFrame, IDENTITY, OrientedImage
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -28,6 +33,8 @@ class SgbmOptions:
     speckle_range: int = 2
     lr_tolerance_px: float = 1.0  # left-right check: |d_left - d_right| above this is rejected
     mode: str = "sgbm_3way"  # "sgbm", "sgbm_3way" or "hh"
+    refine: bool = True  # sub-pixel refinement after SGBM (dense_model; refine_disparity)
+    refine_max_sigma_px: float = 0.1  # refined disparities less precise than this are dropped
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -82,6 +89,64 @@ def match_pair(left: np.ndarray, right: np.ndarray, valid_left: np.ndarray, vali
     return out
 
 
+def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarray, valid_left: np.ndarray,
+                     valid_right: np.ndarray, window_px: int = 9, iterations: int = 3, max_step_px: float = 1.0,
+                     max_sigma_px: float = 0.1, return_sigma: bool = False):
+    """Sub-pixel refinement of disparities (d = col_left - col_right) by windowed 1-D least-squares matching.
+
+    SGBM's parabola fit on its aggregated costs locks disparities towards whole pixels (height errors in
+    bands along the contour lines). Here the right image is warped by the disparities, I_r(col - d)
+    (bicubic), and a disparity step s and a brightness offset b are fitted per pixel over a Gaussian window
+    of ``window_px``: ``min sum w (I_r(col - d) - g s + b - I_l)^2`` with g the warped image's column
+    gradient; ``iterations`` times. The fit's own precision, sigma_s = sqrt(var(residual) / (N_eff mean g^2))
+    with N_eff = 4 pi sigma_w^2 the window's effective pixel count, rejects what it cannot resolve (aliased
+    periodic texture, no texture): pixels with sigma_s above ``max_sigma_px`` or a total change above 1.5 px
+    become NaN. With ``return_sigma`` also sigma_s (px)."""
+    L = _grey(left).astype(np.float32)
+    Rr = _grey(right).astype(np.float32)
+    d0 = np.asarray(disparity_px, np.float32)
+    ok = np.isfinite(d0) & valid_left
+    d = np.where(ok, d0, 0).astype(np.float32)
+    rows, cols = np.indices(L.shape, dtype=np.float32)
+    sigma_w = window_px / 4.0
+    n_eff = 4.0 * np.pi * sigma_w ** 2
+
+    def wsum(a):  # Gaussian-weighted window mean (the kernel sums to one)
+        return cv2.GaussianBlur(a, (window_px, window_px), sigma_w)
+
+    vr = valid_right.astype(np.float32)
+
+    def fit(d):
+        mx = cols - d
+        rw = cv2.remap(Rr, mx, rows, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        vw = cv2.remap(vr, mx, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0.999
+        g = cv2.Sobel(rw, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        w = (ok & vw).astype(np.float32)
+        e = rw - L
+        gw = g * w
+        s_gg, s_g, s_1 = wsum(gw * g), wsum(gw), wsum(w)
+        s_ge, s_e, s_ee = wsum(gw * e), wsum(e * w), wsum(e * e * w)
+        # normal equations [s_gg, -s_g; -s_g, s_1] (s, b) = (s_ge, -s_e)
+        det = s_gg * s_1 - s_g * s_g
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            step = (s_ge * s_1 - s_g * s_e) / det
+            off = (s_gg * -s_e + s_g * s_ge) / det
+            # weighted mean of the squared residual e - g s + b after the fit
+            res = (s_ee + s_gg * step ** 2 + s_1 * off ** 2 - 2 * step * s_ge + 2 * off * s_e
+                   - 2 * step * off * s_g) / np.maximum(s_1, 1e-6)
+            sig = np.sqrt(np.maximum(res, 0) / (n_eff * s_gg / np.maximum(s_1, 1e-6)))
+        good = (det > 1e-6 * np.maximum(s_1, 1e-6) ** 2) & (s_1 > 0.5) & np.isfinite(step)
+        return np.where(good, step, 0).astype(np.float32), np.where(good, sig, np.inf), good
+
+    for _ in range(iterations):
+        step, sig, good = fit(d)
+        d = d + np.clip(step, -max_step_px, max_step_px)
+    _, sig, good = fit(d)
+    keep = ok & good & (np.abs(d - d0) <= 1.5) & (sig <= max_sigma_px)
+    out = np.where(keep, d, np.nan).astype(np.float32)
+    return (out, np.where(ok, sig, np.nan).astype(np.float32)) if return_sigma else out
+
+
 def bin_points(xyz_grid: np.ndarray, grid: Grid) -> np.ndarray:
     """Mean height per cell (float32, NaN where empty) of points (k, 3) in grid coordinates."""
     c, r = grid.colrow_of_xy(xyz_grid[:, 0], xyz_grid[:, 1])
@@ -115,3 +180,91 @@ def fuse_dsms(model_heights: list[np.ndarray], grid: Grid, min_count: int = 1) -
     med, count = median_fuse(model_heights)
     med = np.where(count >= min_count, med, np.nan).astype(np.float32)
     return FusedDsm(Surface(fill_holes(med), grid), count, med)
+
+
+@dataclass(frozen=True)
+class ModelHeights:
+    """One model's heights on the window (row0, col0) of a DSM grid that its matched points cover."""
+
+    name: str
+    row0: int
+    col0: int
+    heights_m: np.ndarray  # (h, w) float32, NaN where no matched point
+    n_matched: int  # left pixels with a consistent disparity
+    n_valid: int  # left pixels inside both images
+    pixel_mm: float  # the normalised images' pixel
+    disparity_range_px: int  # the SGBM search range used
+
+
+def disparity_range_for(geom: EpipolarGeometry, z_range_m: tuple[float, float], margin: float = 0.25,
+                        extra_px: int = 8) -> int:
+    """SGBM search range (px, centred on 0) that covers heights z_range_m (min, max) with a margin."""
+    d = [abs(disparity_of_height(geom, z)) for z in z_range_m]
+    return int(np.ceil(2 * max(d) * (1 + margin) + extra_px))
+
+
+def dense_model(geom: EpipolarGeometry, left: OrientedImage, right: OrientedImage, grid: Grid,
+                frame: GroundFrame = IDENTITY, opts: SgbmOptions = SgbmOptions(),
+                z_range_m: tuple[float, float] | None = None) -> ModelHeights:
+    """Normalised pair, SGBM, triangulation and binning of one model into the window of ``grid`` it covers.
+
+    With ``z_range_m`` the disparity range is chosen to cover those heights (disparity_range_for), otherwise
+    ``opts.disparity_range_px``. Heights are in the grid's height system (``frame``)."""
+    from dataclasses import replace
+
+    if z_range_m is not None:
+        opts = replace(opts, disparity_range_px=disparity_range_for(geom, z_range_m))
+    # normalised pixels coarser than the scans' are box-filtered (aliased images lock SGBM's sub-pixel
+    # disparities to whole pixels: height errors in bands along the contour lines)
+    lft, vl = epipolar_image(geom, left, "left", oversample=oversampling_for(geom, left))
+    rgt, vr = epipolar_image(geom, right, "right", oversample=oversampling_for(geom, right))
+    disp = match_pair(lft, rgt, vl, vr, opts)
+    if opts.refine:
+        disp = refine_disparity(lft, rgt, disp, vl, vr, max_sigma_px=opts.refine_max_sigma_px)
+    del lft, rgt
+    n_valid = int(vl.sum())
+    xyz = frame.to_grid(triangulate_disparity(geom, disp))
+    del disp
+    name = geom.model.name
+    if len(xyz) == 0:
+        return ModelHeights(name, 0, 0, np.full((1, 1), np.nan, np.float32), 0, n_valid, geom.pixel_mm,
+                            opts.disparity_range_px)
+    c, r = grid.colrow_of_xy(xyz[:, 0], xyz[:, 1])
+    c0 = int(np.clip(np.floor(c.min()), 0, grid.width - 1))
+    r0 = int(np.clip(np.floor(r.min()), 0, grid.height - 1))
+    c1 = int(np.clip(np.ceil(c.max()) + 1, c0 + 1, grid.width))
+    r1 = int(np.clip(np.ceil(r.max()) + 1, r0 + 1, grid.height))
+    win = grid.window(r0, c0, r1 - r0, c1 - c0)
+    return ModelHeights(name, r0, c0, bin_points(xyz, win), int(len(xyz)), n_valid, geom.pixel_mm,
+                        opts.disparity_range_px)
+
+
+def fuse_windows(models: list[ModelHeights], grid: Grid, reference: np.ndarray | None = None,
+                 min_count: int = 1, tile: int = 512) -> FusedDsm:
+    """Per-cell median and count over the models' windows, tile by tile; holes filled.
+
+    Holes (fewer than min_count models) are filled from ``reference`` (heights on ``grid``, e.g. the
+    tie-point surface) plus the smoothly interpolated difference DSM - reference (grid.fill_from_reference),
+    or, without a reference, by interpolation from the surrounding cells (grid.fill_holes)."""
+    if not models:
+        raise GridError("nothing to fuse: no model produced heights")
+    med = np.full((grid.height, grid.width), np.nan, np.float32)
+    count = np.zeros((grid.height, grid.width), np.uint16)
+    for r0, c0, h, w in grid.windows(tile):
+        stack = []
+        for m in models:
+            mh, mw = m.heights_m.shape
+            rr0, rr1 = max(r0, m.row0), min(r0 + h, m.row0 + mh)
+            cc0, cc1 = max(c0, m.col0), min(c0 + w, m.col0 + mw)
+            if rr1 <= rr0 or cc1 <= cc0:
+                continue
+            a = np.full((h, w), np.nan, np.float32)
+            a[rr0 - r0:rr1 - r0, cc0 - c0:cc1 - c0] = m.heights_m[rr0 - m.row0:rr1 - m.row0,
+                                                                   cc0 - m.col0:cc1 - m.col0]
+            stack.append(a)
+        if stack:
+            med[r0:r0 + h, c0:c0 + w], count[r0:r0 + h, c0:c0 + w] = median_fuse(stack)
+    med = np.where(count >= min_count, med, np.nan).astype(np.float32)
+    count = np.where(count >= min_count, count, 0).astype(np.uint16)
+    filled = fill_holes(med) if reference is None else fill_from_reference(med, reference)
+    return FusedDsm(Surface(filled, grid), count, med)

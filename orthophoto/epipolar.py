@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from adjustment.camera import distortion_mm, ideal_from_film
@@ -66,9 +67,7 @@ def epipolar_geometry(model: StereoModel, left: OrientedImage, right: OrientedIm
             raise OrthoError(f"image {im.name}: its orientation differs from the model {model.name}'s; "
                              "build the model from the same orientations")
     if pixel_mm is None:
-        pixel_mm = float(np.sqrt(abs(np.linalg.det(left.pf.affine[:, :2])))) if left.pf.affine is not None \
-            else float(np.linalg.norm(left.pf.film_from_pixel(np.array([[1.0, 0.0]])) -
-                                      left.pf.film_from_pixel(np.array([[0.0, 0.0]]))))
+        pixel_mm = scan_pixel_mm(left)
     nl = _normal_from_film(left, left.film_outline_mm(), model, f)
     nr = _normal_from_film(right, right.film_outline_mm(), model, f)
     # x-parallax of the reference point below the middle of the base
@@ -122,17 +121,58 @@ def epipolar_maps(geom: EpipolarGeometry, image: OrientedImage, side: str, row0:
     return col, row, valid
 
 
+def scan_pixel_mm(image: OrientedImage) -> float:
+    """Side (film mm) of a scan pixel of the image."""
+    if image.pf.affine is not None:
+        return float(np.sqrt(abs(np.linalg.det(image.pf.affine[:, :2]))))
+    return float(np.linalg.norm(image.pf.film_from_pixel(np.array([[1.0, 0.0]])) -
+                                image.pf.film_from_pixel(np.array([[0.0, 0.0]]))))
+
+
+def oversampling_for(geom: EpipolarGeometry, image: OrientedImage, most: int = 4) -> int:
+    """Sub-samples per normalised pixel side that bring them to about the scan's pixel (1..most)."""
+    return int(np.clip(np.round(geom.pixel_mm / scan_pixel_mm(image)), 1, most))
+
+
+def _finer(geom: EpipolarGeometry, k: int) -> EpipolarGeometry:
+    """The geometry with k x k sub-pixels per pixel, whose k x k means fall on the pixel centres."""
+    from dataclasses import replace
+
+    q = geom.pixel_mm / k
+    h = 0.5 * (k - 1) * q
+    return replace(geom, pixel_mm=q, x0_left_mm=geom.x0_left_mm - h, x0_right_mm=geom.x0_right_mm - h,
+                   y0_mm=geom.y0_mm + h, width=geom.width * k, height=geom.height * k)
+
+
 def epipolar_image(geom: EpipolarGeometry, image: OrientedImage, side: str, interp: Interp | str = Interp.CUBIC,
-                   band_rows: int = 256, nodata: float = 0) -> tuple[np.ndarray, np.ndarray]:
-    """The normalised image (height, width[, bands]) of one side and its validity, resampled in row bands."""
+                   band_rows: int = 256, nodata: float = 0, oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The normalised image (height, width[, bands]) of one side and its validity, resampled in row bands.
+
+    ``oversample`` k > 1 resamples k x k sub-pixels per normalised pixel and averages them (a box prefilter:
+    normalised pixels coarser than the scan's are not aliased); a pixel is valid when all its sub-pixels are.
+    """
     interp = Interp(interp)
+    k = int(oversample)
+    if k < 1:
+        raise OrthoError(f"oversample must be a positive integer, got {oversample!r}")
+    fine = _finer(geom, k) if k > 1 else geom
+    band_rows = max(band_rows // k, 1)
     out, valid_all = None, np.zeros((geom.height, geom.width), bool)
     for r0 in range(0, geom.height, band_rows):
         hh = min(band_rows, geom.height - r0)
-        col, row, valid = epipolar_maps(geom, image, side, r0, hh)
+        col, row, valid = epipolar_maps(fine, image, side, r0 * k, hh * k)
         if not valid.any():
             continue
         band = sample_scan(image, col, row, valid, interp, nodata)
+        if k > 1:
+            dt = band.dtype
+            band = cv2.resize(band.astype(np.float32), (geom.width, hh), interpolation=cv2.INTER_AREA)
+            valid = cv2.resize(valid.astype(np.float32), (geom.width, hh), interpolation=cv2.INTER_AREA) > 0.999
+            if dt.kind in "ui":
+                info = np.iinfo(dt)
+                band = np.clip(np.rint(band), info.min, info.max)
+            band = band.astype(dt)
+            band[~valid] = nodata
         if out is None:
             out = np.full((geom.height, geom.width) + band.shape[2:], nodata, band.dtype)
         out[r0:r0 + hh] = band
@@ -156,3 +196,17 @@ def triangulate_disparity(geom: EpipolarGeometry, disparity_px: np.ndarray, vali
     s = geom.model.base_m / p[keep]
     v = np.column_stack([xl[keep] * s, yn[keep] * s, -geom.focal_mm * s])
     return geom.model.center_left_m + v @ geom.model.R_normal.T
+
+
+def disparity_of_height(geom: EpipolarGeometry, z_m: float) -> float:
+    """Disparity (normalised px) of the object point at height z_m below the middle of the base.
+
+    Normal case: the depth along the normal frame's -z is D = B f / p, so p = B f / D and
+    d = (p - (x0_left - x0_right)) / pixel_mm (the inverse of triangulate_disparity's rule)."""
+    m = geom.model
+    mid = 0.5 * (m.center_left_m + m.center_right_m)
+    v = (np.array([mid[0], mid[1], z_m]) - m.center_left_m) @ m.R_normal
+    if not v[2] < 0:
+        raise OrthoError(f"model {m.name}: height {z_m:.1f} m is not below the cameras")
+    p = m.base_m * geom.focal_mm / -v[2]
+    return float((p - (geom.x0_left_mm - geom.x0_right_mm)) / geom.pixel_mm)

@@ -200,6 +200,27 @@ def fill_holes(heights_m: np.ndarray, max_levels: int = 16) -> np.ndarray:
     return np.where(valid, h, filled).astype(np.float32)
 
 
+def fill_from_reference(heights_m: np.ndarray, reference_m: np.ndarray) -> np.ndarray:
+    """Heights with NaN holes filled by a reference surface plus the smoothly interpolated difference.
+
+    ``filled = reference + fill_holes(heights - reference)`` in the holes: a small hole takes its
+    surroundings' offset from the reference (no step at its border), a large one follows the reference's
+    shape (e.g. the tie-point surface where dense matching found nothing). float32."""
+    h = np.asarray(heights_m, np.float32)
+    ref = np.asarray(reference_m, np.float32)
+    if ref.shape != h.shape:
+        raise GridError(f"reference {ref.shape} and heights {h.shape} differ in shape; sample it onto the grid")
+    valid = np.isfinite(h)
+    if valid.all():
+        return h.copy()
+    if not np.isfinite(ref).all():
+        ref = fill_holes(ref)
+    if not valid.any():
+        return ref.copy()
+    diff = fill_holes(np.where(valid, h - ref, np.nan))
+    return np.where(valid, h, ref + diff).astype(np.float32)
+
+
 def surface_from_points(xyz_m: np.ndarray, grid: Grid) -> Surface:
     """A surface on ``grid`` from scattered points (n, 3): linear on their Delaunay triangles, filled outside."""
     from scipy.interpolate import LinearNDInterpolator
