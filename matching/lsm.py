@@ -92,7 +92,11 @@ class LsmResult:
     correlation: np.ndarray  # (k,) correlation coefficient of f and the resampled g
     iterations: np.ndarray  # (k,) int
     status: np.ndarray  # (k,) int, OK = 0
-    sigma_factor: np.ndarray  # (k,) sigma with the residuals' autocorrelation / white-noise sigma, per point
+    sigma_factor: np.ndarray | None = None  # (k,) sandwich / white-noise sigma per point; None: ones
+
+    def __post_init__(self):
+        if self.sigma_factor is None:
+            self.sigma_factor = np.ones(len(self.status))
 
     @property
     def ok(self) -> np.ndarray:
