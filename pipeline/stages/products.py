@@ -1,5 +1,6 @@
 """Stages `dg` (direct-georeferencing stereo models against the adjusted ones, normalised pairs) and
-`orthophoto` (surface, per-image orthophotos and the nadir-seamed mosaic as Cloud-Optimized GeoTIFFs).
+`orthophoto` (surface: dense-matching DSM, tie-point surface or DEM, written as dsm.tif; per-image
+orthophotos and the nadir-seamed mosaic as Cloud-Optimized GeoTIFFs).
 
 WuCAPS function (2) and the seed's argument made measurable on the user's block: stereo models built from the
 POS alone show large y-parallax; the adjusted ones are at the image-noise level."""
@@ -8,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -17,7 +19,9 @@ from adjustment.frames import LocalFrame
 from adjustment.posmodel import apply_pos_calibration
 from adjustment.rotation import rotation_from_angles
 from adjustment.stereo import dg_comparison, eo_from_block_pos, make_model, model_pairs, strips_from_pos
-from orthophoto.grid import Grid, surface_from_points
+from orthophoto.dense import FusedDsm, ModelHeights, SgbmOptions, dense_model, fuse_windows
+from orthophoto.epipolar import EpipolarGeometry, epipolar_geometry
+from orthophoto.grid import Grid, Surface, fill_holes, surface_from_points
 from orthophoto.mosaic import Mosaic
 from orthophoto.rectify import GroundFrame, OrientedImage, footprint_bounds, local_ground_frame, orthophoto_grid
 
@@ -121,29 +125,60 @@ def _oriented_images(norm, block, upstream: dict, eo) -> list[OrientedImage]:
     return out
 
 
-def _write_pairs(ctx, norm, block, eo, strips) -> int:
-    from orthophoto.epipolar import epipolar_geometry, epipolar_image
+def _z_ref(norm, c) -> float:
+    """Reference height of the normalised pairs (disparity ~0): the GCPs' median, else 1000 m below the
+    cameras."""
+    return float(np.nanmedian([float(g["z_m"]) for g in norm.gcps])) if norm.gcps else float(np.mean(c[:, 2]) - 1000)
+
+
+@dataclass(frozen=True)
+class _PairJob:
+    """One normalised pair to resample and write (a picklable job of the executor)."""
+
+    folder: Path
+    name: str
+    geom: EpipolarGeometry
+    left: OrientedImage
+    right: OrientedImage
+    image_ids: list[str]
+
+
+def _write_pair_job(job: _PairJob) -> str:
+    from orthophoto.epipolar import epipolar_image
 
     from ..rasters import write_epipolar_pair
 
+    li, _ = epipolar_image(job.geom, job.left, "left")
+    ri, _ = epipolar_image(job.geom, job.right, "right")
+    write_epipolar_pair(job.folder, job.name, li, ri, job.geom.to_dict(job.image_ids))
+    return job.name
+
+
+def _write_pairs(ctx, norm, block, eo, strips) -> int:
+    """The adjusted models' normalised pairs into epipolar/, one model per executor job.
+
+    Each job holds its two normalised images whole (write_epipolar_pair takes arrays); resampling itself
+    reads the scans in row bands."""
     images = {im.name: im for im in _oriented_images(norm, block, ctx.upstream, eo)}
     c, R = eo
-    z_ref = float(np.nanmedian([float(g["z_m"]) for g in norm.gcps])) if norm.gcps else float(np.mean(c[:, 2]) - 1000)
-    n = 0
+    z_ref = _z_ref(norm, c)
+    folder = ctx.path("epipolar/x").parent
+    jobs = []
     for left, right in model_pairs(strips):
         a, b = block.image_ids[left], block.image_ids[right]
         if a not in images or b not in images:
             continue
         model = make_model(left, right, c, R, block.image_ids)
         geom = epipolar_geometry(model, images[a], images[b], z_ref, max_pixels=ctx.conf.epipolar_max_pixels)
-        li, _ = epipolar_image(geom, images[a], "left")
-        ri, _ = epipolar_image(geom, images[b], "right")
-        write_epipolar_pair(ctx.path("epipolar"), f"{a}__{b}", li, ri, geom.to_dict(block.image_ids))
-        n += 1
-    return n
+        jobs.append(_PairJob(folder, f"{a}__{b}", geom, images[a], images[b], list(block.image_ids)))
+    return len(ctx.map(_write_pair_job, jobs, "normalised pairs"))
 
 
 # ---------------------------------------------------------------------------------------------- orthophoto
+
+
+SURFACES = ("dense", "tie_points", "dem")
+DSM_FILLS = ("tie_points", "interpolate")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -151,38 +186,200 @@ class OrthophotoConf:
     """Options of the orthophoto stage."""
 
     cell_m: float = option(0.0, "ground cell of the orthophotos (m); 0 = the mean ground pixel of the scans")
-    surface: str = option("tie_points", "surface to rectify onto: tie_points (the adjusted points) or dem")
+    surface: str = option("tie_points", "surface to rectify onto, written as dsm.tif: dense (SGBM on the "
+                                        "normalised pairs of the adjusted models), tie_points (the adjusted "
+                                        "points) or dem")
     dem: str = option("", "external DEM (GeoTIFF, any CRS; heights as the GCPs') for surface = 'dem'")
     surface_cell_m: float = option(0.0, "cell of the tie-point surface (m); 0 = 8 orthophoto cells")
+    dsm_cell_m: float = option(0.0, "cell of the dense DSM (m); 0 = twice the normalised images' ground pixel")
+    dense_max_pixels: int = option(4_000_000, "largest normalised image for dense matching (pixels); coarser "
+                                              "pixels (powers of two) above it")
+    dense_block_size: int = option(5, "SGBM matching block (normalised pixels, odd)")
+    dense_speckle_px: int = option(4000, "matched patches smaller than this (normalised pixels) that jump from "
+                                         "their surroundings are dropped (mismatches on periodic texture)")
+    dense_max_sigma_px: float = option(0.1, "refined disparities whose own precision is worse (px) are dropped")
+    dense_fill: str = option("tie_points", "holes of the dense DSM: tie_points (the tie-point surface plus the "
+                                           "interpolated offset of the surrounding cells) or interpolate (from "
+                                           "the surrounding cells only)")
+    dense_min_models: int = option(1, "cells measured by fewer models are holes (filled)")
     dg_mosaic: bool = option(True, "also a mosaic from the direct-georeferencing orientations, for comparison")
     per_image: bool = option(False, "also write one orthophoto per image")
     workers: int = option(2, "threads for rectification and compression")
 
     def validate(self) -> None:
-        if self.surface not in ("tie_points", "dem"):
-            raise ValueError(f"surface must be tie_points or dem, got {self.surface!r}")
+        if self.surface not in SURFACES:
+            raise ValueError(f"surface must be one of {', '.join(SURFACES)}, got {self.surface!r}")
         if self.surface == "dem" and not self.dem:
             raise ValueError("surface = 'dem' needs dem = 'path/to/dem.tif'")
+        if self.dense_fill not in DSM_FILLS:
+            raise ValueError(f"dense_fill must be one of {', '.join(DSM_FILLS)}, got {self.dense_fill!r}")
+        if self.dense_block_size < 1 or self.dense_block_size % 2 == 0:
+            raise ValueError(f"dense_block_size must be a positive odd number, got {self.dense_block_size}")
+        if self.dense_max_pixels < 10_000:
+            raise ValueError(f"dense_max_pixels must be at least 10000, got {self.dense_max_pixels}")
+        if self.dsm_cell_m < 0 or self.dense_min_models < 1 or self.dense_speckle_px < 0:
+            raise ValueError("dsm_cell_m and dense_speckle_px must be >= 0, dense_min_models >= 1")
+        if not self.dense_max_sigma_px > 0:
+            raise ValueError(f"dense_max_sigma_px must be positive, got {self.dense_max_sigma_px}")
+
+
+class _ProjectedShift:
+    """Projected CRS <-> local frame by the import stage's origin shift (picklable, for process executors)."""
+
+    def __init__(self, origin_m):
+        self.origin_m = np.asarray(origin_m, float)
+
+    def object_from_grid(self, x, y, h):
+        o = self.origin_m
+        return np.stack(np.broadcast_arrays(np.asarray(x, float) - o[0], np.asarray(y, float) - o[1],
+                                            np.asarray(h, float)), axis=-1)
+
+    def grid_from_object(self, xyz):
+        return np.asarray(xyz, float) + self.origin_m
+
+
+class _LocalFrameMaps:
+    """orthophoto.rectify.local_ground_frame's two maps, rebuilt after pickling (its closures are not
+    picklable)."""
+
+    def __init__(self, local_frame: LocalFrame, geoid):
+        self.local_frame, self.geoid, self._gf = local_frame, geoid, None
+
+    def __getstate__(self):
+        return {"local_frame": self.local_frame, "geoid": self.geoid, "_gf": None}
+
+    def _frame(self):
+        if self._gf is None:
+            self._gf = local_ground_frame(self.local_frame, self.geoid)
+        return self._gf
+
+    def object_from_grid(self, x, y, h):
+        return self._frame().object_from_grid(x, y, h)
+
+    def grid_from_object(self, xyz):
+        return self._frame().grid_from_object(xyz)
 
 
 def ground_frame(norm) -> GroundFrame:
-    """How the project CRS (grid) maps to the adjustment's local frame."""
+    """How the project CRS (grid) maps to the adjustment's local frame (picklable)."""
     fr = norm.frame
     if fr["kind"] == "projected":
-        o = np.asarray(fr["origin_m"], float)
-        return GroundFrame(lambda x, y, h: np.stack(np.broadcast_arrays(np.asarray(x, float) - o[0],
-                                                                        np.asarray(y, float) - o[1],
-                                                                        np.asarray(h, float)), axis=-1),
-                           lambda xyz: np.asarray(xyz, float) + o)
+        m = _ProjectedShift(fr["origin_m"])
+        return GroundFrame(m.object_from_grid, m.grid_from_object)
     geoid = load_geoid(norm)
     heights = fr.get("gcp_heights", "orthometric")
-    return local_ground_frame(LocalFrame.from_dict(fr["local_frame"]),
-                              geoid if heights == "orthometric" and geoid.kind != "none" else None)
+    m = _LocalFrameMaps(LocalFrame.from_dict(fr["local_frame"]),
+                        geoid if heights == "orthometric" and geoid.kind != "none" else None)
+    return GroundFrame(m.object_from_grid, m.grid_from_object)
+
+
+@dataclass(frozen=True)
+class _DenseJob:
+    """One stereo model's dense matching (a picklable job of the executor)."""
+
+    geom: EpipolarGeometry
+    left: OrientedImage
+    right: OrientedImage
+    grid: Grid
+    frame: GroundFrame
+    opts: SgbmOptions
+    z_range_m: tuple[float, float]
+
+
+def _dense_job(job: _DenseJob) -> ModelHeights:
+    return dense_model(job.geom, job.left, job.right, job.grid, job.frame, job.opts, job.z_range_m)
+
+
+def _dense_dsm(ctx: StageContext, conf: OrthophotoConf, block, eo, images: list[OrientedImage],
+               frame: GroundFrame, xyz_local: np.ndarray, bounds, tie_surface: Surface) -> tuple[FusedDsm, dict]:
+    """Dense DSM over the adjusted stereo models: per-model SGBM through the executor, median fusion."""
+    if block.pos is None:
+        raise InputError("[orthophoto] surface = 'dense' needs the stereo models, found from the POS strips; "
+                         "give pos.csv or use surface = 'tie_points'", ctx.project.path)
+    by_name = {im.name: im for im in images}
+    c, R = eo
+    z_all = (float(np.min(xyz_local[:, 2])), float(np.max(xyz_local[:, 2])))
+    jobs, names = [], []
+    for left, right in model_pairs(strips_from_pos(block)):
+        a, b = block.image_ids[left], block.image_ids[right]
+        if a not in by_name or b not in by_name:
+            continue
+        model = make_model(left, right, c, R, block.image_ids)
+        # the heights of the tie points near the model (within a footprint of the base's middle) bound the
+        # disparities to search
+        mid = 0.5 * (c[left] + c[right])
+        reach = 0.6 * float(np.max(block.camera.format_mm)) / block.camera.focal_mm * (mid[2] - z_all[0])
+        near = np.hypot(xyz_local[:, 0] - mid[0], xyz_local[:, 1] - mid[1]) < reach
+        zr = (float(np.min(xyz_local[near, 2])), float(np.max(xyz_local[near, 2]))) if near.sum() >= 3 else z_all
+        geom = epipolar_geometry(model, by_name[a], by_name[b], 0.5 * (zr[0] + zr[1]),
+                                 max_pixels=conf.dense_max_pixels)
+        jobs.append((geom, by_name[a], by_name[b], zr))
+        names.append(f"{a}__{b}")
+    if not jobs:
+        raise InputError("[orthophoto] surface = 'dense': no stereo model has both scans oriented; "
+                         "use surface = 'tie_points'", ctx.project.path)
+    if conf.dsm_cell_m:
+        cell = conf.dsm_cell_m
+    else:  # twice the normalised images' ground pixel (median over the models)
+        gp = [g.pixel_mm / g.focal_mm * (0.5 * (g.model.center_left_m[2] + g.model.center_right_m[2]) -
+                                          0.5 * (zr[0] + zr[1])) for g, _, _, zr in jobs]
+        cell = 2.0 * float(np.median(gp))
+    grid = Grid.covering(bounds, cell)
+    opts = SgbmOptions(block_size=conf.dense_block_size, speckle_window=conf.dense_speckle_px,
+                       refine_max_sigma_px=conf.dense_max_sigma_px)
+    t0 = time.perf_counter()
+    models = ctx.map(_dense_job, [_DenseJob(g, lft, rgt, grid, frame, opts, zr) for g, lft, rgt, zr in jobs],
+                     "dense matching")
+    t1 = time.perf_counter()
+    reference = tie_surface.sample_grid(grid) if conf.dense_fill == "tie_points" else None
+    fused = fuse_windows(models, grid, reference, min_count=conf.dense_min_models)
+    t2 = time.perf_counter()
+    per_model = [{"model": n, "matched_share": round(m.n_matched / max(m.n_valid, 1), 4),
+                  "pixel_um": round(m.pixel_mm * 1e3, 3), "disparity_range_px": m.disparity_range_px}
+                 for n, m in zip(names, models)]
+    ctx.write_csv("dense_models.csv", ["model", "matched_share", "pixel_um", "disparity_range_px"],
+                  [[r["model"], r["matched_share"], r["pixel_um"], r["disparity_range_px"]] for r in per_model])
+    return fused, {"n_models": len(models), "fill": conf.dense_fill,
+                   "matched_share_mean": round(float(np.mean([r["matched_share"] for r in per_model])), 4),
+                   "normalised_pixel_um": [round(float(np.min([r["pixel_um"] for r in per_model])), 1),
+                                           round(float(np.max([r["pixel_um"] for r in per_model])), 1)],
+                   "seconds_matching": round(t1 - t0, 2), "seconds_fusion": round(t2 - t1, 2)}
+
+
+def _points_dsm(xyz: np.ndarray, surface: Surface) -> FusedDsm:
+    """The tie-point surface as a FusedDsm: count = tie points per cell (0 where interpolated)."""
+    g = surface.grid
+    c, r = g.colrow_of_xy(xyz[:, 0], xyz[:, 1])
+    c, r = np.round(c).astype(np.int64), np.round(r).astype(np.int64)
+    ok = (c >= 0) & (c < g.width) & (r >= 0) & (r < g.height)
+    n = np.bincount(r[ok] * g.width + c[ok], minlength=g.width * g.height).reshape(g.height, g.width)
+    count = np.minimum(n, np.iinfo(np.uint16).max).astype(np.uint16)
+    return FusedDsm(surface, count, np.full(surface.heights_m.shape, np.nan, np.float32))
+
+
+def _dem_dsm(surface: Surface) -> FusedDsm:
+    """An external DEM as a FusedDsm: count 1 where the DEM has a height, its holes filled."""
+    h = surface.heights_m
+    ok = np.isfinite(h)
+    return FusedDsm(Surface(fill_holes(h), surface.grid), ok.astype(np.uint16), np.where(ok, h, np.nan))
+
+
+def dsm_figures(fused: FusedDsm) -> dict:
+    """The DSM's figures for the stage summary: cells, filled share, count per measured cell."""
+    n = fused.count
+    seen = n > 0
+    hist = np.bincount(n[seen].astype(np.int64)) if seen.any() else np.zeros(1, np.int64)
+    return {"cell_m": fused.surface.grid.cell_m, "width": fused.surface.grid.width,
+            "height": fused.surface.grid.height, "cells": int(n.size), "cells_measured": int(seen.sum()),
+            "filled_share": round(float(1.0 - seen.mean()), 4),
+            "count_mean": round(float(n[seen].mean()), 3) if seen.any() else 0.0, "count_max": int(n.max()),
+            "count_histogram": {str(k): int(v) for k, v in enumerate(hist) if k > 0 and v},
+            "height_range_m": [round(v, 3) for v in fused.surface.height_range_m()]}
 
 
 def run_orthophoto(ctx: StageContext) -> dict:
     """The mosaic (adjusted orientations, and DG for comparison) on the chosen surface."""
-    from ..rasters import read_surface, write_mosaic, write_orthophotos
+    from ..rasters import read_surface, write_dsm, write_mosaic, write_orthophotos
 
     conf: OrthophotoConf = ctx.conf
     conf_adj = ctx.project.stage_conf("adjustment", AdjustmentConf)
@@ -196,20 +393,30 @@ def run_orthophoto(ctx: StageContext) -> dict:
     zr = (float(np.min(xyz[:, 2])), float(np.max(xyz[:, 2])))
     b = np.array([footprint_bounds(im, zr, frame) for im in images])
     bounds = (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max())
+    dense = {}
     if conf.surface == "dem":
         dem = (ctx.project.path.parent / conf.dem).resolve()
         if not dem.is_file():
             raise InputError(f"[orthophoto] dem {conf.dem!r} not found ({dem})", ctx.project.path)
-        surface = read_surface(dem, bounds, crs=ctx.project.crs)
+        surface, _ = read_surface(dem, bounds, crs=ctx.project.crs)
+        fused = _dem_dsm(surface)
     else:
         probe = orthophoto_grid(images, surface_from_points(xyz, Grid.covering(bounds, 50.0)),
                                 conf.cell_m or None, frame)
         cell = conf.surface_cell_m or 8 * probe.cell_m
-        surface = surface_from_points(xyz, Grid.covering(bounds, cell))
+        tie_surface = surface_from_points(xyz, Grid.covering(bounds, cell))
+        if conf.surface == "dense":
+            xyz_local = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in pts])
+            fused, dense = _dense_dsm(ctx, conf, block, sets["adjusted"], images, frame, xyz_local, bounds,
+                                      tie_surface)
+        else:
+            fused = _points_dsm(xyz, tie_surface)
+    surface = fused.surface
+    write_dsm(ctx.out_dir, "dsm", fused, ctx.project.crs)
     grid = orthophoto_grid(images, surface, conf.cell_m or None, frame)
     files = write_mosaic(ctx.path("mosaic.tif"), Mosaic(images, grid, surface, frame), ctx.project.crs,
                          seams_path=ctx.path("seams.tif"), workers=conf.workers)
-    out = {"mosaic": "mosaic.tif", "seams": "seams.tif"}
+    out = {"dsm": "dsm.tif", "dsm_count": "dsm_count.tif", "mosaic": "mosaic.tif", "seams": "seams.tif"}
     if conf.dg_mosaic and "dg_uncalibrated" in sets:
         dg_images = _oriented_images(norm, block, ctx.upstream, sets.get("dg_calibrated", sets["dg_uncalibrated"]))
         write_mosaic(ctx.path("mosaic_dg.tif"), Mosaic(dg_images, grid, surface, frame), ctx.project.crs,
@@ -221,6 +428,9 @@ def run_orthophoto(ctx: StageContext) -> dict:
         out["per_image"] = len(images)
     return {"grid": {"cell_m": grid.cell_m, "width": grid.width, "height": grid.height,
                      "x0_m": grid.x0_m, "y0_m": grid.y0_m}, "n_images": len(images), "surface": conf.surface,
+            "dsm": {**dsm_figures(fused), **({"dense": dense} if dense else {}),
+                    "count_meaning": {"dense": "stereo models per cell", "tie_points": "tie points per cell",
+                                      "dem": "1 where the DEM has a height"}[conf.surface]},
             "files": out, "megapixels": grid.width * grid.height / 1e6}
 
 
@@ -238,5 +448,5 @@ def _ortho_inputs(project: Project, conf: OrthophotoConf) -> dict[str, Path]:
 DG_STAGE = Stage(name="dg", config=DgConf, upstream=("import", "inner_orientation", "adjustment"), run=run_dg,
                  inputs=_no_inputs, version="2", description="direct-georeferencing stereo models vs adjusted")
 ORTHO_STAGE = Stage(name="orthophoto", config=OrthophotoConf, upstream=("import", "inner_orientation", "adjustment"),
-                    run=run_orthophoto, inputs=_ortho_inputs, version="2",
+                    run=run_orthophoto, inputs=_ortho_inputs, version="3",
                     description="orthophotos and mosaic (COG)")
