@@ -303,8 +303,9 @@ def _write_all(d: Path, sim: SimBlock, cfg: Config, *, name: str, scans: bool, w
                                                     "lever_arm_m": [float(v) for v in sim.truth.lever_arm_m],
                                                     "calibration": "pos_calibration.toml"},
                                      # a 2 m orthophoto cell keeps `make run` quick (the scans' ground pixel
-                                     # is about 0.5 m; leave cell_m out for full resolution)
-                                     **({"orthophoto": {"cell_m": 2.0}} if scans else {})},
+                                     # is about 0.5 m; leave cell_m out for full resolution); the orthophotos
+                                     # rectified onto the dense-matching DSM (dsm.tif, about 1.9 m cells)
+                                     **({"orthophoto": {"cell_m": 2.0, "surface": "dense"}} if scans else {})},
                 header="Simulated sample project written by sample_data/generate.py; the truth is in truth/.")
     _write_toml(d / "camera.toml", _camera_toml(sim, gen, cfg.film),
                 header="Simulated RC-30-like metric camera (sample_data/block.py make_camera).")

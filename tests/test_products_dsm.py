@@ -1,0 +1,226 @@
+"""The orthophoto stage's DSM (issue 8): dense matching of the adjusted stereo models on the rendered sample
+block, fused and written as dsm.tif / dsm_count.tif, held to the simulated terrain; the tie-point surface
+written the same way; and the pure helpers it is built from (orthophoto/dense.py, epipolar.py, grid.py)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adjustment.rotation import rotation_from_angles
+from adjustment.stereo import make_model
+from orthophoto.dense import ModelHeights, fuse_dsms, fuse_windows, refine_disparity
+from orthophoto.epipolar import EpipolarGeometry, disparity_of_height, triangulate_disparity
+from orthophoto.grid import Grid, fill_from_reference
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args):
+    p = subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=ROOT, capture_output=True, text=True,
+                       timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def _read(path):
+    import rasterio
+
+    with rasterio.open(path) as ds:
+        return ds.read(1), ds.transform, ds.crs
+
+
+def _terrain_at_cells(sample_project: Path, transform, shape) -> np.ndarray:
+    """The simulated terrain at the DSM's cell centres (the sample's local X, Y = projected - offset)."""
+    from sample_data.block import simulate_block
+    from sample_data.generate import load_config
+
+    truth = json.loads((sample_project.parent / "truth" / "truth.json").read_text())
+    sim = simulate_block(load_config(ROOT / "sample_data" / "sample.toml").block)
+    assert list(map(float, sim.extent_m)) == truth["local_extent_m"]  # the same simulated block
+    off = truth["origin_offset_m"]
+    rows, cols = np.indices(shape)
+    x = transform.c + (cols + 0.5) * transform.a - off[0]
+    y = transform.f + (rows + 0.5) * transform.e - off[1]
+    return sim.terrain.height(x, y)
+
+
+def _tie_sigma_z(work: Path) -> float:
+    """RMS of the adjusted tie points' a-posteriori height sigma (points.csv sigma_z_m)."""
+    with open(work / "adjustment" / "points.csv", newline="") as f:
+        s = np.array([float(r["sigma_z_m"]) for r in csv.DictReader(f) if r["status"] == "tie"])
+    s = s[np.isfinite(s)]
+    assert s.size > 100
+    return float(np.sqrt(np.mean(s ** 2)))
+
+
+def test_dense_dsm_within_twice_the_tie_point_height_sigma(sample_project):
+    """The dense DSM of the sample (its project: surface = "dense") against the simulated terrain.
+
+    The theoretical height accuracy of the tie points is taken from the adjustment's outputs: the RMS of the
+    tie points' a-posteriori sigma_z in points.csv (their covariance from the bundle adjustment, so it
+    holds the image-measurement sigmas, the ray geometry and sigma0). The DSM's RMSE is computed here, on
+    the cells that at least one model measured (count > 0; the filled cells are interpolation, not
+    measurement), and must be at most twice that sigma. It fails for an SGBM DSM without the sub-pixel
+    refinement (whole-pixel locking: RMSE 0.86 m on the sample's 160 um normalised pixels) or with the
+    default speckle filter (mismatched patches on periodic field texture: errors of 10 m and more)."""
+    import rasterio
+
+    out = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    work = Path(out["work_dir"])
+    summary = json.loads((work / "orthophoto" / "summary.json").read_text())
+    assert summary["surface"] == "dense"
+    dsm = summary["dsm"]
+    assert dsm["dense"]["n_models"] == 18 and dsm["count_max"] >= 2
+    assert summary["files"]["dsm"] == "dsm.tif" and summary["files"]["dsm_count"] == "dsm_count.tif"
+
+    h, t, crs = _read(work / "orthophoto" / "dsm.tif")
+    n, t2, crs2 = _read(work / "orthophoto" / "dsm_count.tif")
+    assert crs.to_epsg() == 32632 and crs2 == crs and t == t2 and h.shape == n.shape
+    assert np.all(np.isfinite(h))  # holes filled
+    seen = n > 0
+    assert dsm["cells"] == n.size and dsm["cells_measured"] == int(seen.sum())
+    assert abs(dsm["filled_share"] - (1 - seen.mean())) < 1e-3
+    assert dsm["filled_share"] < 0.5
+    assert abs(dsm["count_mean"] - n[seen].mean()) < 1e-2
+
+    z = _terrain_at_cells(sample_project, t, h.shape)
+    err = h[seen] - z[seen]
+    rmse = float(np.sqrt(np.mean(err ** 2)))
+    sigma = _tie_sigma_z(work)
+    print(f"dense DSM: RMSE {rmse:.3f} m over {seen.sum()} cells of {dsm['cell_m']:.2f} m "
+          f"(filled share {dsm['filled_share']:.3f}, {dsm['count_mean']:.2f} models per cell); "
+          f"tie-point sigma_z {sigma:.3f} m")
+    assert rmse <= 2 * sigma, (rmse, sigma)
+
+    # the mosaic is rectified onto this DSM and covers the block
+    with rasterio.open(work / "orthophoto" / "mosaic.tif") as ds:
+        a = ds.read(1, out_shape=(ds.height // 8, ds.width // 8))
+        assert (a > 0).mean() > 0.8
+
+
+def test_tie_point_surface_is_written_as_the_dsm(sample_project, tmp_path):
+    """surface = "tie_points" (in a copy of the sample's work folder, upstream reused) writes dsm.tif too:
+    the surface the orthophotos use, with tie points per cell as its count."""
+    out = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    work = Path(out["work_dir"])
+    copy = tmp_path / "work"
+    copy.mkdir()
+    for item in work.iterdir():
+        if item.name in ("orthophoto", "report"):
+            continue
+        (shutil.copytree if item.is_dir() else shutil.copy2)(item, copy / item.name)
+    text = sample_project.read_text()
+    text = "\n".join(f'work_dir = "{copy.as_posix()}"' if line.startswith("work_dir") else line
+                     for line in text.splitlines())
+    text = text.replace('surface = "dense"', 'surface = "tie_points"')
+    assert 'surface = "tie_points"' in text
+    proj = sample_project.with_name("project_tie_points.toml")
+    proj.write_text(text + "\n")
+    run = json.loads(_cli("--json", "run", str(proj), "--only", "orthophoto").stdout)
+    s = run["stages"][-1]["summary"]
+    assert s["surface"] == "tie_points" and s["dsm"]["count_meaning"] == "tie points per cell"
+    h, t, crs = _read(copy / "orthophoto" / "dsm.tif")
+    n, _, _ = _read(copy / "orthophoto" / "dsm_count.tif")
+    assert crs.to_epsg() == 32632 and np.all(np.isfinite(h))
+    with open(copy / "adjustment" / "points.csv", newline="") as f:
+        n_pts = sum(1 for r in csv.DictReader(f) if r["crs_x"])
+    assert 0.9 * n_pts <= n.sum() <= n_pts  # points on the grid's edge may fall outside
+    z = _terrain_at_cells(sample_project, t, h.shape)
+    print(f"tie-point surface: RMSE {np.sqrt(np.mean((h - z) ** 2)):.3f} m on {s['dsm']['cell_m']:.1f} m cells")
+
+
+# ------------------------------------------------------------------------------------------- pure helpers
+
+
+def test_disparity_of_height_inverts_triangulation():
+    """The disparity disparity_of_height gives for the point below the base's middle triangulates back to
+    that point (a grid whose pixel (10, 10) sits on the point's left image)."""
+    R = rotation_from_angles(np.zeros(2), np.radians([0.5, -0.3]), np.radians([1.0, 2.0]))
+    c = np.array([[0.0, 0.0, 1000.0], [400.0, 30.0, 1004.0]])
+    m = make_model(0, 1, c, R, ["a", "b"])
+    f, pix = 150.0, 0.02
+    for z in (0.0, 37.5, -80.0):
+        p = np.array([*(0.5 * (c[0, :2] + c[1, :2])), z])
+        v = (p - m.center_left_m) @ m.R_normal
+        xl, yn = -f * v[0] / v[2], -f * v[1] / v[2]
+        g = EpipolarGeometry(m, f, pix, xl - 10 * pix, xl - 10 * pix - 61.0, yn + 10 * pix, 50, 50)
+        disp = np.full((20, 20), np.nan)
+        disp[10, 10] = disparity_of_height(g, z)
+        assert abs(disp[10, 10]) > 1.0  # a real parallax, not the reference's zero
+        np.testing.assert_allclose(triangulate_disparity(g, disp)[0], p, atol=1e-6)
+
+
+def test_fuse_windows_equals_full_raster_fusion_and_fills_from_the_reference():
+    rng = np.random.default_rng(4)
+    grid = Grid(0.0, 600.0, 1.0, 700, 600)
+    full, models = [], []
+    for k, (r0, c0, h, w) in enumerate([(0, 0, 400, 500), (100, 150, 500, 550), (50, 300, 300, 400)]):
+        a = (10 + k + rng.normal(0, 0.1, (h, w))).astype(np.float32)
+        a[rng.random((h, w)) < 0.2] = np.nan
+        models.append(ModelHeights(f"m{k}", r0, c0, a, int(np.isfinite(a).sum()), h * w, 0.02, 32))
+        f = np.full((grid.height, grid.width), np.nan, np.float32)
+        f[r0:r0 + h, c0:c0 + w] = a
+        full.append(f)
+    ref = np.full((grid.height, grid.width), 5.0, np.float32)
+    fw = fuse_windows(models, grid, reference=ref, tile=128)
+    fd = fuse_dsms(full, grid)
+    np.testing.assert_array_equal(fw.count, fd.count)
+    np.testing.assert_allclose(fw.median_m, fd.median_m, equal_nan=True)
+    assert fw.count.max() == 3 and np.all(np.isfinite(fw.surface.heights_m))
+    seen = fw.count > 0
+    np.testing.assert_array_equal(fw.surface.heights_m[seen], fw.median_m[seen])
+    # far from any measured cell the fill is the reference plus the surroundings' offset (about 5.5 m)
+    corner = fw.surface.heights_m[-1, 0]
+    assert 9.0 < corner < 13.0
+
+
+def test_fill_from_reference_follows_the_reference_shape_in_large_holes():
+    y, x = np.mgrid[0:200, 0:200].astype(np.float32)
+    ref = 0.05 * x  # a plane the "tie-point surface" knows
+    h = ref + 2.0  # the DSM: the plane 2 m higher, with a big hole
+    h[50:150, 50:150] = np.nan
+    f = fill_from_reference(h, ref)
+    np.testing.assert_allclose(f, ref + 2.0, atol=1e-4)
+    with pytest.raises(ValueError, match="shape"):
+        fill_from_reference(h, ref[:10])
+
+
+def test_refine_disparity_removes_whole_pixel_locking():
+    import cv2
+
+    rng = np.random.default_rng(1)
+    left = cv2.GaussianBlur(rng.uniform(0, 255, (160, 240)).astype(np.float32), (0, 0), 1.5)
+    left = cv2.normalize(left, None, 0, 255, cv2.NORM_MINMAX)
+    rows, cols = np.indices(left.shape, dtype=np.float32)
+    true = 0.3 + 0.002 * cols  # a sloped surface: sub-pixel disparities
+    right = cv2.remap(left, cols + true, rows, cv2.INTER_CUBIC)  # right(c - d) = left(c)
+    valid = np.ones(left.shape, bool)
+    locked = np.round(true).astype(np.float32)  # what a locked matcher gives
+    d, sig = refine_disparity(left.astype(np.uint8), right.astype(np.uint8), locked, valid, valid,
+                              return_sigma=True)
+    inner = (slice(15, -15), slice(15, -15))
+    err = (d - true)[inner]
+    assert np.isfinite(err).mean() > 0.9
+    assert np.sqrt(np.nanmean(err ** 2)) < 0.05 < np.sqrt(np.mean(((locked - true)[inner]) ** 2))
+    assert np.nanmedian(sig[inner]) < 0.1
+    # no texture: nothing to refine, everything dropped
+    flat = np.full(left.shape, 120, np.uint8)
+    assert np.isnan(refine_disparity(flat, flat, locked, valid, valid)).all()
+
+
+def test_orthophoto_conf_checks_its_options():
+    from pipeline.stages.products import OrthophotoConf
+
+    OrthophotoConf(surface="dense").validate()
+    for bad in (dict(surface="sgm"), dict(dense_fill="zero"), dict(dense_block_size=4),
+                dict(dense_max_sigma_px=0.0), dict(surface="dem")):
+        with pytest.raises(ValueError):
+            OrthophotoConf(**bad).validate()
