@@ -1,11 +1,18 @@
-"""Orthophoto throughput (output megapixels per second) and peak memory, side by side with `orthority`.
+"""Orthophoto throughput (output megapixels per second), peak memory and agreement, side by side with `orthority`.
 
 Inputs: the NGI aerial frames, orientations and DEM of ../shared/data/orthority-ngi-odm. Both tools
-orthorectify every frame onto the same output grid (orthority's own choice at the given resolution), with
-the same resampling (cubic image, bilinear DEM), deflate compression and overviews, each in a subprocess
-of its own so that the peak resident memory (ru_maxrss) is the tool's alone. orthority runs in the
-gitignored venv .venv-orthority (``python -m venv .venv-orthority && .venv-orthority/bin/pip install
-orthority``); it is a reference only, never a dependency of filmtri.
+orthorectify every frame onto the same output grid (orthority's own choice at the given resolution), each in
+a subprocess of its own so that the peak resident memory (ru_maxrss) is the tool's alone; runs alternate
+between the tools and repeat. orthority runs in the gitignored venv .venv-orthority (``python -m venv
+.venv-orthority && .venv-orthority/bin/pip install orthority``); it is a reference only, never a dependency
+of filmtri.
+
+orthority keeps its defaults except where the settings must be equal: ``dem_interp="bilinear"`` (its default
+is cubic; filmtri samples the DEM bilinearly), ``compress="deflate"`` and ``write_mask=False`` (its default for
+uint8 is lossy JPEG with an internal mask; filmtri writes lossless with nodata 0), the same resolution, and
+both drivers (its default GTiff, and COG as filmtri writes). Image resampling cubic (orthority's default),
+512-pixel tiles, average overviews, no predictor (both COG defaults). A second setting, ZSTD level 1, is
+given to both tools alike (orthority through creation options equal to its own COG profile).
 """
 
 from __future__ import annotations
@@ -44,8 +51,8 @@ for im in spec["images"]:
     t0 = time.perf_counter()
     Ortho(im["src"], spec["dem"], cam, crs=spec["crs"]).process(
         im["out"], resolution=(spec["resolution"], spec["resolution"]), interp=spec["interp"],
-        dem_interp="bilinear", compress="deflate", write_mask=False, build_ovw=True, overwrite=True,
-        driver=spec["driver"])
+        dem_interp="bilinear", compress=spec["compress"], write_mask=False, build_ovw=True, overwrite=True,
+        driver=spec["driver"], creation_options=spec["creation_options"])
     out.append(time.perf_counter() - t0)
 ru = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"seconds": out, "total_seconds": time.perf_counter() - t_all,
@@ -91,8 +98,20 @@ def ngi_images(data: Path = DATA):
     return out
 
 
-def run_orthority(out_dir: Path, resolution: float, interp: str = "cubic", driver: str = "cog", data: Path = DATA
-                  ) -> dict:
+def orthority_creation_options(driver: str, compress: str, level: int | None) -> dict | None:
+    """None (orthority's own profile) at the default level, else its own COG/GTiff profile with the level."""
+    if level is None:
+        return None
+    if driver == "cog":  # orthority's COG profile (common.create_profile) plus the level
+        return {"compress": compress, "level": level, "blocksize": 512, "overviews": "force_use_existing",
+                "bigtiff": "if_safer"}
+    key = {"deflate": "zlevel", "zstd": "zstd_level"}[compress]
+    return {"compress": compress, key: level, "tiled": True, "blockxsize": 512, "blockysize": 512,
+            "bigtiff": "if_safer"}
+
+
+def run_orthority(out_dir: Path, resolution: float, interp: str = "cubic", driver: str = "cog", data: Path = DATA,
+                  compress: str = "deflate", level: int | None = None) -> dict:
     """Orthorectify every NGI frame with orthority (its venv, a subprocess); timings, peak memory, outputs."""
     if not ORTHORITY_PYTHON.exists():
         raise FileNotFoundError(f"{ORTHORITY_PYTHON} is absent; python -m venv .venv-orthority && "
@@ -106,20 +125,24 @@ def run_orthority(out_dir: Path, resolution: float, interp: str = "cubic", drive
             im["size_px"] = [ds.width, ds.height]
         im["out"] = str(out_dir / f"{im['name']}_orthority.tif")
     spec = {"images": images, "dem": str(data / "ngi" / "dem.tif"), "crs": ngi_crs(data), "resolution": resolution,
-            "interp": interp, "driver": driver, "focal_mm": NGI_FOCAL_MM, "sensor_mm": list(NGI_SENSOR_MM)}
+            "interp": interp, "driver": driver, "focal_mm": NGI_FOCAL_MM, "sensor_mm": list(NGI_SENSOR_MM),
+            "compress": compress, "creation_options": orthority_creation_options(driver, compress, level)}
     (out_dir / "spec.json").write_text(json.dumps(spec))
     (out_dir / "worker.py").write_text(_ORTHORITY_WORKER)
+    t0 = time.perf_counter()
     p = subprocess.run([str(ORTHORITY_PYTHON), str(out_dir / "worker.py"), str(out_dir / "spec.json")],
                        capture_output=True, text=True, timeout=600)
+    wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise RuntimeError(f"orthority failed: {p.stderr[-2000:]}")
     res = json.loads(p.stdout.strip().splitlines()[-1])
     res["outputs"] = [im["out"] for im in images]
+    res["process_seconds"] = wall
     return res
 
 
 def filmtri_orthos(out_dir: Path, grids: list, interp: str = "cubic", data: Path = DATA, workers: int = 2,
-                   level: int | None = None) -> list[Path]:
+                   level: int | None = None, compress: str = "deflate") -> list[Path]:
     """Orthorectify every NGI frame with filmtri onto the given grids (one per frame), as COG files."""
     import rasterio
 
@@ -128,7 +151,7 @@ def filmtri_orthos(out_dir: Path, grids: list, interp: str = "cubic", data: Path
     crs = rasterio.crs.CRS.from_string(ngi_crs(data))
     jobs = [(im, grid, read_surface(data / "ngi" / "dem.tif", grid.bounds)[0], out_dir / f"{im.name}_filmtri.tif")
             for im, grid in zip(ngi_images(data), grids)]
-    return write_orthophotos(jobs, crs, workers=workers, interp=interp, level=level)
+    return write_orthophotos(jobs, crs, workers=workers, interp=interp, level=level, compress=compress)
 
 
 def _filmtri_worker(spec_path: str) -> None:
@@ -139,11 +162,12 @@ def _filmtri_worker(spec_path: str) -> None:
     grids = [Grid(*g) for g in spec["grids"]]
     t0 = time.perf_counter()
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
-    filmtri_orthos(Path(spec["out_dir"]), grids, spec["interp"], Path(spec["data"]), level=spec["level"])
+    paths = filmtri_orthos(Path(spec["out_dir"]), grids, spec["interp"], Path(spec["data"]), level=spec["level"],
+                           compress=spec["compress"])
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"total_seconds": time.perf_counter() - t0,
                       "cpu_seconds": ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime,
-                      "maxrss_mb": ru.ru_maxrss / 1024}))
+                      "maxrss_mb": ru.ru_maxrss / 1024, "outputs": [str(p) for p in paths]}))
 
 
 def grids_of(paths) -> list:
@@ -159,22 +183,68 @@ def grids_of(paths) -> list:
     return out
 
 
-def run_filmtri(out_dir: Path, grids: list, interp: str = "cubic", data: Path = DATA, level: int | None = None
-                ) -> dict:
+def run_filmtri(out_dir: Path, grids: list, interp: str = "cubic", data: Path = DATA, level: int | None = None,
+                compress: str = "deflate") -> dict:
     """filmtri in a subprocess onto the given grids: timing and peak memory."""
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = {"grids": [[g.x0_m, g.y0_m, g.cell_m, g.width, g.height] for g in grids], "out_dir": str(out_dir),
-            "interp": interp, "data": str(data), "level": level}
+            "interp": interp, "data": str(data), "level": level, "compress": compress}
     (out_dir / "filmtri_spec.json").write_text(json.dumps(spec))
+    t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "benchmarks.bench_orthophoto", "--worker",
                         str(out_dir / "filmtri_spec.json")], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise RuntimeError(f"filmtri worker failed: {p.stderr[-2000:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    res["process_seconds"] = wall
+    return res
+
+
+def _grey(path):
+    """Mean of the bands (float32) and where every band is non-zero (the nodata of both tools is 0)."""
+    import rasterio
+
+    with rasterio.open(path) as ds:
+        a = ds.read().astype(np.float32)
+    return a.mean(axis=0), np.all(a > 0, axis=0)
+
+
+def agreement(theirs: list, ours: list) -> dict:
+    """Offsets of our orthophotos against orthority's (ground pixels, chip matching on a lattice as in
+    tests/test_orthophoto_ngi.py), the mean absolute grey difference (DN) and the footprint overlap."""
+    from orthophoto.quality import lattice_offsets
+
+    offs, diffs, cover = [], [], []
+    for t, o in zip(theirs, ours):
+        b, vb = _grey(t)
+        a, va = _grey(o)
+        both = va & vb
+        offs.append(lattice_offsets(b, a, both, step=40))
+        diffs.append(float(np.abs(a - b)[both].mean()))
+        cover.append(float(both.sum() / max(vb.sum(), 1)))
+    d = np.hypot(*np.vstack(offs).T)
+    return {"n": int(d.size), "mean_px": float(d.mean()), "rms_px": float(np.sqrt(np.mean(d**2))),
+            "max_px": float(d.max()), "grey_dn": float(np.mean(diffs)), "overlap": float(min(cover))}
+
+
+REPEATS = 3
+TARGET = 2.0  # issue 8: at least 2 x orthority's throughput at equal accuracy
+
+
+def _row(name: str, mp: float, runs: list[dict]) -> dict:
+    best = min(runs, key=lambda r: r["total_seconds"])
+    med = float(np.median([r["total_seconds"] for r in runs]))
+    cpu = min(r["cpu_seconds"] for r in runs)
+    peak = max(r["maxrss_mb"] for r in runs)
+    proc = min(r["process_seconds"] for r in runs)
+    print(f"{name:>24} {mp:6.2f} {best['total_seconds']:7.2f} {med:7.2f} {mp / best['total_seconds']:6.2f} "
+          f"{proc:7.2f} {cpu:6.2f} {mp / cpu:8.2f} {peak:7.0f}")
+    return {"wall": best["total_seconds"], "median": med, "cpu": cpu, "peak": peak, "outputs": best["outputs"]}
 
 
 def main() -> None:
-    """Print throughput (output MP/s) and peak memory of filmtri and orthority on the NGI frames."""
+    """Print throughput (output MP/s), peak memory and agreement of filmtri and orthority on the NGI frames."""
     if not DATA.exists():
         print(f"skipped: {DATA} is absent")
         return
@@ -183,32 +253,48 @@ def main() -> None:
               ".venv-orthority/bin/pip install orthority)")
         return
     gsd = 5.64  # the frames' ground pixel (m), as orthority's auto resolution finds it
-    print("same inputs, same output grids and settings (cubic image, bilinear DEM, deflate, overviews); "
-          "best wall time of 3 runs; CPU = user + system seconds of the run; 'fast' = filmtri with bilinear "
-          "resampling and deflate level 1 (other settings than orthority's, for reference)")
-    print(f"{'res m':>6} {'tool':>17} {'MP':>6} {'wall s':>7} {'MP/s':>6} {'CPU s':>6} {'MP/CPU s':>8} "
-          f"{'peak MB':>7}")
+    print(f"same inputs, grids and settings (cubic image, bilinear DEM, 512 tiles, average overviews, nodata 0); "
+          f"{REPEATS} runs per tool, alternating; wall = the tool's own timer (best and median), proc = the whole "
+          "subprocess (start-up and imports too), CPU = user + system s (best); peak = max RSS of the process")
+    print(f"{'tool':>24} {'MP':>6} {'wall s':>7} {'median':>7} {'MP/s':>6} {'proc s':>7} {'CPU s':>6} "
+          f"{'MP/CPU s':>8} {'peak MB':>7}")
+    verdicts = []
     for res in (gsd, gsd / 4):
-        with tempfile.TemporaryDirectory() as tmp:
-            tmp = Path(tmp)
-            rows = {}
-            for driver in ("gtiff", "cog"):
-                runs = [run_orthority(tmp / f"orthority_{driver}", res, driver=driver) for _ in range(3)]
-                rows[f"orthority {driver}"] = min(runs, key=lambda r: r["total_seconds"])
-            grids = grids_of(rows["orthority cog"]["outputs"])
-            mp = sum(g.width * g.height for g in grids) / 1e6
-            rows["filmtri cog"] = min((run_filmtri(tmp / "filmtri", grids) for _ in range(3)),
-                                      key=lambda r: r["total_seconds"])
-            rows["filmtri cog fast"] = min((run_filmtri(tmp / "filmtri_fast", grids, "bilinear", level=1)
-                                            for _ in range(3)), key=lambda r: r["total_seconds"])
-            for name, r in rows.items():
-                print(f"{res:6.2f} {name:>17} {mp:6.2f} {r['total_seconds']:7.2f} {mp / r['total_seconds']:6.2f} "
-                      f"{r['cpu_seconds']:6.2f} {mp / r['cpu_seconds']:8.2f} {r['maxrss_mb']:7.0f}")
-            for ref in ("orthority gtiff", "orthority cog"):
-                for mine in ("filmtri cog", "filmtri cog fast"):
-                    o, f = rows[ref], rows[mine]
-                    print(f"{'':6} {mine} over {ref}: {o['total_seconds'] / f['total_seconds']:.2f} x wall, "
-                          f"{o['cpu_seconds'] / f['cpu_seconds']:.2f} x CPU")
+        for compress, level, drivers in (("deflate", None, ("gtiff", "cog")), ("zstd", 1, ("cog",))):
+            setting = f"{compress} {'GDAL default level' if level is None else f'level {level}'}"
+            print(f"--- {res:.2f} m, {setting}")
+            with tempfile.TemporaryDirectory() as tmp:
+                tmp = Path(tmp)
+                runs: dict[str, list] = {f"orthority {d}": [] for d in drivers}
+                runs["filmtri cog"] = []
+                grids = None
+                for _ in range(REPEATS):
+                    for d in drivers:
+                        r = run_orthority(tmp / f"orthority_{d}", res, driver=d, compress=compress, level=level)
+                        runs[f"orthority {d}"].append(r)
+                        grids = grids or grids_of(r["outputs"])
+                    runs["filmtri cog"].append(run_filmtri(tmp / "filmtri", grids, level=level, compress=compress))
+                mp = sum(g.width * g.height for g in grids) / 1e6
+                rows = {name: _row(name, mp, r) for name, r in runs.items()}
+                agree = agreement(rows["orthority cog"]["outputs"], rows["filmtri cog"]["outputs"])
+            mine = rows["filmtri cog"]
+            ref_name = min((n for n in rows if n.startswith("orthority")), key=lambda n: rows[n]["wall"])
+            ref = rows[ref_name]
+            x_wall, x_cpu = ref["wall"] / mine["wall"], ref["cpu"] / mine["cpu"]
+            x_med = ref["median"] / mine["median"]
+            print(f"{'':>24} filmtri over the faster {ref_name}: {x_wall:.2f} x throughput (best wall), "
+                  f"{x_med:.2f} x (median), {x_cpu:.2f} x per CPU second; peak {mine['peak']:.0f} vs "
+                  f"{ref['peak']:.0f} MB")
+            print(f"{'':>24} agreement with orthority cog: offsets over {agree['n']} chips mean "
+                  f"{agree['mean_px']:.3f}, RMS {agree['rms_px']:.3f}, max {agree['max_px']:.3f} ground px; "
+                  f"mean |grey difference| {agree['grey_dn']:.2f} DN; footprint overlap {agree['overlap']:.3f}")
+            verdicts.append((res, setting, x_wall, x_cpu, agree))
+    print(f"target (issue 8): at least {TARGET:g} x orthority's throughput at equal accuracy (< 0.5 ground px)")
+    for res, setting, x_wall, x_cpu, agree in verdicts:
+        ok = x_wall >= TARGET and agree["rms_px"] < 0.5
+        print(f"  {res:5.2f} m, {setting:26}: {x_wall:.2f} x wall, {x_cpu:.2f} x CPU -> "
+              f"{'met' if ok else 'NOT met'}")
+
 
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--worker":
