@@ -353,3 +353,70 @@ def image_statistics(tie: TiePoints, n_images: int, format_mm: tuple[float, floa
     n = np.bincount(tie.obs_image, minlength=n_images)
     mean_rays = np.bincount(tie.obs_image, weights=rays, minlength=n_images) / np.maximum(n, 1)
     return {"points_per_region": counts, "points": n, "mean_rays_per_point": mean_rays}
+
+
+def verify_tie_points(tie: TiePoints, threshold_px: float = 2.0, min_pairs: int = 15, confidence: float = 0.9999,
+                      min_images: int = 2, seed: int = 0) -> TiePoints:
+    """Tie points without the refined observations off their pair's epipolar geometry (LSM slipped onto a
+    neighbouring look-alike): per (reference image, image) pair, a fundamental matrix is fitted by RANSAC to
+    the refined scan positions (px) with threshold_px, and the non-reference observations outside it are
+    dropped; tracks keep >= min_images observations. Pairs with fewer than min_pairs points are kept as they
+    are (too few to judge). The threshold is in full-resolution scan px, the precision of the refined points,
+    not the features' pyramid level of the pair matching.
+    """
+    import cv2
+
+    if threshold_px <= 0 or min_pairs < 8:
+        raise TrackError(f"threshold_px {threshold_px} must be positive and min_pairs {min_pairs} >= 8")
+    m = len(tie.obs_track)
+    keep = np.ones(m, bool)
+    ref_row = np.full(tie.n_tracks, -1, np.int64)
+    ref_row[tie.obs_track[tie.is_reference]] = np.flatnonzero(tie.is_reference)
+    others = np.flatnonzero(~tie.is_reference & (ref_row[tie.obs_track] >= 0))
+    refs = ref_row[tie.obs_track[others]]
+    key = tie.obs_image[refs].astype(np.int64) * (int(tie.obs_image.max(initial=0)) + 1) + tie.obs_image[others]
+    n_tested = n_pairs = 0
+    for k in np.unique(key):
+        sel = key == k
+        if sel.sum() < min_pairs:
+            continue
+        a = np.ascontiguousarray(tie.colrow_px[refs[sel]], np.float64)
+        b = np.ascontiguousarray(tie.colrow_px[others[sel]], np.float64)
+        cv2.setRNGSeed(seed + int(k))
+        F, mask = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, threshold_px, confidence, 5000)
+        if F is None or mask is None or F.shape != (3, 3):
+            continue
+        inl = mask.ravel().astype(bool)
+        for _ in range(2):  # the minimal-sample model refitted to its inliers (8-point, normalised)
+            if inl.sum() < 8:
+                break
+            F8, _m = cv2.findFundamentalMat(a[inl], b[inl], cv2.FM_8POINT)
+            if F8 is None or F8.shape != (3, 3):
+                break
+            inl = _epipolar_distance_px(F8, a, b) <= threshold_px
+        keep[others[sel][~inl]] = False
+        n_tested += int(sel.sum())
+        n_pairs += 1
+    n_ok = np.bincount(tie.obs_track[keep], minlength=tie.n_tracks)
+    track_ok = n_ok >= min_images
+    keep &= track_ok[tie.obs_track]
+    new_index = np.cumsum(track_ok) - 1
+    rays = np.bincount(new_index[tie.obs_track[keep]], minlength=int(track_ok.sum()))
+    stats = dict(tie.stats, n_tracks=int(track_ok.sum()), n_observations=int(keep.sum()),
+                 n_epipolar_tested=n_tested, n_epipolar_pairs=n_pairs,
+                 n_epipolar_rejected=int(m - keep.sum()), epipolar_threshold_px=float(threshold_px),
+                 rays_histogram={int(r): int(n) for r, n in zip(*np.unique(rays, return_counts=True))},
+                 fraction_3_or_more_rays=float(np.mean(rays >= 3)) if rays.size else 0.0)
+    return TiePoints(obs_track=new_index[tie.obs_track[keep]], obs_image=tie.obs_image[keep],
+                     colrow_px=tie.colrow_px[keep], xy_film_mm=tie.xy_film_mm[keep], sigma_px=tie.sigma_px[keep],
+                     sigma_mm=tie.sigma_mm[keep], correlation=tie.correlation[keep],
+                     is_reference=tie.is_reference[keep], n_tracks=int(track_ok.sum()), stats=stats)
+
+
+def _epipolar_distance_px(F: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Larger of the distances (k,) of b from the epipolar line F a and of a from F^T b (same units as a, b)."""
+    ha, hb = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
+    la, lb = ha @ F.T, hb @ F  # lines in b, lines in a
+    e = np.abs(np.sum(hb * la, axis=1))
+    return np.maximum(e / np.maximum(np.hypot(la[:, 0], la[:, 1]), 1e-18),
+                      e / np.maximum(np.hypot(lb[:, 0], lb[:, 1]), 1e-18))

@@ -11,6 +11,10 @@ check points 351 and 410 whose rays are tie observations, no POS) plus the pipel
 DBAT's published check-point RMS with its own tie points, 0.421 m (RMS of the two 3-D differences).
 Only two check points decide it, so it is a coarse figure: their 3-D differences move by ~0.1 m with the
 set of tie points (see the printed figures); the other assertions are properties of the tie points.
+A second SXB test adds tracks.verify_tie_points (not yet chained by the stage): LSM observations off their
+pair's epipolar geometry, re-fitted at full resolution, are dropped before the adjustment; asserted is
+that the snooping then finds far fewer blunders (the pair matching's RANSAC works at the features'
+level, 1.5 level px = 6 scan px, so a point that LSM moved onto a look-alike is not caught there).
 
 The JPEGs are heavily compressed (~0.07 bit/px) and blurred well beyond one pixel, so LSM uses a larger
 window (half size 16 px) and a looser convergence tolerance (0.02 px) than the stage's film defaults; the
@@ -46,7 +50,7 @@ from matching.lsm import LsmOptions, reference_patches, refine_points
 from matching.matchers import MatchOptions, match_pair
 from matching.pairs import PairOptions, select_pairs
 from matching.thinning import ThinningOptions
-from matching.tracks import assemble_tracks, build_tracks, collect_tie_points, plan_refinement
+from matching.tracks import assemble_tracks, build_tracks, collect_tie_points, plan_refinement, verify_tie_points
 from test_dbat_sxb import CHECK_IDS, FOCAL_MM, PIXEL_MM, PP_CORNER_MM, SENSOR_PX, _film_from_pixel, _table
 
 pytestmark = pytest.mark.shared_data
@@ -159,11 +163,8 @@ def test_sxb_tie_points_cover_every_image_with_multi_ray_points(sxb_tie_points):
     assert np.median(tie.sigma_px[~tie.is_reference]) < 0.3  # LSM's own (optimistic) precision
 
 
-@pytest.fixture(scope="module")
-def sxb_adjusted(sxb_tie_points):
-    """The SXB block with our tie points adjusted with DBAT's set-up, plain and with data snooping."""
-    s = sxb_tie_points
-    tie = s["tie"]
+def _adjust_sxb(s: dict, tie, label: str) -> dict:
+    """The SXB block with these tie points adjusted with DBAT's set-up, plain and with data snooping."""
     t0 = time.perf_counter()
     block, is_tie = _sxb_block(s["cam"], tie.obs_image, tie.obs_track, tie.colrow_px, 1.0)
     base = dict(angle_convention="omega_phi_kappa", check_rays="tie", pos_mode="none")
@@ -174,13 +175,19 @@ def sxb_adjusted(sxb_tie_points):
     v_px = res.v_image_mm[used] / PIXEL_MM
     sigma0_tie_px = float(np.sqrt(np.mean(v_px**2)))  # per coordinate
     rms = _rms3(res.check_delta_m)
-    print(f"\nSXB adjustment: {tie.n_tracks} tie points, {int(is_tie.sum())} rays, {int((is_tie & ~used).sum())} "
+    print(f"\nSXB adjustment, {label}: {tie.n_tracks} tie points, {int(is_tie.sum())} rays, {int((is_tie & ~used).sum())} "
           f"rejected by snooping; sigma0 {res.sigma0:.3f} (plain LS {plain.sigma0:.3f}); tie-point sigma0 "
           f"{sigma0_tie_px:.2f} px per coordinate, median |v| {np.median(np.linalg.norm(v_px, axis=1)):.2f} px; "
           "check deltas " + ", ".join(f"{p}: {np.round(d, 3).tolist()}" for p, d in zip(res.check_ids, res.check_delta_m))
           + f"; check RMS {rms:.3f} m (plain LS {_rms3(plain.check_delta_m):.3f} m, DBAT {DBAT_CHECK_RMS_M} m); "
           f"{seconds:.1f} s (+ {s['seconds']:.1f} s matching)")
     return dict(res=res, plain=plain, is_tie=is_tie, used=used, sigma0_tie_px=sigma0_tie_px, rms=rms)
+
+
+@pytest.fixture(scope="module")
+def sxb_adjusted(sxb_tie_points):
+    """The adjustment with the tie points of the matching stage's chain of functions."""
+    return _adjust_sxb(sxb_tie_points, sxb_tie_points["tie"], "stage chain")
 
 
 def test_sxb_adjustment_with_our_tie_points_fits(sxb_adjusted):
@@ -190,6 +197,22 @@ def test_sxb_adjustment_with_our_tie_points_fits(sxb_adjusted):
     assert (a["is_tie"] & ~a["used"]).sum() < 0.1 * a["is_tie"].sum()  # snooping removes blunders, not the points
     assert a["sigma0_tie_px"] < 1.5
     assert res.sigma0 < 1.2  # the marks (0.5 px) and our tie points (1 px, as DBAT's SmartPoints) fit their priors
+
+
+def test_sxb_epipolar_verification_removes_blunders_before_the_adjustment(sxb_tie_points, sxb_adjusted):
+    """tracks.verify_tie_points (2 px, full resolution) drops LSM observations off the pair geometry: the data
+    snooping then finds far fewer blunders and the tie points fit better; few observations are lost."""
+    tie = sxb_tie_points["tie"]
+    ver = verify_tie_points(tie, threshold_px=2.0)
+    a = _adjust_sxb(sxb_tie_points, ver, "after verify_tie_points (2 px)")
+    b = sxb_adjusted
+    n_rej = lambda r: int((r["is_tie"] & ~r["used"]).sum())  # noqa: E731
+    print(f"epipolar verification: {ver.stats['n_epipolar_rejected']} of {len(tie.obs_track)} observations dropped "
+          f"in {ver.stats['n_epipolar_pairs']} pairs; snooping rejections {n_rej(b)} -> {n_rej(a)}")
+    assert ver.stats["n_epipolar_rejected"] < 0.15 * len(tie.obs_track)
+    assert n_rej(a) < 0.6 * n_rej(b)
+    assert a["sigma0_tie_px"] < b["sigma0_tie_px"]
+    assert (np.bincount(ver.obs_image, minlength=len(sxb_tie_points["files"])) >= 50).all()
 
 
 @pytest.mark.xfail(strict=True, reason="measured check RMS 0.427 m (351: dZ -0.50 m) with our tie points vs DBAT's "

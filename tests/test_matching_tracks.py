@@ -183,3 +183,39 @@ def test_plan_and_collect_tie_points():
     ref_sigma = tie.sigma_px[tie.is_reference]
     assert ref_sigma[0] == pytest.approx(0.02)  # median of 0.02 and 0.02 (images 0 and 2)
     np.testing.assert_allclose(tie.sigma_mm, tie.sigma_px * 0.1)
+
+
+def test_verify_tie_points_drops_observations_off_the_epipolar_geometry():
+    """Three views of random relief (0.3 px noise); a tenth of the image-1 observations slid 8 px across their
+    epipolar lines (baseline along x: lines are rows) are dropped, the rest kept, one-ray tracks removed."""
+    from matching.tracks import TiePoints, verify_tie_points
+
+    rng = np.random.default_rng(3)
+    n = 200
+    X = np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-50, 50, n), rng.uniform(90, 110, n)])
+
+    def view(shift):
+        q = X - shift
+        return 1000.0 * q[:, :2] / q[:, 2:3] + 500.0 + rng.normal(0, 0.3, (n, 2))
+
+    obs = [view(np.zeros(3)), view(np.array([20.0, 0, 0])), view(np.array([0, 20.0, 0]))]
+    bad = rng.choice(n, n // 10, replace=False)
+    obs[1][bad, 1] += 8.0
+    colrow = np.stack(obs, axis=1).reshape(-1, 2)  # by track, then image 0 (reference), 1, 2
+    track = np.repeat(np.arange(n), 3)
+    image = np.tile([0, 1, 2], n)
+    keep = ~(np.isin(track, bad[:5]) & (image == 2))  # five slid tracks have no image-2 observation
+    m = int(keep.sum())
+    tie = TiePoints(obs_track=track[keep], obs_image=image[keep], colrow_px=colrow[keep], xy_film_mm=colrow[keep] * 0.01,
+                    sigma_px=np.full(m, 0.1), sigma_mm=np.full(m, 0.001), correlation=np.ones(m),
+                    is_reference=image[keep] == 0, n_tracks=n, stats={})
+    out = verify_tie_points(tie, threshold_px=1.5)
+    assert out.stats["n_epipolar_pairs"] == 2
+    # the slid observations are gone, and the five tracks left with their reference alone
+    assert out.n_tracks == n - 5 and out.is_reference.sum() == out.n_tracks
+    assert int(np.sum(out.obs_image == 1)) == n - len(bad)
+    assert int(np.sum(out.obs_image == 2)) >= 0.99 * (n - 5)  # 0.3 px noise: the good ones stay
+    assert out.stats["n_epipolar_rejected"] == m - len(out.obs_track)
+    np.testing.assert_array_equal(np.unique(out.obs_track), np.arange(out.n_tracks))
+    with pytest.raises(TrackError):
+        verify_tie_points(tie, threshold_px=0.0)
