@@ -92,15 +92,13 @@ def epipolar_geometry(model: StereoModel, left: OrientedImage, right: OrientedIm
     return EpipolarGeometry(model, f, float(pixel_mm), float(x_lo), float(x_lo - p_bar), float(y_hi), width, height)
 
 
-def epipolar_maps(geom: EpipolarGeometry, image: OrientedImage, side: str, row0: int, height: int
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scan (col, row) float32 maps and validity of normalised rows row0..row0+height of one side."""
-    if side not in ("left", "right"):
-        raise OrthoError(f"side must be 'left' or 'right', got {side!r}")
+def _exact_maps(geom: EpipolarGeometry, image: OrientedImage, side: str, cols: np.ndarray, rows: np.ndarray
+                ) -> np.ndarray:
+    """(film x, film y, scan col, scan row, c_z) (len(rows), len(cols), 5) of normalised pixels, collinearity."""
     x0 = geom.x0_left_mm if side == "left" else geom.x0_right_mm
     R_cam = geom.model.R_left if side == "left" else geom.model.R_right
-    xn = (x0 + geom.pixel_mm * np.arange(geom.width))[None, :]
-    yn = (geom.y0_mm - geom.pixel_mm * np.arange(row0, row0 + height))[:, None]
+    xn = (x0 + geom.pixel_mm * np.asarray(cols, float))[None, :]
+    yn = (geom.y0_mm - geom.pixel_mm * np.asarray(rows, float))[:, None]
     # ray in the normal frame -> camera frame: c = R_cam^T R_normal (x_n, y_n, -f)
     M = (R_cam.T @ geom.model.R_normal).astype(np.float64)
     f = geom.focal_mm
@@ -110,13 +108,37 @@ def epipolar_maps(geom: EpipolarGeometry, image: OrientedImage, side: str, row0:
     cam = image.camera
     ideal = np.stack([-cam.focal_mm * cx / cz, -cam.focal_mm * cy / cz], axis=-1)
     film = np.asarray(cam.pp_mm) + ideal + distortion_mm(ideal, cam.radial_k, cam.decentering_p)
+    cr = image.pf.pixel_from_film(film.reshape(-1, 2)).reshape(film.shape)
+    return np.concatenate([film, cr, cz[..., None]], axis=-1)
+
+
+def epipolar_maps(geom: EpipolarGeometry, image: OrientedImage, side: str, row0: int, height: int,
+                  lattice_px: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scan (col, row) float32 maps and validity of normalised rows row0..row0+height of one side.
+
+    The collinearity maps are exact on a lattice every ``lattice_px`` normalised pixels (and on the last
+    row and column) and bilinear between (a smooth map: a few thousandths of a scan pixel for film-camera
+    distortion; 1 = exact everywhere)."""
+    if side not in ("left", "right"):
+        raise OrthoError(f"side must be 'left' or 'right', got {side!r}")
+    if lattice_px <= 1:
+        m = _exact_maps(geom, image, side, np.arange(geom.width), np.arange(row0, row0 + height))
+    else:
+        # lattice node j at pixel (j + 0.5) L - 0.5 - L, so that cv2.resize's bilinear upsampling by L puts
+        # the nodes where they belong; one node of margin on each side (no clamping at the edges)
+        L = int(lattice_px)
+        nc, nr = -(-geom.width // L) + 2, -(-height // L) + 2
+        ex = _exact_maps(geom, image, side, (np.arange(nc) - 0.5) * L - 0.5, row0 + (np.arange(nr) - 0.5) * L - 0.5)
+        ex = ex.astype(np.float32)
+        m = np.stack([cv2.resize(ex[..., k], (nc * L, nr * L), interpolation=cv2.INTER_LINEAR)
+                      [L:L + height, L:L + geom.width] for k in range(5)], axis=-1)
+    film_x, film_y, col, row, cz = (m[..., k] for k in range(5))
     valid = cz < 0
     if image.film_bounds_mm is not None:
         a, b, c, d = image.film_bounds_mm
-        valid &= (film[..., 0] >= a) & (film[..., 0] <= c) & (film[..., 1] >= b) & (film[..., 1] <= d)
-    cr = image.pf.pixel_from_film(film.reshape(-1, 2)).reshape(film.shape)
+        valid &= (film_x >= a) & (film_x <= c) & (film_y >= b) & (film_y <= d)
     w, h = image.size_px
-    col, row = cr[..., 0].astype(np.float32), cr[..., 1].astype(np.float32)
+    col, row = col.astype(np.float32), row.astype(np.float32)
     valid &= (col >= -0.5) & (col <= w - 0.5) & (row >= -0.5) & (row <= h - 0.5)
     return col, row, valid
 

@@ -243,11 +243,10 @@ def median_fuse(stacks: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     if not stacks:
         raise GridError("nothing to fuse: no model produced heights")
     a = np.stack([np.asarray(s, np.float32) for s in stacks])
-    count = np.isfinite(a).sum(axis=0).astype(np.uint16)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(a, axis=0).astype(np.float32)
-    return med, count
+    count = np.isfinite(a).sum(axis=0)
+    # sorted along the models, NaN last: the median of n values is the mean of entries (n-1)//2 and n//2
+    a.sort(axis=0)
+    lo = np.take_along_axis(a, np.maximum((count - 1) // 2, 0)[None], axis=0)[0]
+    hi = np.where(count % 2 == 1, lo, np.take_along_axis(a, np.minimum(count // 2, len(a) - 1)[None], axis=0)[0])
+    med = np.where(count > 0, 0.5 * (lo + hi), np.nan).astype(np.float32)
+    return med, count.astype(np.uint16)

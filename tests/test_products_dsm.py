@@ -224,3 +224,30 @@ def test_orthophoto_conf_checks_its_options():
                 dict(dense_max_sigma_px=0.0), dict(surface="dem")):
         with pytest.raises(ValueError):
             OrthophotoConf(**bad).validate()
+
+
+def test_lattice_maps_equal_the_exact_collinearity_maps(small_sim):
+    """epipolar_maps interpolates the collinearity maps between lattice nodes: a few thousandths of a pixel
+    from the exact maps (distortion of the simulated film camera included), the same validity."""
+    from adjustment.stereo import model_pairs, strips_from_pos
+    from orthophoto.epipolar import epipolar_geometry, epipolar_maps
+    from orthophoto.rectify import OrientedImage
+
+    b, t = small_sim.block, small_sim.truth
+    R = rotation_from_angles(*t.angles_rad.T)
+    pix = 0.05  # mm: a 4600 px scan of the 230 mm format
+    n = int(b.camera.format_mm[0] / pix)
+    affine = np.array([[pix, 0.0, -0.5 * (n - 1) * pix], [0.0, -pix, 0.5 * (n - 1) * pix]])
+    ims = [OrientedImage(name=i, read_window=lambda *a: None, size_px=(n, n), pixel_film=affine, camera=b.camera,
+                         center_m=t.centers_m[k], R=R[k], film_bounds_mm=(-110.0, -110.0, 110.0, 110.0))
+           for k, i in enumerate(b.image_ids)]
+    left, right = model_pairs(strips_from_pos(b))[0]
+    g = epipolar_geometry(make_model(left, right, t.centers_m, R, b.image_ids), ims[left], ims[right],
+                          float(np.mean(t.points_m[:, 2])), max_pixels=2_000_000)
+    for side, im in (("left", ims[left]), ("right", ims[right])):
+        for r0, h in ((0, 100), (g.height - 77, 77)):
+            c1, r1, v1 = epipolar_maps(g, im, side, r0, h, lattice_px=1)
+            c2, r2, v2 = epipolar_maps(g, im, side, r0, h)
+            assert v1.any() and (v1 != v2).mean() < 1e-3
+            both = v1 & v2
+            assert np.abs(c1 - c2)[both].max() < 0.01 and np.abs(r1 - r2)[both].max() < 0.01
