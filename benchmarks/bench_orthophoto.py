@@ -2,7 +2,7 @@
 
 Inputs: the NGI aerial frames, orientations and DEM of ../shared/data/orthority-ngi-odm. Both tools
 orthorectify every frame onto the same output grid (orthority's own choice at the given resolution), each in
-a subprocess of its own so that the peak resident memory (ru_maxrss) is the tool's alone; runs alternate
+a subprocess of its own so that the peak resident memory (VmHWM) is the tool's alone; runs alternate
 between the tools and repeat. orthority runs in the gitignored venv .venv-orthority (``python -m venv
 .venv-orthority && .venv-orthority/bin/pip install orthority``); it is a reference only, never a dependency
 of filmtri.
@@ -55,9 +55,10 @@ for im in spec["images"]:
         driver=spec["driver"], creation_options=spec["creation_options"])
     out.append(time.perf_counter() - t0)
 ru = resource.getrusage(resource.RUSAGE_SELF)
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")]
 print(json.dumps({"seconds": out, "total_seconds": time.perf_counter() - t_all,
                   "cpu_seconds": ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime,
-                  "maxrss_mb": ru.ru_maxrss / 1024}))
+                  "maxrss_mb": int(hwm[0].split()[1]) / 1024 if hwm else ru.ru_maxrss / 1024}))
 """
 
 
@@ -167,7 +168,19 @@ def _filmtri_worker(spec_path: str) -> None:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"total_seconds": time.perf_counter() - t0,
                       "cpu_seconds": ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime,
-                      "maxrss_mb": ru.ru_maxrss / 1024, "outputs": [str(p) for p in paths]}))
+                      "maxrss_mb": peak_rss_mb(), "outputs": [str(p) for p in paths]}))
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process (MB): VmHWM, which starts afresh at exec (ru_maxrss keeps the
+    high-water mark of the parent that spawned the process, so a large parent would show in it)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def grids_of(paths) -> list:
@@ -255,7 +268,8 @@ def main() -> None:
     gsd = 5.64  # the frames' ground pixel (m), as orthority's auto resolution finds it
     print(f"same inputs, grids and settings (cubic image, bilinear DEM, 512 tiles, average overviews, nodata 0); "
           f"{REPEATS} runs per tool, alternating; wall = the tool's own timer (best and median), proc = the whole "
-          "subprocess (start-up and imports too), CPU = user + system s (best); peak = max RSS of the process")
+          "subprocess (start-up and imports too), CPU = user + system s (best); peak = the process's peak RSS "
+          "(VmHWM, max of the runs)")
     print(f"{'tool':>24} {'MP':>6} {'wall s':>7} {'median':>7} {'MP/s':>6} {'proc s':>7} {'CPU s':>6} "
           f"{'MP/CPU s':>8} {'peak MB':>7}")
     verdicts = []
