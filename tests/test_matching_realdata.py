@@ -25,7 +25,9 @@ relief, trees and cars are worse.
 ODM Toledo (../shared/data/odm-toledo-dji, 16 DJI drone frames, 2400 x 1800 px, UTM positions from EXIF in
 cameras_32617.txt): pairs from the positions alone (pairs.select_pairs: spatial, the 6 nearest centres), SIFT
 on level 1, matching, tracks; the criterion is that the image graph whose edges are pairs sharing >= 20
-verified matches is ONE connected component.
+verified matches is ONE connected component. A cheap relative check follows: COLMAP's incremental mapper
+(pycolmap) on our matches registers all 16 frames in one model, whose camera centres fit the EXIF GNSS
+positions after a 3-D similarity to a horizontal RMS below 3 m (consumer GNSS; the EXIF height is relative).
 Both tests skip without ../shared/data. Each runs in well under 90 s on one core (printed).
 """
 
@@ -111,11 +113,8 @@ def sxb_tie_points():
     cam, M = _sxb_camera()
     mask = FilmMask.from_camera(cam, margin_mm=0.3, fiducial_radius_mm=0.0)  # digital frame: no fiducials
     fopt = FeatureOptions(level=2, tile_px=1024, max_features=5000, contrast_threshold=0.02, threads=1)
-    feats = []
-    for f in files:
-        img = _grey(f)
-        feats.append(extract_features(array_reader(img), img.shape, M, mask, fopt, f.name))
-        del img
+    imgs = [_grey(f) for f in files]  # 115 MB each, read once for the features and both LSM passes
+    feats = [extract_features(array_reader(img), img.shape, M, mask, fopt, f.name) for f, img in zip(files, imgs)]
     pairs = select_pairs(len(files), image_ids=[f.name for f in files])
     assert pairs.method == "exhaustive"
     matches = [match_pair(feats[a], feats[b], MatchOptions(), None, int(a), int(b)) for a, b in pairs.pairs]
@@ -123,15 +122,14 @@ def sxb_tie_points():
     plan = plan_refinement(tracks, feats)
     lopt = LsmOptions(half_window_px=16, max_iterations=50, tolerance_px=0.02, max_shift_px=8.0)
     patches, refined = {}, {}
-    for i, f in enumerate(files):
+    for i, img in enumerate(imgs):
         ks, at = plan.reference_positions(i)
-        patches.update({int(k): p for k, p in zip(ks, reference_patches(array_reader(_grey(f)), at, lopt))})
-    for i, f in enumerate(files):
-        img = _grey(f)
+        patches.update({int(k): p for k, p in zip(ks, reference_patches(array_reader(img), at, lopt))})
+    for i, img in enumerate(imgs):
         jobs = plan.search_jobs(i, patches)
         refined[i] = (jobs, refine_points(array_reader(img), jobs.ref_patches, jobs.colrow_init_px, jobs.affine_init,
                                           lopt, shape_px=img.shape))
-        del img
+    del imgs
     tie = collect_tie_points(plan, refined, [M] * len(files), max_sigma_px=0.5)
     seconds = time.perf_counter() - t0
     return dict(cam=cam, files=files, feats=feats, pairs=pairs, matches=matches, tracks=tracks, tie=tie,
@@ -175,10 +173,11 @@ def _adjust_sxb(s: dict, tie, label: str) -> dict:
     v_px = res.v_image_mm[used] / PIXEL_MM
     sigma0_tie_px = float(np.sqrt(np.mean(v_px**2)))  # per coordinate
     rms = _rms3(res.check_delta_m)
-    print(f"\nSXB adjustment, {label}: {tie.n_tracks} tie points, {int(is_tie.sum())} rays, {int((is_tie & ~used).sum())} "
-          f"rejected by snooping; sigma0 {res.sigma0:.3f} (plain LS {plain.sigma0:.3f}); tie-point sigma0 "
+    print(f"\nSXB adjustment, {label}: {tie.n_tracks} tie points, {int(is_tie.sum())} rays, "
+          f"{int((is_tie & ~used).sum())} rejected by snooping; sigma0 {res.sigma0:.3f} (plain LS {plain.sigma0:.3f}); tie-point sigma0 "
           f"{sigma0_tie_px:.2f} px per coordinate, median |v| {np.median(np.linalg.norm(v_px, axis=1)):.2f} px; "
-          "check deltas " + ", ".join(f"{p}: {np.round(d, 3).tolist()}" for p, d in zip(res.check_ids, res.check_delta_m))
+          "check deltas " + ", ".join(f"{p}: {np.round(d, 3).tolist()}"
+                                      for p, d in zip(res.check_ids, res.check_delta_m))
           + f"; check RMS {rms:.3f} m (plain LS {_rms3(plain.check_delta_m):.3f} m, DBAT {DBAT_CHECK_RMS_M} m); "
           f"{seconds:.1f} s (+ {s['seconds']:.1f} s matching)")
     return dict(res=res, plain=plain, is_tie=is_tie, used=used, sigma0_tie_px=sigma0_tie_px, rms=rms)
@@ -238,7 +237,25 @@ def _toledo_positions(folder, names: list[str]) -> np.ndarray:
     return np.array([[*rows[n], 0.0] for n in names])
 
 
-def test_toledo_drone_frames_form_one_connected_block():
+def _exif_altitude_m(path) -> float:
+    """EXIF GPSAltitude (m; for these frames probably above the take-off point)."""
+    from PIL import Image
+
+    return float(Image.open(path).getexif().get_ifd(0x8825)[6])
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """dst - (s R src + t) after the least-squares 3-D similarity (Umeyama 1991) of points (n, 3)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(b.T @ a / len(a))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    scale = np.trace(np.diag(S) @ D) / np.mean(np.sum(a**2, axis=1))
+    return dst - (scale * src @ R.T + (md - scale * R @ ms))
+
+
+def test_toledo_drone_frames_form_one_connected_block(tmp_path):
     folder = shared_data("odm-toledo-dji")
     files = sorted((folder / "images").glob("DJI_*.JPG"))
     assert len(files) == 16
@@ -274,3 +291,34 @@ def test_toledo_drone_frames_form_one_connected_block():
     assert n_comp == 1, [[files[i].name for i in np.flatnonzero(comp == c)] for c in range(n_comp)]
     assert (per_image >= MIN_PAIR_MATCHES).all()
     assert np.mean(tracks.n_images >= 3) > 0.2  # three overlapping passes: many points in 3+ frames
+
+    # relative check: COLMAP's incremental mapper on our matches (nominal focal fixed: 16 one-image cameras
+    # with free focals collapse), its camera centres against the EXIF GNSS positions after a similarity
+    import pycolmap
+
+    from pipeline.colmap_db import write_colmap_database
+
+    t1 = time.perf_counter()
+    write_colmap_database(tmp_path / "toledo.db", [f.name for f in files], [(1800, 2400)] * n,
+                          [f.colrow_px for f in feats], matches, focal_px=cam.focal_mm / pitch_mm)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = 1
+    opts.extract_colors = False
+    opts.multiple_models = False
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_extra_params = False
+    models = pycolmap.incremental_mapping(str(tmp_path / "toledo.db"), str(folder / "images"), str(tmp_path / "sfm"),
+                                          options=opts)
+    rec = max(models.values(), key=lambda r: r.num_reg_images())
+    index = {f.name: k for k, f in enumerate(files)}
+    reg = [index[im.name] for im in rec.images.values()]
+    centres = np.array([im.projection_center() for im in rec.images.values()])
+    gnss = np.column_stack([C[reg, :2], [_exif_altitude_m(files[k]) for k in reg]])
+    d = _similarity(centres, gnss)
+    rms = np.sqrt(np.mean(d**2, axis=0))
+    print(f"COLMAP on our matches: {rec.num_reg_images()} of {n} images registered, {rec.num_points3D()} points, "
+          f"mean reprojection error {rec.compute_mean_reprojection_error():.2f} px; centres vs EXIF GNSS after a "
+          f"similarity: RMS E/N/h {np.round(rms, 2).tolist()} m; {time.perf_counter() - t1:.1f} s")
+    assert rec.num_reg_images() == n
+    assert rec.compute_mean_reprojection_error() < 2.0  # features on level 1 (2 px), lens distortion unmodelled
+    assert np.hypot(rms[0], rms[1]) < 3.0  # consumer GNSS of a few metres (measured ~1.5 m)

@@ -206,7 +206,8 @@ def test_verify_tie_points_drops_observations_off_the_epipolar_geometry():
     image = np.tile([0, 1, 2], n)
     keep = ~(np.isin(track, bad[:5]) & (image == 2))  # five slid tracks have no image-2 observation
     m = int(keep.sum())
-    tie = TiePoints(obs_track=track[keep], obs_image=image[keep], colrow_px=colrow[keep], xy_film_mm=colrow[keep] * 0.01,
+    tie = TiePoints(obs_track=track[keep], obs_image=image[keep], colrow_px=colrow[keep],
+                    xy_film_mm=colrow[keep] * 0.01,
                     sigma_px=np.full(m, 0.1), sigma_mm=np.full(m, 0.001), correlation=np.ones(m),
                     is_reference=image[keep] == 0, n_tracks=n, stats={})
     out = verify_tie_points(tie, threshold_px=1.5)
