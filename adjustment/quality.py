@@ -619,6 +619,9 @@ class _QC:
                 nm[used] = np.array([f"image {s:g}um" for s in sig[used]], dtype=object)
             else:
                 nm[used] = "image"
+            if o.vce_image_control:
+                ctrl = used & self.control_ray
+                nm[ctrl] = nm[ctrl] + " control"
             nm[used] = nm[used] + strip_suffix(oi[used])
             assign(R, nm)
         for g in ("gnss", "imu"):

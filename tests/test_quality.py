@@ -277,8 +277,10 @@ def test_variance_components_recover_the_simulated_sigmas_from_weights_wrong_by_
     res = adjust_with_quality(wrong, AdjustmentOptions(control_plan="all", lever_arm_m=tuple(t.lever_arm_m)))
     q = res.quality
     vc = {v["group"]: v for v in q.variance_components}
-    assert set(vc) == {"image", "gnss", "imu", "gcp"} and all(v["estimated"] for v in vc.values())
-    truth = {"image": prm.image_sigma_um, "gnss": prm.gnss_sigma_m, "imu": prm.imu_sigma_deg}
+    # (the rays of the control points are a component of their own: by hand in a real block, simulated alike)
+    assert set(vc) == {"image", "image control", "gnss", "imu", "gcp"} and all(v["estimated"] for v in vc.values())
+    truth = {"image": prm.image_sigma_um, "image control": prm.image_sigma_um, "gnss": prm.gnss_sigma_m,
+             "imu": prm.imu_sigma_deg}
     for name, s_true in truth.items():
         ratio = vc[name]["sigma_estimated"] / s_true
         assert abs(ratio - 1) < 0.10 and abs(ratio - 1) < 3 * vc[name]["relative_precision"], (name, vc[name])

@@ -64,7 +64,7 @@ def test_stage_writes_the_rejections_reliability_and_variance_components(tmp_pat
     s = json.loads((out / "summary.json").read_text())
     q = s["quality"]
     assert q["groups"]["image"]["n_rejected"] >= 1 and q["groups"]["gnss"]["n_rejected"] == 1
-    assert {v["group"] for v in q["variance_components"]} == {"image", "gnss", "imu", "gcp"}
+    assert {v["group"] for v in q["variance_components"]} == {"image", "image control", "gnss", "imu", "gcp"}
     assert "inner_orientation" in q["fiducials"]
     assert abs(q["redundancy_sum"] - s["redundancy"]) < 1e-6
     for key in ("sigma0_um", "check_rmse_xy_m", "parameters", "observations"):  # the stage's own keys stay
