@@ -115,9 +115,11 @@ def sxb_tie_points():
     fopt = FeatureOptions(level=2, tile_px=1024, max_features=5000, contrast_threshold=0.02, threads=1)
     imgs = [_grey(f) for f in files]  # 115 MB each, read once for the features and both LSM passes
     feats = [extract_features(array_reader(img), img.shape, M, mask, fopt, f.name) for f, img in zip(files, imgs)]
+    steps = {"features": time.perf_counter() - t0}
     pairs = select_pairs(len(files), image_ids=[f.name for f in files])
     assert pairs.method == "exhaustive"
     matches = [match_pair(feats[a], feats[b], MatchOptions(), None, int(a), int(b)) for a, b in pairs.pairs]
+    steps["matching"] = time.perf_counter() - t0 - sum(steps.values())
     tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=(8, 8), per_region=6))
     plan = plan_refinement(tracks, feats)
     lopt = LsmOptions(half_window_px=16, max_iterations=50, tolerance_px=0.02, max_shift_px=8.0)
@@ -132,8 +134,9 @@ def sxb_tie_points():
     del imgs
     tie = collect_tie_points(plan, refined, [M] * len(files), max_sigma_px=0.5)
     seconds = time.perf_counter() - t0
+    steps["tracks + lsm"] = seconds - sum(steps.values())
     return dict(cam=cam, files=files, feats=feats, pairs=pairs, matches=matches, tracks=tracks, tie=tie,
-                seconds=seconds)
+                seconds=seconds, steps=steps)
 
 
 def _rms3(delta_m: np.ndarray) -> float:
@@ -150,7 +153,7 @@ def test_sxb_tie_points_cover_every_image_with_multi_ray_points(sxb_tie_points):
     print(f"\nSXB: {tie.n_tracks} tie points, {len(tie.obs_track)} rays, per image {per_image.tolist()}, rays "
           f"histogram {tie.stats['rays_histogram']}, pair inliers {[len(m) for m in s['matches']]}, LSM rejected "
           f"{tie.stats['n_lsm_rejected']}, median LSM sigma {tie.stats['median_sigma_px']:.2f} px, "
-          f"{s['seconds']:.1f} s")
+          f"{s['seconds']:.1f} s (" + ", ".join(f"{k} {v:.1f} s" for k, v in s["steps"].items()) + ")")
     assert (per_image >= 50).all(), per_image
     # the three strip images overlap ~60 %, the two cross-strip images less: most points are seen 3+ times
     assert np.mean(rays >= 3) > 0.6
@@ -171,11 +174,13 @@ def _adjust_sxb(s: dict, tie, label: str) -> dict:
     seconds = time.perf_counter() - t0
     used = is_tie & (res.quality.groups["image"].status == "used")
     v_px = res.v_image_mm[used] / PIXEL_MM
-    sigma0_tie_px = float(np.sqrt(np.mean(v_px**2)))  # per coordinate
+    # a-posteriori sigma of the tie-point coordinates: sum v^2 over their share of the redundancy
+    sigma0_tie_px = float(np.sqrt(np.sum(v_px**2) / np.sum(res.quality.groups["image"].redundancy[used])))
     rms = _rms3(res.check_delta_m)
     print(f"\nSXB adjustment, {label}: {tie.n_tracks} tie points, {int(is_tie.sum())} rays, "
-          f"{int((is_tie & ~used).sum())} rejected by snooping; sigma0 {res.sigma0:.3f} (plain LS {plain.sigma0:.3f}); tie-point sigma0 "
-          f"{sigma0_tie_px:.2f} px per coordinate, median |v| {np.median(np.linalg.norm(v_px, axis=1)):.2f} px; "
+          f"{int((is_tie & ~used).sum())} rejected by snooping; sigma0 {res.sigma0:.3f} (plain LS "
+          f"{plain.sigma0:.3f}); tie-point sigma0 {sigma0_tie_px:.2f} px per coordinate, median |v| "
+          f"{np.median(np.linalg.norm(v_px, axis=1)):.2f} px; "
           "check deltas " + ", ".join(f"{p}: {np.round(d, 3).tolist()}"
                                       for p, d in zip(res.check_ids, res.check_delta_m))
           + f"; check RMS {rms:.3f} m (plain LS {_rms3(plain.check_delta_m):.3f} m, DBAT {DBAT_CHECK_RMS_M} m); "
