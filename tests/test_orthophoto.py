@@ -335,6 +335,44 @@ def test_callable_pixel_film_equals_affine_path():
     assert np.abs(a[0] - b[0]).max() < 0.01 and np.abs(a[1] - b[1]).max() < 0.01
 
 
+@pytest.mark.parametrize("translated", [False, True])
+def test_projective_maps_equal_the_collinearity_in_double_precision(translated):
+    """The ratio-of-linear-forms maps (affine pixel<->film, no distortion) against collinearity in float64;
+    the general path (film mm, then pixels; forced by a distortion too small to matter, k1 r^3 < 1e-20 mm)
+    agrees on validity. Tolerance: float32 rounding of 11,000-pixel coordinates, a sixth of the 1/32 pixel
+    to which cv2.remap quantises the maps anyway."""
+    from adjustment.camera import Camera, project
+
+    from orthophoto import GroundFrame
+
+    affine = np.array([[0.0201, 0.0003, -114.0], [0.0002, -0.0199, 116.0]])
+    kw = dict(name="t", read_window=lambda *a: None, size_px=(11400, 11600), pixel_film=affine,
+              center_m=np.array([1200.0, -800.0, 2300.0]), R=rotation_from_angles(0.04, -0.03, 2.1),
+              film_bounds_mm=(-105.0, -108.0, 110.0, 104.0))
+    cam = Camera(focal_mm=153.0, pp_mm=(0.012, -0.021))
+    fast = OrientedImage(camera=cam, **kw)
+    general = OrientedImage(camera=Camera(focal_mm=153.0, pp_mm=(0.012, -0.021), radial_k=(1e-30, 0.0, 0.0)),
+                            **kw)
+    grid = Grid.covering((-500, -2200, 2900, 600), 4.0)
+    x, y = np.broadcast_arrays(*grid.centres())
+    h = (150.0 + 60 * np.sin(x / 300.0) * np.cos(y / 410.0)).astype(np.float32)
+    h[100:120, 200:260] = np.nan  # a hole in the surface
+    off = np.array([300.0, -200.0, 10.0]) if translated else np.zeros(3)
+    frame = GroundFrame()
+    if translated:  # a ground frame that is not the identity takes the full-array branch
+        frame = GroundFrame(object_from_grid=lambda x, y, z: np.stack(np.broadcast_arrays(
+            np.asarray(x, float) - off[0], np.asarray(y, float) - off[1], np.asarray(z, float) - off[2]), axis=-1),
+            grid_from_object=lambda xyz: np.asarray(xyz, float) + off)
+    a = pixel_maps(fast, grid, h, frame)
+    b = pixel_maps(general, grid, h, frame)
+    xyz = np.stack([x.ravel(), y.ravel(), h.ravel().astype(float)], axis=-1) - off
+    cr = as_pixel_film(affine).pixel_from_film(project(xyz, kw["center_m"], kw["R"], cam)).reshape(x.shape + (2,))
+    assert (a[2] != b[2]).sum() <= 10 and a[2].sum() > 0.3 * a[2].size and not a[2][100:120, 200:260].any()
+    assert not a[2].all()  # the film bounds and the scan's edges cut the grid
+    v = a[2]
+    assert np.abs(a[0] - cr[..., 0])[v].max() < 5e-3 and np.abs(a[1] - cr[..., 1])[v].max() < 5e-3
+
+
 def test_grid_surface_and_fusion_helpers():
     g = Grid.covering((10.2, 20.0, 30.0, 41.0), 2.0)
     assert (g.x0_m, g.y0_m, g.width, g.height) == (10.0, 42.0, 10, 11)
