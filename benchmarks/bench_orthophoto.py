@@ -270,6 +270,10 @@ def main() -> None:
           f"{REPEATS} runs per tool, alternating; wall = the tool's own timer (best and median), proc = the whole "
           "subprocess (start-up and imports too), CPU = user + system s (best); peak = the process's peak RSS "
           "(VmHWM, max of the runs)")
+    print("orthority: its defaults (cubic image resampling, GDAL's threads on every CPU) except where they must equal "
+          "filmtri's: dem_interp=bilinear, lossless compression (deflate, or ZSTD level 1 through creation options "
+          "equal to its own COG profile) instead of JPEG, write_mask=False (nodata 0), the resolution, driver GTiff "
+          "(its default) and COG")
     print(f"{'tool':>24} {'MP':>6} {'wall s':>7} {'median':>7} {'MP/s':>6} {'proc s':>7} {'CPU s':>6} "
           f"{'MP/CPU s':>8} {'peak MB':>7}")
     verdicts = []
