@@ -166,10 +166,12 @@ def _finer(geom: EpipolarGeometry, k: int) -> EpipolarGeometry:
                    y0_mm=geom.y0_mm + h, width=geom.width * k, height=geom.height * k)
 
 
-def epipolar_image(geom: EpipolarGeometry, image: OrientedImage, side: str, interp: Interp | str = Interp.CUBIC,
-                   band_rows: int = 256, nodata: float = 0, oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """The normalised image (height, width[, bands]) of one side and its validity, resampled in row bands.
+def epipolar_bands(geom: EpipolarGeometry, image: OrientedImage, side: str, interp: Interp | str = Interp.CUBIC,
+                   band_rows: int = 256, nodata: float = 0, oversample: int = 1):
+    """(row0, band (h, width[, bands]), validity (h, width)) of the normalised image of one side, row band by
+    row band from the top; bands that see no part of the scan are left out (all nodata).
 
+    Memory: one band and its scan window, so a writer can stream a normalised image of any size.
     ``oversample`` k > 1 resamples k x k sub-pixels per normalised pixel and averages them (a box prefilter:
     normalised pixels coarser than the scan's are not aliased); a pixel is valid when all its sub-pixels are.
     """
@@ -179,7 +181,6 @@ def epipolar_image(geom: EpipolarGeometry, image: OrientedImage, side: str, inte
         raise OrthoError(f"oversample must be a positive integer, got {oversample!r}")
     fine = _finer(geom, k) if k > 1 else geom
     band_rows = max(band_rows // k, 1)
-    out, valid_all = None, np.zeros((geom.height, geom.width), bool)
     for r0 in range(0, geom.height, band_rows):
         hh = min(band_rows, geom.height - r0)
         col, row, valid = epipolar_maps(fine, image, side, r0 * k, hh * k)
@@ -195,10 +196,19 @@ def epipolar_image(geom: EpipolarGeometry, image: OrientedImage, side: str, inte
                 band = np.clip(np.rint(band), info.min, info.max)
             band = band.astype(dt)
             band[~valid] = nodata
+        yield r0, band, valid
+
+
+def epipolar_image(geom: EpipolarGeometry, image: OrientedImage, side: str, interp: Interp | str = Interp.CUBIC,
+                   band_rows: int = 256, nodata: float = 0, oversample: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The normalised image (height, width[, bands]) of one side and its validity, resampled in row bands
+    (epipolar_bands, whose ``oversample`` box-filters normalised pixels coarser than the scan's)."""
+    out, valid_all = None, np.zeros((geom.height, geom.width), bool)
+    for r0, band, valid in epipolar_bands(geom, image, side, interp, band_rows, nodata, oversample):
         if out is None:
             out = np.full((geom.height, geom.width) + band.shape[2:], nodata, band.dtype)
-        out[r0:r0 + hh] = band
-        valid_all[r0:r0 + hh] = valid
+        out[r0:r0 + band.shape[0]] = band
+        valid_all[r0:r0 + band.shape[0]] = valid
     if out is None:
         raise OrthoError(f"image {image.name}: its normalised image in model {geom.model.name} is empty")
     return out, valid_all
