@@ -106,35 +106,60 @@ def test_dense_dsm_within_twice_the_tie_point_height_sigma(sample_project):
         assert (a > 0).mean() > 0.8
 
 
-def test_tie_point_surface_is_written_as_the_dsm(sample_project, tmp_path):
-    """surface = "tie_points" (in a copy of the sample's work folder, upstream reused) writes dsm.tif too:
-    the surface the orthophotos use, with tie points per cell as its count."""
+def _orthophoto_in_a_copy(sample_project: Path, folder: Path, name: str, surface_lines: str) -> tuple[dict, Path]:
+    """Run the orthophoto stage alone with other [orthophoto] surface options, in a copy of the sample's
+    work folder (the upstream stages reused); returns its summary and the copy's orthophoto folder."""
     out = json.loads(_cli("--json", "run", str(sample_project)).stdout)
     work = Path(out["work_dir"])
-    copy = tmp_path / "work"
-    copy.mkdir()
+    copy = folder / "work"
+    copy.mkdir(parents=True)
     for item in work.iterdir():
         if item.name in ("orthophoto", "report"):
             continue
         (shutil.copytree if item.is_dir() else shutil.copy2)(item, copy / item.name)
-    text = sample_project.read_text()
-    text = "\n".join(f'work_dir = "{copy.as_posix()}"' if line.startswith("work_dir") else line
-                     for line in text.splitlines())
-    text = text.replace('surface = "dense"', 'surface = "tie_points"')
-    assert 'surface = "tie_points"' in text
-    proj = sample_project.with_name("project_tie_points.toml")
-    proj.write_text(text + "\n")
+    lines = []
+    for line in sample_project.read_text().splitlines():
+        if line.startswith("work_dir"):
+            line = f'work_dir = "{copy.as_posix()}"'
+        elif line.startswith("surface ="):
+            line = surface_lines
+        lines.append(line)
+    assert surface_lines in lines
+    proj = sample_project.with_name(f"project_{name}.toml")
+    proj.write_text("\n".join(lines) + "\n")
     run = json.loads(_cli("--json", "run", str(proj), "--only", "orthophoto").stdout)
-    s = run["stages"][-1]["summary"]
+    assert [s["stage"] for s in run["stages"] if s["ran"]] == ["orthophoto"]
+    return run["stages"][-1]["summary"], copy / "orthophoto"
+
+
+def test_tie_point_surface_is_written_as_the_dsm(sample_project, tmp_path):
+    """surface = "tie_points" writes dsm.tif too: the surface the orthophotos use, with tie points per cell
+    as its count."""
+    s, folder = _orthophoto_in_a_copy(sample_project, tmp_path, "tie_points", 'surface = "tie_points"')
     assert s["surface"] == "tie_points" and s["dsm"]["count_meaning"] == "tie points per cell"
-    h, t, crs = _read(copy / "orthophoto" / "dsm.tif")
-    n, _, _ = _read(copy / "orthophoto" / "dsm_count.tif")
+    h, t, crs = _read(folder / "dsm.tif")
+    n, _, _ = _read(folder / "dsm_count.tif")
     assert crs.to_epsg() == 32632 and np.all(np.isfinite(h))
-    with open(copy / "adjustment" / "points.csv", newline="") as f:
+    with open(folder.parent / "adjustment" / "points.csv", newline="") as f:
         n_pts = sum(1 for r in csv.DictReader(f) if r["crs_x"])
     assert 0.9 * n_pts <= n.sum() <= n_pts  # points on the grid's edge may fall outside
     z = _terrain_at_cells(sample_project, t, h.shape)
     print(f"tie-point surface: RMSE {np.sqrt(np.mean((h - z) ** 2)):.3f} m on {s['dsm']['cell_m']:.1f} m cells")
+
+
+def test_external_dem_is_written_as_the_dsm(sample_project, tmp_path):
+    """surface = "dem" with the dense run's dsm.tif as the external DEM: the same heights come back out."""
+    out = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    dem = tmp_path / "dem.tif"
+    shutil.copy2(Path(out["work_dir"]) / "orthophoto" / "dsm.tif", dem)
+    s, folder = _orthophoto_in_a_copy(sample_project, tmp_path, "dem", f'surface = "dem"\ndem = "{dem.as_posix()}"')
+    assert s["surface"] == "dem" and s["dsm"]["filled_share"] == 0.0
+    h0, t0, _ = _read(dem)
+    h, t, crs = _read(folder / "dsm.tif")
+    assert crs.to_epsg() == 32632 and t.a == t0.a
+    # the DEM's window over the block, on the DEM's own cells
+    c0, r0 = round((t.c - t0.c) / t0.a), round((t.f - t0.f) / t0.e)
+    np.testing.assert_array_equal(h, h0[r0:r0 + h.shape[0], c0:c0 + h.shape[1]])
 
 
 # ------------------------------------------------------------------------------------------- pure helpers
