@@ -162,7 +162,7 @@ def _write_pairs(ctx, norm, block, eo, strips) -> int:
     images = {im.name: im for im in _oriented_images(norm, block, ctx.upstream, eo)}
     c, R = eo
     z_ref = _z_ref(norm, c)
-    folder = ctx.path("epipolar/x").parent
+    folder = ctx.path("epipolar")  # the folder; write_epipolar_pair creates it
     jobs = []
     for left, right in model_pairs(strips):
         a, b = block.image_ids[left], block.image_ids[right]
