@@ -16,7 +16,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-$(SAMPLE_PROJECT): $(STAMP) sample_data/sample.toml
+# regenerated when its settings or the generator change (the project file carries the stages' settings)
+$(SAMPLE_PROJECT): $(STAMP) sample_data/sample.toml $(wildcard sample_data/*.py)
 	$(PY) -m sample_data.generate --config sample_data/sample.toml --out $(SAMPLE)
 
 sample: $(SAMPLE_PROJECT)
