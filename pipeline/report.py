@@ -341,6 +341,13 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
         parts.append(f"<p>Mosaic of {ortho['n_images']} images on the {html.escape(ortho['surface'])} surface: "
                      f"{g['width']} x {g['height']} cells of {g['cell_m']:g} m "
                      f"({html.escape(', '.join(str(v) for v in ortho['files'].values()))}).</p>")
+        d = ortho.get("dsm")
+        if d:
+            parts.append(f"<p>Surface (dsm.tif): {d['width']} x {d['height']} cells of {d['cell_m']:g} m, heights "
+                         f"{_fmt(d['height_range_m'][0], 2)} to {_fmt(d['height_range_m'][1], 2)} m; "
+                         f"{100 * (1 - d['filled_share']):.1f} % of the cells measured, "
+                         f"{100 * d['filled_share']:.1f} % filled; {html.escape(d['count_meaning'])} (dsm_count.tif): "
+                         f"mean {_fmt(d['count_mean'], 2)}, max {d['count_max']}.</p>")
 
     # timings
     parts.append("<h2>Stages</h2>")

@@ -78,6 +78,7 @@ def test_dense_dsm_within_twice_the_tie_point_height_sigma(sample_project):
     summary = json.loads((work / "orthophoto" / "summary.json").read_text())
     assert summary["surface"] == "dense"
     dsm = summary["dsm"]
+    assert f"Surface (dsm.tif): {dsm['width']} x {dsm['height']} cells" in (work / "report" / "report.html").read_text()
     assert dsm["dense"]["n_models"] == 18 and dsm["count_max"] >= 2
     assert summary["files"]["dsm"] == "dsm.tif" and summary["files"]["dsm_count"] == "dsm_count.tif"
 

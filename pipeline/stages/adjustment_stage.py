@@ -191,4 +191,4 @@ def _num(v):
 
 
 STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation", "matching"), run=run, inputs=_inputs,
-              version="2", description="POS-supported self-calibrating bundle block adjustment with quality control")
+              version="3", description="POS-supported self-calibrating bundle block adjustment with quality control")

@@ -31,5 +31,5 @@ def _inputs(project: Project, conf: ReportConf) -> dict[str, Path]:
 
 def make_stage(upstream: tuple[str, ...]) -> Stage:
     """The report stage depending on every other registered stage."""
-    return Stage(name="report", config=ReportConf, upstream=upstream, run=run, inputs=_inputs, version="1",
+    return Stage(name="report", config=ReportConf, upstream=upstream, run=run, inputs=_inputs, version="2",
                  description="HTML report and gathered summary")
