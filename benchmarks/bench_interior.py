@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing as mp
-import resource
 import tempfile
 import time
 import tracemalloc
@@ -20,6 +19,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from benchmarks.memory import peak_rss
 import rasterio
 
 ROWS = COLS = 11_000
@@ -124,24 +125,13 @@ def write_scan(path: Path, strip_rows: int = 1024) -> np.ndarray:
     return c + FIDUCIALS_MM @ m.T
 
 
-def _peak_rss_mb() -> tuple[float, str]:
-    """This process's peak resident memory (MB): VmHWM (since exec) where /proc has it, else ru_maxrss."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return float(line.split()[1]) / 1024, "VmHWM"
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "ru_maxrss"
-
-
 def _detect(path: str, queue) -> None:
     """Child process: detection + fit through rasterio windows; reports time, memory and the result."""
     from adjustment.camera import Camera
     from matching.fiducials import DetectionOptions, DrawnMark, inner_orientation
     from pipeline.rasters import RasterWindowReader
 
-    rss0, _ = _peak_rss_mb()
+    rss0, _ = peak_rss()
     cam = Camera(name="RC30 bench", focal_mm=153.84, format_mm=(230.0, 230.0), fiducial_ids=FIDUCIAL_IDS,
                  fiducials_mm=FIDUCIALS_MM)
     mark = DrawnMark(shape="dot_ring", diameter_mm=1.6, line_mm=0.15, polarity="bright", dot_mm=0.5)
@@ -151,7 +141,7 @@ def _detect(path: str, queue) -> None:
     res = inner_orientation(reader, (reader.height, reader.width), cam, PIXEL_UM, mark, image="bench",
                             options=opts)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    rss, how = _peak_rss_mb()
+    rss, how = peak_rss()
     tracemalloc.start()  # a second run for the peak of the Python/numpy heap alone
     inner_orientation(reader, (reader.height, reader.width), cam, PIXEL_UM, mark, image="bench", options=opts)
     heap = tracemalloc.get_traced_memory()[1] / 2**20

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
-import resource
 import shutil
 import tempfile
 import time
@@ -21,17 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _peak_mb() -> float:
-    """Peak resident memory of this process image, MB: VmHWM (ru_maxrss would keep the parent's peak
-    across the spawn's exec)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return float(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+from benchmarks.memory import peak_rss_mb
 
 
 def _child_main(conn, fn, args) -> None:
@@ -65,7 +54,7 @@ def _baseline() -> dict:
 
     import matching.features  # noqa: F401
 
-    return {"peak_mb": _peak_mb()}
+    return {"peak_mb": peak_rss_mb()}
 
 
 def _write_tif(path: Path, image: np.ndarray) -> None:
@@ -199,7 +188,7 @@ def run_ours(sim, mats, paths, level: int, max_features: int) -> dict:
             "empty_gruber_regions": empty_overlapping,
             "lsm_rejected": tie.stats["n_lsm_rejected"], "n_obs": len(tie.obs_track),
             "median_sigma_px": tie.stats["median_sigma_px"], "truth_rms_px": float(np.sqrt(np.mean(e**2))),
-            "truth_max_px": float(e.max()), "peak_mb": _peak_mb()}
+            "truth_max_px": float(e.max()), "peak_mb": peak_rss_mb()}
 
 
 def _empty_overlapping_regions(sim, counts: np.ndarray) -> int:
@@ -243,7 +232,7 @@ def run_pycolmap(image_dir: Path, db_path: Path, threads: int) -> dict:
     db = pycolmap.Database.open(str(db_path))
     out = {"seconds": {"features": t_ext, "matching": t_match}, "n_pairs": db.num_matched_image_pairs(),
            "n_verified_pairs": db.num_verified_image_pairs(), "n_inlier_matches": db.num_inlier_matches(),
-           "n_features_mean": db.num_keypoints() / max(db.num_images(), 1), "peak_mb": _peak_mb()}
+           "n_features_mean": db.num_keypoints() / max(db.num_images(), 1), "peak_mb": peak_rss_mb()}
     db.close()
     return out
 
@@ -300,7 +289,7 @@ def run_big(path: Path, matrix: np.ndarray, level: int) -> dict:
     return {"shape": rd.shape, "level": level, "n_features": len(f), "seconds_features": t_feat,
             "seconds_lsm_500": t_lsm, "lsm_ok": float(res.ok.mean()),
             "lsm_error_px": float(np.median(np.linalg.norm(res.colrow_px - pts, axis=1)[res.ok])),
-            "peak_mb": _peak_mb()}
+            "peak_mb": peak_rss_mb()}
 
 
 def main(argv: list[str] | None = None) -> int:

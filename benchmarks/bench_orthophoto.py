@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.memory import peak_rss_mb
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "orthority-ngi-odm"
 ORTHORITY_PYTHON = ROOT / ".venv-orthority" / "bin" / "python"
@@ -169,18 +171,6 @@ def _filmtri_worker(spec_path: str) -> None:
     print(json.dumps({"total_seconds": time.perf_counter() - t0,
                       "cpu_seconds": ru.ru_utime + ru.ru_stime - ru0.ru_utime - ru0.ru_stime,
                       "maxrss_mb": peak_rss_mb(), "outputs": [str(p) for p in paths]}))
-
-
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process (MB): VmHWM, which starts afresh at exec (ru_maxrss keeps the
-    high-water mark of the parent that spawned the process, so a large parent would show in it)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def grids_of(paths) -> list:

@@ -28,17 +28,25 @@ def _texture(seed=3, max_freq=0.16):
 
 
 
-def _pair(noise_dn=0.0, seed=5):
-    """Reference scan I1(x) = T(x) and search scan I2(y) = 20 + 0.8 T(B y + d): known affine and shift."""
+def _pair(noise_dn=0.0, noise_blur_px=0.0, seed=5):
+    """Reference scan I1(x) = T(x) and search scan I2(y) = 20 + 0.8 T(B y + d): known affine and shift; with
+    independent noise of noise_dn in each scan, white or blurred (correlated) by noise_blur_px."""
     T = _texture()
     size = 360
     cc, rr = np.meshgrid(np.arange(size, dtype=float), np.arange(size, dtype=float))
     B = np.array([[0.96, 0.11], [-0.08, 1.05]])
     d = np.array([11.3721, -6.6183])
     rng = np.random.default_rng(seed)
-    I1 = T(cc, rr) + rng.normal(0, noise_dn, cc.shape)
-    I2 = 20.0 + 0.8 * T(B[0, 0] * cc + B[0, 1] * rr + d[0], B[1, 0] * cc + B[1, 1] * rr + d[1])
-    I2 = I2 + rng.normal(0, noise_dn, cc.shape)
+
+    def noise():
+        n = rng.normal(0, 1, cc.shape).astype(np.float32)
+        if noise_blur_px:
+            n = cv2.GaussianBlur(n, (0, 0), noise_blur_px)
+            n /= n.std()
+        return noise_dn * n
+
+    I1 = T(cc, rr) + noise()
+    I2 = 20.0 + 0.8 * T(B[0, 0] * cc + B[0, 1] * rr + d[0], B[1, 0] * cc + B[1, 1] * rr + d[1]) + noise()
     return I1.astype(np.float32), I2.astype(np.float32), B, d
 
 
@@ -105,27 +113,6 @@ def test_lsm_flags_windows_outside_and_bad_options():
         LsmOptions(half_window_px=2)
 
 
-def _noisy_pair(noise_dn, noise_blur_px, seed=5):
-    """The _pair geometry with independent noise in each scan, white or blurred (correlated) by noise_blur_px."""
-    T = _texture()
-    size = 360
-    cc, rr = np.meshgrid(np.arange(size, dtype=float), np.arange(size, dtype=float))
-    B = np.array([[0.96, 0.11], [-0.08, 1.05]])
-    d = np.array([11.3721, -6.6183])
-    rng = np.random.default_rng(seed)
-
-    def noise():
-        n = rng.normal(0, 1, cc.shape).astype(np.float32)
-        if noise_blur_px:
-            n = cv2.GaussianBlur(n, (0, 0), noise_blur_px)
-            n /= n.std()
-        return noise_dn * n
-
-    I1 = T(cc, rr) + noise()
-    I2 = 20.0 + 0.8 * T(B[0, 0] * cc + B[0, 1] * rr + d[0], B[1, 0] * cc + B[1, 1] * rr + d[1]) + noise()
-    return I1.astype(np.float32), I2.astype(np.float32), B, d
-
-
 def _match(I1, I2, B, d, opt, seed=2):
     """Errors (k, 2) against the known search positions, the LsmResult and the ok mask."""
     rng = np.random.default_rng(seed)
@@ -144,7 +131,7 @@ def test_sigma_takes_the_residual_correlation_into_account():
     """Noise blurred by 1 px (as scanner optics and the prefilter make it): the white-noise sigma is optimistic by
     almost 3; the sigma with the residuals' autocorrelation by at most ~1.5 (the reference patch's own noise),
     whatever the prefilter, so the errors / sigma stay comparable between scans smoothed differently."""
-    I1, I2, B, d = _noisy_pair(3.0, 1.0)
+    I1, I2, B, d = _pair(3.0, 1.0)
     err, res = _match(I1, I2, B, d, LsmOptions(half_window_px=10, correlation_lag_px=0))
     assert res.ok.mean() >= 0.95 and np.all(res.sigma_factor == 1.0)
     white = _z_rms(err, res)
@@ -165,7 +152,7 @@ def test_sigma_takes_the_residual_correlation_into_account():
 def test_prefilter_reduces_the_errors_of_grain_that_differs_between_scans():
     """7 DN of independent grain per pixel: smoothing both scans by 0.7 px before matching makes LSM more
     accurate (rms and worst error), and the sigma describes the errors with or without it."""
-    I1, I2, B, d = _noisy_pair(7.0, 0.0)
+    I1, I2, B, d = _pair(7.0, 0.0)
     err0, res0 = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=0.0))
     err1, res1 = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=0.7))
     ok = res0.ok & res1.ok
