@@ -48,11 +48,12 @@ from adjustment.quality import adjust_with_quality
 from adjustment.rotation import AngleConvention
 from conftest import array_reader, shared_data
 from matching.features import FeatureOptions, FilmMask, extract_features
-from matching.lsm import LsmOptions, reference_patches, refine_points
+from matching.lsm import reference_patches, refine_points
 from matching.matchers import MatchOptions, match_pair
 from matching.pairs import PairOptions, select_pairs
 from matching.thinning import ThinningOptions
 from matching.tracks import assemble_tracks, build_tracks, collect_tie_points, plan_refinement, verify_tie_points
+from pipeline.stages.matching_stage import MatchingConf
 from test_dbat_sxb import CHECK_IDS, FOCAL_MM, PIXEL_MM, PP_CORNER_MM, SENSOR_PX, _film_from_pixel, _table
 
 pytestmark = pytest.mark.shared_data
@@ -122,7 +123,9 @@ def sxb_tie_points():
     steps["matching"] = time.perf_counter() - t0 - sum(steps.values())
     tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=(8, 8), per_region=6))
     plan = plan_refinement(tracks, feats)
-    lopt = LsmOptions(half_window_px=16, max_iterations=50, tolerance_px=0.02, max_shift_px=8.0)
+    # the matching stage's [matching] options for compressed digital frames
+    lopt = MatchingConf(lsm_half_window_px=16, lsm_max_iterations=50, lsm_tolerance_px=0.02,
+                        lsm_max_shift_px=8.0).lsm_options()
     patches, refined = {}, {}
     for i, img in enumerate(imgs):
         ks, at = plan.reference_positions(i)

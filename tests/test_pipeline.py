@@ -164,6 +164,13 @@ def test_unknown_stage_option(sim_project):
     _assert_fails(sim_project, "unknown option 'default_sigma_pix'", "default_sigma_px")
 
 
+@pytest.mark.parametrize("option, fragment", [("lsm_tolerance_px = 0.0", "must be positive"),
+                                              ("lsm_min_correlation = 1.5", "lsm_min_correlation must be in (0, 1]")])
+def test_bad_matching_lsm_option(sim_project, option, fragment):
+    sim_project.write_text(sim_project.read_text() + f"\n[matching]\n{option}\n")
+    _assert_fails(sim_project, "project.toml", "[matching]", fragment)
+
+
 def test_unknown_table(sim_project):
     sim_project.write_text(sim_project.read_text() + "\n[imprt]\nx = 1\n")
     _assert_fails(sim_project, "unknown table [imprt]", "import")

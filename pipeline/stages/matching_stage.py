@@ -13,7 +13,7 @@ import numpy as np
 
 from adjustment.rotation import rotation_from_angles
 from matching.features import FeatureOptions, FilmMask, extract_features
-from matching.lsm import LsmOptions, reference_patches, refine_points
+from matching.lsm import LsmError, LsmOptions, reference_patches, refine_points
 from matching.matchers import MatchOptions, PairPrediction, match_pair, tolerance_from_pos
 from matching.pairs import PairOptions, select_pairs
 from matching.thinning import ThinningOptions
@@ -41,6 +41,13 @@ class MatchingConf:
     lsm_half_window_px: int = option(10, "least-squares matching window half-size (scan px)")
     lsm_prefilter_sigma_px: float = option(0.7, "Gaussian smoothing of the scans before least-squares matching "
                                                 "(scan px): grain and aliased detail differ between scans")
+    lsm_max_iterations: int = option(30, "least-squares matching iterations at most")
+    lsm_tolerance_px: float = option(0.001, "least-squares matching converged when the shift update is below "
+                                            "this (scan px; compressed digital frames need ~0.02)")
+    lsm_max_shift_px: float = option(4.0, "least-squares matching drops a point moved further from its feature "
+                                          "position (scan px)")
+    lsm_min_correlation: float = option(0.85, "least-squares matching drops a point whose final correlation is "
+                                              "lower")
     max_sigma_px: float = option(0.5, "tie-point observations with a larger LSM sigma are dropped (scan px)")
     min_sigma_px: float = option(0.01, "floor of the tie-point sigma given to the adjustment (scan px): 8-bit "
                                        "scans and interpolation limit LSM to about this")
@@ -53,6 +60,18 @@ class MatchingConf:
     def validate(self) -> None:
         if self.grid[0] < 3 or self.grid[1] < 3:
             raise ValueError("grid must be at least 3 x 3 (the Gruber positions)")
+        if not 0.0 < self.lsm_min_correlation <= 1.0:
+            raise ValueError(f"lsm_min_correlation must be in (0, 1], got {self.lsm_min_correlation}")
+        try:
+            self.lsm_options()
+        except LsmError as e:
+            raise ValueError(f"least-squares matching (lsm_* options): {e}") from None
+
+    def lsm_options(self) -> LsmOptions:
+        """The least-squares matching options of this stage."""
+        return LsmOptions(half_window_px=self.lsm_half_window_px, prefilter_sigma_px=self.lsm_prefilter_sigma_px,
+                          max_iterations=self.lsm_max_iterations, tolerance_px=self.lsm_tolerance_px,
+                          max_shift_px=self.lsm_max_shift_px, min_correlation=self.lsm_min_correlation)
 
 
 class _ViewTransform:
@@ -181,7 +200,7 @@ def run(ctx: StageContext) -> dict:
     tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=tuple(conf.grid),
                                                                             per_region=conf.per_region))
     plan = plan_refinement(tracks, feats)
-    lopt = LsmOptions(half_window_px=conf.lsm_half_window_px, prefilter_sigma_px=conf.lsm_prefilter_sigma_px)
+    lopt = conf.lsm_options()
     scans = [r["scan"] for r in rows]
     views = [_view_transform(transforms[i], int(r["width_px"])) for i, r in zip(ids, rows)]
     flips = [v.flip for v in views]
