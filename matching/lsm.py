@@ -15,14 +15,14 @@ LSM off in a way its residuals do not show. On the sample block (80 um scans) 0.
 errors against the truth (max 0.48 -> 0.21 px, rms 0.096 -> 0.055 px) and leaves them close to normal.
 
 Precision: the usual LSM sigma ``sigma0 * sqrt(diag(N^-1))`` assumes white residuals; blur and the prefilter
-correlate them, so it is optimistic by a factor that is nearly the same for every point of a scan. The sandwich
-``N^-1 (J^T S J) N^-1``, with S estimated from the residuals' cross products up to ``correlation_lag_px``
-apart (Bartlett weights, Newey-West in two dimensions), measures that factor per point (``sigma_factor``,
-about 1.5 on the sample); being a noisy estimate from one patch, its median over the points matched together
-scales their white-noise sigma, which keeps the white sigma's point-to-point differences (these follow the
-true errors: normalised errors with a kurtosis of 3.1 on the sample). What neither sees (appearance
-differences that bias every pixel alike) leaves the sigma optimistic by another ~1.7 on the sample; the
-adjustment's variance components estimate that.
+correlate them, so it is optimistic. With the residual covariance sigma0^2 rho(d) the shift's covariance is
+``sigma0^2 (N^-1_tt + sum_d rho(d) B(d))``, B(d) the lag-d sums of the pixels' influences on the shift (up to
+``correlation_lag_px``). One patch's own residual autocorrelation is too noisy (and, since J^T v = 0 at the
+solution, a truncated sum of its cross products is pulled towards zero), so rho is the median autocorrelation
+of the points matched together, after their final checks; each point keeps its own geometry and sigma0, so
+the sigmas keep their point-to-point differences (these follow the true errors). What it does not see
+(appearance differences that bias every pixel alike) leaves the sigma optimistic by a factor the
+adjustment's variance components estimate.
 
 Window reading goes through ``read_window(row0, col0, height, width) -> ndarray`` (zero outside the scan).
 """
@@ -72,6 +72,12 @@ class LsmOptions:
         if self.half_window_px < 3:
             raise LsmError(f"half_window_px must be >= 3 (8 parameters need enough pixels), got "
                            f"{self.half_window_px}")
+        floats = dict(tolerance_px=self.tolerance_px, max_shift_px=self.max_shift_px,
+                      min_correlation=self.min_correlation, min_std_dn=self.min_std_dn,
+                      prefilter_sigma_px=self.prefilter_sigma_px)
+        bad = [k for k, v in floats.items() if not np.isfinite(v)]
+        if bad:
+            raise LsmError(f"{', '.join(bad)} must be finite numbers")
         if self.max_iterations < 1 or self.tolerance_px <= 0 or self.max_shift_px <= 0:
             raise LsmError("max_iterations, tolerance_px and max_shift_px must be positive")
         if self.prefilter_sigma_px < 0 or not 0 <= self.correlation_lag_px <= self.half_window_px:
@@ -92,7 +98,9 @@ class LsmResult:
     correlation: np.ndarray  # (k,) correlation coefficient of f and the resampled g
     iterations: np.ndarray  # (k,) int
     status: np.ndarray  # (k,) int, OK = 0
-    sigma_factor: np.ndarray | None = None  # (k,) sandwich / white-noise sigma per point; None: ones
+    sigma_factor: np.ndarray | None = None  # (k,) correlated / white-noise sigma per point; None: ones
+    residual_acf: np.ndarray | None = None  # (k, m) residual autocorrelation at the lags of _lags (None: lag 0)
+    shift_lag_px2: np.ndarray | None = None  # (k, m, 2, 2) sum over pixels of a(x) a(x + d)^T + transpose
 
     def __post_init__(self):
         if self.sigma_factor is None:
@@ -151,8 +159,12 @@ def patch_offsets(half_window_px: int) -> np.ndarray:
 
 
 def lsm_windows(ref_patches: np.ndarray, windows: np.ndarray, start_colrow: np.ndarray,
-                affine_init: np.ndarray | None = None, options: LsmOptions = LsmOptions()) -> LsmResult:
-    """LSM of reference patches (k, n, n) in search windows (k, H, W); positions in window px (col, row)."""
+                affine_init: np.ndarray | None = None, options: LsmOptions = LsmOptions(), pool: bool = True
+                ) -> LsmResult:
+    """LSM of reference patches (k, n, n) in search windows (k, H, W); positions in window px (col, row).
+
+    With ``pool`` the correlated-residual sigmas are computed over these points (correlated_sigma); without,
+    the sigmas are white-noise ones and the caller pools over a larger set."""
     ref = np.asarray(ref_patches, np.float64)
     win = np.asarray(windows, np.float32)
     k, n = ref.shape[0], ref.shape[1]
@@ -253,45 +265,72 @@ def lsm_windows(ref_patches: np.ndarray, windows: np.ndarray, start_colrow: np.n
     Qs = np.linalg.pinv(Ns)
     q = np.einsum("kii->ki", Qs)[:, :2] / s[:, :2] ** 2
     sig = sigma0[:, None] * np.sqrt(np.maximum(q, 0.0))  # white-noise sigma
-    factor = np.ones(k)
+    acf = lagged = None
     if options.correlation_lag_px > 0 and k:
         Qt = Qs[:, :2, :] / (s[:, :2, None] * s[:, None, :])  # rows of N^-1 for the shift
-        cov = _sandwich_shift(Qt, J, v, n, options.correlation_lag_px) * (p / (p - 8))
-        white = np.sum(sig**2, axis=1)
-        factor = np.sqrt(np.einsum("kii->k", cov) / np.where(white > 0, white, np.nan))
-        use = np.isfinite(factor) & (status == OK)
-        if not use.any():
-            use = np.isfinite(factor)
-        if use.any():
-            sig = sig * max(float(np.median(factor[use])), 1.0)
+        acf, lagged = _lag_sums(Qt, J, v, n, options.correlation_lag_px)
     fc = f - f.mean(axis=1, keepdims=True)
     gc = g - g.mean(axis=1, keepdims=True)
     corr = np.sum(fc * gc, axis=1) / np.maximum(np.sqrt(np.sum(fc * fc, axis=1) * np.sum(gc * gc, axis=1)), 1e-12)
     status[(status == OK) & (corr < options.min_correlation)] = LOW_CORRELATION
-    return LsmResult(colrow_px=t, affine=A, radiometry=np.column_stack([r0, r1]),
-                     sigma_px=np.sqrt(np.mean(sig**2, axis=1)), sigma_colrow_px=sig, sigma0_dn=sigma0,
-                     correlation=corr, iterations=iterations, status=status, sigma_factor=factor)
+    res = LsmResult(colrow_px=t, affine=A, radiometry=np.column_stack([r0, r1]),
+                    sigma_px=np.sqrt(np.mean(sig**2, axis=1)), sigma_colrow_px=sig, sigma0_dn=sigma0,
+                    correlation=corr, iterations=iterations, status=status, residual_acf=acf, shift_lag_px2=lagged)
+    return correlated_sigma(res) if pool else res
 
 
-def _sandwich_shift(Qt: np.ndarray, J: np.ndarray, v: np.ndarray, n: int, lag: int) -> np.ndarray:
-    """Covariance (k, 2, 2) of the shift, px^2: N^-1 (J^T S J) N^-1 with the residual covariance S estimated from
-    the residuals' own cross products up to `lag` px apart, Bartlett-weighted (Newey-West in two dimensions).
+def _lags(lag: int) -> list[tuple[int, int]]:
+    """The lags (d_row, d_col) up to `lag` px, one of each pair (d, -d)."""
+    return [(dr, dc) for dr in range(lag + 1) for dc in range(-lag, lag + 1) if dr > 0 or dc > 0]
 
+
+def _lag_sums(Qt: np.ndarray, J: np.ndarray, v: np.ndarray, n: int, lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, the residuals' normalised autocorrelation r(d) (k, m) and the lag sums B(d) (k, m, 2, 2) of the
+    shift's pixel influences a = N^-1_t J^T (sum over x of a(x) a(x + d)^T + its transpose), for the lags of _lags.
+
+    With the residual covariance sigma0^2 rho(d), the shift's covariance is sigma0^2 (N^-1_tt + sum_d rho(d) B(d)).
     Qt (k, 2, 8) are the shift rows of N^-1, J (k, p, 8) the Jacobian and v (k, p) the residuals on the n x n patch.
     """
     k = len(v)
-    a = (np.einsum("kij,kpj->kpi", Qt, J) * v[..., None]).reshape(k, n, n, 2)  # influence of each pixel on t
-    cov = np.einsum("kxyi,kxyj->kij", a, a)
-    for dr in range(0, lag + 1):
-        for dc in range(-lag, lag + 1):
-            if dr == 0 and dc <= 0:
-                continue  # each pair of lags (d, -d) once
-            w = (1.0 - abs(dr) / (lag + 1)) * (1.0 - abs(dc) / (lag + 1))
-            a0 = a[:, :n - dr, max(0, -dc):n - max(0, dc)]
-            a1 = a[:, dr:, max(0, dc):n - max(0, -dc)]
-            c = np.einsum("kxyi,kxyj->kij", a0, a1)
-            cov += w * (c + c.transpose(0, 2, 1))
-    return cov
+    a = np.einsum("kij,kpj->kpi", Qt, J).reshape(k, n, n, 2)
+    vv = v.reshape(k, n, n)
+    v2 = np.maximum(np.sum(vv * vv, axis=(1, 2)), 1e-300)
+    lags = _lags(lag)
+    acf = np.empty((k, len(lags)))
+    B = np.empty((k, len(lags), 2, 2))
+    for i, (dr, dc) in enumerate(lags):
+        c0, c1 = slice(max(0, -dc), n - max(0, dc)), slice(max(0, dc), n - max(0, -dc))
+        acf[:, i] = np.sum(vv[:, :n - dr, c0] * vv[:, dr:, c1], axis=(1, 2)) / v2
+        c = np.einsum("kxyi,kxyj->kij", a[:, :n - dr, c0], a[:, dr:, c1])
+        B[:, i] = c + c.transpose(0, 2, 1)
+    return acf, B
+
+
+def correlated_sigma(res: LsmResult) -> LsmResult:
+    """The shift sigmas with correlated residuals: the residual autocorrelation rho(d), pooled (median) over the
+    points that passed every check, in sigma0^2 (N^-1_tt + sum_d rho(d) B(d)) for every point (module docstring).
+
+    One patch's own autocorrelation is too noisy to use alone; pooled over the points matched together it
+    describes the scans' blur and the prefilter, and each point keeps its own geometry (B) and sigma0."""
+    if res.residual_acf is None or not len(res.status):
+        return res
+    use = res.ok & np.all(np.isfinite(res.residual_acf), axis=1)
+    if not use.any():
+        use = np.all(np.isfinite(res.residual_acf), axis=1)
+    if not use.any():
+        return res
+    rho = np.median(res.residual_acf[use], axis=0)
+    white = res.sigma_colrow_px**2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q0 = white / res.sigma0_dn[:, None] ** 2  # diag N^-1_tt
+        extra = np.einsum("m,kmii->ki", rho, res.shift_lag_px2)
+        var = res.sigma0_dn[:, None] ** 2 * np.maximum(q0 + extra, q0)  # never below the white-noise sigma
+        var = np.where(np.isfinite(var), var, white)
+        factor = np.sqrt(np.sum(var, axis=1) / np.where(np.sum(white, axis=1) > 0, np.sum(white, axis=1), np.nan))
+    res.sigma_colrow_px = np.sqrt(var)
+    res.sigma_px = np.sqrt(np.mean(var, axis=1))
+    res.sigma_factor = np.where(np.isfinite(factor), factor, 1.0)
+    return res
 
 
 def _read_square(read_window: ReadWindow, colrow_px: np.ndarray, radius: int, smooth_px: float = 0.0
@@ -353,7 +392,7 @@ def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, option
         reach = float(np.abs(A0[sl]).sum(axis=2).max()) * h * 1.5 if k else h
         radius = int(np.ceil(reach + options.max_shift_px + 4))
         win, origin = _read_square(read_window, init[sl], radius, options.prefilter_sigma_px)
-        r = lsm_windows(ref_patches[sl], win, init[sl] - origin, A0[sl], options)
+        r = lsm_windows(ref_patches[sl], win, init[sl] - origin, A0[sl], options, pool=False)
         r.colrow_px = r.colrow_px + origin
         if shape_px is not None:
             ext = h * np.abs(r.affine).sum(axis=2) + 2.0  # patch half-extent (col, row) plus the interpolation
@@ -366,4 +405,6 @@ def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, option
         return LsmResult(colrow_px=np.zeros((0, 2)), affine=np.zeros((0, 2, 2)), radiometry=np.zeros((0, 2)),
                          sigma_px=z, sigma_colrow_px=np.zeros((0, 2)), sigma0_dn=z, correlation=z,
                          iterations=np.zeros(0, int), status=np.zeros(0, int), sigma_factor=z)
-    return LsmResult(**{f: np.concatenate([getattr(r, f) for r in parts]) for f in LsmResult.__dataclass_fields__})
+    fields = {f: [getattr(r, f) for r in parts] for f in LsmResult.__dataclass_fields__}
+    res = LsmResult(**{f: None if any(a is None for a in v) else np.concatenate(v) for f, v in fields.items()})
+    return correlated_sigma(res)  # pooled over every point of this call, after its final checks

@@ -129,24 +129,43 @@ def _z_rms(err, res):
 
 def test_sigma_takes_the_residual_correlation_into_account():
     """Noise blurred by 1 px (as scanner optics and the prefilter make it): the white-noise sigma is optimistic by
-    almost 3; the sigma with the residuals' autocorrelation by at most ~1.5 (the reference patch's own noise),
-    whatever the prefilter, so the errors / sigma stay comparable between scans smoothed differently."""
+    almost 3; the sigma with the pooled residual autocorrelation describes the noise part of the errors (the
+    errors minus those of the noise-free pair, which are interpolation, not noise) whatever the prefilter.
+
+    Band: ~300 normalised coordinates give their RMS to +-4 % (1 / sqrt(2 n)); 3 of that around 1, widened on the
+    upper side by the residual autocorrelation's own bias at convergence (J^T v = 0 shrinks it a little)."""
     I1, I2, B, d = _pair(3.0, 1.0)
+    J1, J2, _, _ = _pair(0.0, 0.0)
     err, res = _match(I1, I2, B, d, LsmOptions(half_window_px=10, correlation_lag_px=0))
     assert res.ok.mean() >= 0.95 and np.all(res.sigma_factor == 1.0)
     white = _z_rms(err, res)
     assert white > 2.2, white
     for prefilter in (0.0, 0.7, 1.0):
-        err, res = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=prefilter))
-        assert res.ok.mean() >= 0.95
-        z = _z_rms(err, res)
-        assert 0.8 < z < 1.7, (prefilter, z)
-        f = float(np.median(res.sigma_factor[res.ok]))
-        assert 1.5 < f < 2.5, (prefilter, f)
-        # the per-point factor is noisy: its median over the points matched together scales their white sigma
-        _, white = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=prefilter,
-                                                   correlation_lag_px=0))
-        np.testing.assert_allclose(res.sigma_colrow_px[res.ok], f * white.sigma_colrow_px[res.ok], rtol=1e-9)
+        opt = LsmOptions(half_window_px=10, prefilter_sigma_px=prefilter)
+        err, res = _match(I1, I2, B, d, opt)
+        err0, res0 = _match(J1, J2, B, d, opt)
+        ok = res.ok & res0.ok
+        assert ok.mean() >= 0.95
+        z_noise = float(np.sqrt(np.mean(((err - err0)[ok] / res.sigma_colrow_px[ok]) ** 2)))
+        se = 1.0 / np.sqrt(2 * 2 * ok.sum())
+        assert 1 - 3 * se < z_noise < 1.2, (prefilter, z_noise)
+        assert _z_rms(err, res) < 1.3, (prefilter, _z_rms(err, res))
+        # every point keeps its own geometry and sigma0: never below its white-noise sigma
+        _, w0 = _match(I1, I2, B, d, LsmOptions(half_window_px=10, prefilter_sigma_px=prefilter,
+                                                correlation_lag_px=0))
+        assert np.all(res.sigma_colrow_px[ok] >= w0.sigma_colrow_px[ok] * (1 - 1e-9))
+        f = res.sigma_factor[ok]
+        assert 1.5 < np.median(f) < 3.0 and np.ptp(f) > 0, (prefilter, np.median(f))
+
+
+def test_sigma_is_pooled_over_the_whole_call_not_per_batch():
+    """The residual autocorrelation is pooled over every point of a refine_points call (after its final checks),
+    so the batch size does not change the sigmas."""
+    I1, I2, B, d = _pair(3.0, 1.0)
+    a = _match(I1, I2, B, d, LsmOptions(half_window_px=10))[1]
+    b = _match(I1, I2, B, d, LsmOptions(half_window_px=10, batch=149))[1]
+    np.testing.assert_allclose(a.colrow_px, b.colrow_px, atol=1e-9)
+    np.testing.assert_allclose(a.sigma_colrow_px, b.sigma_colrow_px, rtol=1e-9)
 
 
 def test_prefilter_reduces_the_errors_of_grain_that_differs_between_scans():
@@ -167,5 +186,9 @@ def test_prefilter_reduces_the_errors_of_grain_that_differs_between_scans():
 def test_lsm_options_check_the_prefilter_and_lag():
     with pytest.raises(LsmError, match="prefilter_sigma_px"):
         LsmOptions(prefilter_sigma_px=-1.0)
+    for bad in (dict(tolerance_px=float("nan")), dict(max_shift_px=float("inf")),
+                dict(prefilter_sigma_px=float("nan"))):
+        with pytest.raises(LsmError, match="finite"):
+            LsmOptions(**bad)
     with pytest.raises(LsmError, match="correlation_lag_px"):
         LsmOptions(half_window_px=5, correlation_lag_px=6)
