@@ -98,8 +98,9 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarr
     bands along the contour lines). Here the right image is warped by the disparities, I_r(col - d)
     (bicubic), and a disparity step s and a brightness offset b are fitted per pixel over a Gaussian window
     of ``window_px``: ``min sum w (I_r(col - d) - g s + b - I_l)^2`` with g the warped image's column
-    gradient; ``iterations`` times. The fit's own precision, sigma_s = sqrt(var(residual) / (N_eff mean g^2))
-    with N_eff = 4 pi sigma_w^2 the window's effective pixel count, rejects what it cannot resolve (aliased
+    gradient; ``iterations`` times, the disparities averaged over the window after each (the fit's model).
+    The fit's own precision, sigma_s = sqrt(var(residual) / (N_eff mean g^2)) with N_eff = 1 / sum w^2 the
+    window's effective pixel count, rejects what it cannot resolve (aliased
     periodic texture, no texture): pixels with sigma_s above ``max_sigma_px`` or a total change above 1.5 px
     become NaN. With ``return_sigma`` also sigma_s (px)."""
     L = _grey(left).astype(np.float32)
@@ -109,10 +110,13 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarr
     d = np.where(ok, d0, 0).astype(np.float32)
     rows, cols = np.indices(L.shape, dtype=np.float32)
     sigma_w = window_px / 4.0
-    n_eff = 4.0 * np.pi * sigma_w ** 2
+    k1 = cv2.getGaussianKernel(window_px, sigma_w)
+    n_eff = 1.0 / float(np.sum(k1 ** 2)) ** 2  # effective pixel count of the (truncated) window
 
     def wsum(a):  # Gaussian-weighted window mean (the kernel sums to one)
         return cv2.GaussianBlur(a, (window_px, window_px), sigma_w)
+
+    okf = ok.astype(np.float32)
 
     vr = valid_right.astype(np.float32)
 
@@ -141,6 +145,10 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarr
     for _ in range(iterations):
         step, sig, good = fit(d)
         d = d + np.clip(step, -max_step_px, max_step_px)
+        # the fit takes the disparity as constant over its window: so must the next warp, or the neighbours'
+        # own steps (their noise) pile up pass after pass
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.where(ok, wsum(d * okf) / np.maximum(wsum(okf), 1e-6), 0).astype(np.float32)
     _, sig, good = fit(d)
     keep = ok & good & (np.abs(d - d0) <= 1.5) & (sig <= max_sigma_px)
     out = np.where(keep, d, np.nan).astype(np.float32)

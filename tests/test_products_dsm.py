@@ -277,3 +277,35 @@ def test_lattice_maps_equal_the_exact_collinearity_maps(small_sim):
             assert v1.any() and (v1 != v2).mean() < 1e-3
             both = v1 & v2
             assert np.abs(c1 - c2)[both].max() < 0.01 and np.abs(r1 - r2)[both].max() < 0.01
+
+
+def test_refinement_passes_do_not_pile_up_noise_and_sigma_describes_the_error():
+    """A noisy pair with a constant sub-pixel disparity: more refinement passes do not make the disparities
+    worse (each pass keeps the window's constant-disparity model), and the reported precision describes the
+    real error (RMS ratio within 1.3: ~10^4 pixels but strongly correlated over the 9 px window)."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (200, 260)).astype(np.float32), (0, 0), 1.5)
+    base = cv2.normalize(base, None, 20, 235, cv2.NORM_MINMAX)
+    rows, cols = np.indices(base.shape, dtype=np.float32)
+    true = 3.3
+    right = cv2.remap(base, cols + true, rows, cv2.INTER_CUBIC)
+
+    def noisy(a):
+        return np.clip(a + rng.normal(0, 3.0, a.shape), 0, 255).astype(np.uint8)
+
+    left8, right8 = noisy(base), noisy(right)
+    valid = np.ones(base.shape, bool)
+    start = np.full(base.shape, 3.0, np.float32)
+    inner = (slice(20, -20), slice(20, -20))
+    rms = {}
+    for passes in (3, 6, 10):
+        d, sig = refine_disparity(left8, right8, start, valid, valid, iterations=passes, max_sigma_px=1.0,
+                                  return_sigma=True)
+        e = (d - true)[inner]
+        rms[passes] = float(np.sqrt(np.nanmean(e ** 2)))
+        ratio = rms[passes] / float(np.sqrt(np.nanmean(sig[inner] ** 2)))
+        assert np.isfinite(e).mean() > 0.95
+        assert 1 / 1.3 < ratio < 1.3, (passes, rms[passes], ratio)
+    assert rms[10] <= 1.1 * rms[6] <= 1.1 * 1.1 * rms[3], rms

@@ -21,12 +21,13 @@ from adjustment.rotation import rotation_from_angles
 from adjustment.stereo import dg_comparison, eo_from_block_pos, make_model, model_pairs, strips_from_pos
 from orthophoto.dense import FusedDsm, ModelHeights, SgbmOptions, dense_model, fuse_windows
 from orthophoto.epipolar import EpipolarGeometry, epipolar_geometry
-from orthophoto.grid import Grid, Surface, fill_holes, surface_from_points
+from orthophoto.grid import Grid, GridError, Surface, fill_holes, surface_from_points
 from orthophoto.mosaic import Mosaic
-from orthophoto.rectify import GroundFrame, OrientedImage, footprint_bounds, local_ground_frame, orthophoto_grid
+from orthophoto.rectify import (GroundFrame, OrientedImage, OrthoError, footprint_bounds, local_ground_frame,
+                                orthophoto_grid)
 
 from ..config import option
-from ..errors import InputError
+from ..errors import InputError, StageError
 from ..normalized import load_geoid
 from ..project import Project
 from ..runner import Stage, StageContext
@@ -399,7 +400,11 @@ def run_orthophoto(ctx: StageContext) -> dict:
         if not dem.is_file():
             raise InputError(f"[orthophoto] dem {conf.dem!r} not found ({dem})", ctx.project.path)
         surface, _ = read_surface(dem, bounds, crs=ctx.project.crs)
-        fused = _dem_dsm(surface)
+        try:
+            fused = _dem_dsm(surface)
+        except GridError as e:
+            raise InputError(f"[orthophoto] dem {conf.dem!r}: {e}; give a DEM that covers the block "
+                             f"({bounds})", ctx.project.path) from None
     else:
         probe = orthophoto_grid(images, surface_from_points(xyz, Grid.covering(bounds, 50.0)),
                                 conf.cell_m or None, frame)
@@ -407,8 +412,12 @@ def run_orthophoto(ctx: StageContext) -> dict:
         tie_surface = surface_from_points(xyz, Grid.covering(bounds, cell))
         if conf.surface == "dense":
             xyz_local = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in pts])
-            fused, dense = _dense_dsm(ctx, conf, block, sets["adjusted"], images, frame, xyz_local, bounds,
-                                      tie_surface)
+            try:
+                fused, dense = _dense_dsm(ctx, conf, block, sets["adjusted"], images, frame, xyz_local, bounds,
+                                          tie_surface)
+            except (GridError, OrthoError) as e:
+                raise StageError(f"[orthophoto] dense DSM: {e}; set surface = \"tie_points\" in the project's "
+                                 "[orthophoto] table to rectify on the tie points instead") from None
         else:
             fused = _points_dsm(xyz, tie_surface)
     surface = fused.surface
@@ -448,5 +457,5 @@ def _ortho_inputs(project: Project, conf: OrthophotoConf) -> dict[str, Path]:
 DG_STAGE = Stage(name="dg", config=DgConf, upstream=("import", "inner_orientation", "adjustment"), run=run_dg,
                  inputs=_no_inputs, version="3", description="direct-georeferencing stereo models vs adjusted")
 ORTHO_STAGE = Stage(name="orthophoto", config=OrthophotoConf, upstream=("import", "inner_orientation", "adjustment"),
-                    run=run_orthophoto, inputs=_ortho_inputs, version="3",
+                    run=run_orthophoto, inputs=_ortho_inputs, version="4",
                     description="orthophotos and mosaic (COG)")
