@@ -133,8 +133,10 @@ class AdjustmentOptions:
     vce_groups: tuple[str, ...] = QC_GROUPS  # any of image, gnss, imu, gcp, ap (AP/interior priors), pos_prior
     vce_per_strip: bool = False  # one component per strip for the image points, GNSS and IMU
     vce_image_by_sigma: bool = False  # one image component per a-priori sigma class (e.g. manual vs automatic)
-    vce_image_control: bool = True  # the image rays of control points (measured by hand) form a component of
-    #   their own, apart from the tie points (matched): a few dozen manual rays would else take the tie factor
+    vce_image_control: bool = True  # the image rays of control points (measured by hand) form one component of
+    #   their own, apart from the tie points (matched; split per strip only these): a few dozen manual rays
+    #   would else take the tie points' factor. (Check points adjusted as ties stay with the tie points: on
+    #   DBAT's SXB block their marks would inflate the component and hide the marks' blunders.)
     vce_min_redundancy: float = 30.0  # a group with less redundancy keeps its a-priori sigma (reported)
     vce_tolerance: float = 0.01  # converged when every estimated variance factor is within 1 +- this
     vce_max_iterations: int = 20  # VCE iterations at most

@@ -619,10 +619,12 @@ class _QC:
                 nm[used] = np.array([f"image {s:g}um" for s in sig[used]], dtype=object)
             else:
                 nm[used] = "image"
+            ctrl = np.zeros(R.n, bool)
             if o.vce_image_control:
                 ctrl = used & self.control_ray
                 nm[ctrl] = nm[ctrl] + " control"
-            nm[used] = nm[used] + strip_suffix(oi[used])
+            tie = used & ~ctrl  # (a few dozen manual rays split per strip would never reach vce_min_redundancy)
+            nm[tie] = nm[tie] + strip_suffix(oi[tie])
             assign(R, nm)
         for g in ("gnss", "imu"):
             R = self.rows[g]

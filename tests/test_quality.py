@@ -390,6 +390,13 @@ def test_variance_components_per_strip(sim_test1):
     assert not vc["gcp"]["estimated"] and "vce_min_redundancy" in vc["gcp"]["note"]
     G = res.quality.groups["gnss"]
     assert {G.vce_group[i] for i in range(len(G))} == {f"gnss strip {s}" for s in range(9)}
+    # the hand-measured rays of the control points stay one component (not split per strip)
+    I = res.quality.groups["image"]
+    b = sim_test1.block
+    control = b.ground.point_index[~b.ground.is_check]
+    manual = np.isin(b.observations.point_index, control) & (I.status == "used")
+    assert {I.vce_group[i] for i in np.flatnonzero(manual & (I.status == "used"))} == {"image control"}
+    assert not any("control" in I.vce_group[i] for i in np.flatnonzero(~manual))
 
 
 def test_strict_snooping_rejects_one_observation_per_readjustment():
