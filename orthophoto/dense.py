@@ -6,7 +6,8 @@ models: per-cell median and count of contributing models; holes filled from thei
 
 ``dense_model`` does one model's whole chain from the two oriented scans and returns only the window of
 the DSM grid the model covers (a picklable result, small beside the images: one job of an executor);
-``fuse_windows`` fuses such windows tile by tile, so that memory is the DSM plus one tile's stack.
+``fuse_windows`` fuses such windows tile by tile: memory is the models' windows (about the DSM times the
+models per cell) plus one tile's stack.
 """
 
 from __future__ import annotations
@@ -199,7 +200,7 @@ class ModelHeights:
     col0: int
     heights_m: np.ndarray  # (h, w) float32, NaN where no matched point
     n_matched: int  # left pixels with a consistent disparity
-    n_valid: int  # left pixels inside both images
+    n_valid: int  # valid pixels of the left normalised image (inside its scan)
     pixel_mm: float  # the normalised images' pixel
     disparity_range_px: int  # the SGBM search range used
 

@@ -116,9 +116,9 @@ def epipolar_maps(geom: EpipolarGeometry, image: OrientedImage, side: str, row0:
                   lattice_px: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scan (col, row) float32 maps and validity of normalised rows row0..row0+height of one side.
 
-    The collinearity maps are exact on a lattice every ``lattice_px`` normalised pixels (and on the last
-    row and column) and bilinear between (a smooth map: a few thousandths of a scan pixel for film-camera
-    distortion; 1 = exact everywhere)."""
+    The collinearity maps are exact on a lattice every ``lattice_px`` normalised pixels (with one node of
+    margin beyond every edge) and bilinear between (a smooth map: a few thousandths of a scan pixel for
+    film-camera distortion; 1 = exact everywhere)."""
     if side not in ("left", "right"):
         raise OrthoError(f"side must be 'left' or 'right', got {side!r}")
     if lattice_px <= 1:

@@ -218,8 +218,11 @@ class OrthophotoConf:
             raise ValueError(f"dense_block_size must be a positive odd number, got {self.dense_block_size}")
         if self.dense_max_pixels < 10_000:
             raise ValueError(f"dense_max_pixels must be at least 10000, got {self.dense_max_pixels}")
-        if self.dsm_cell_m < 0 or self.dense_min_models < 1 or self.dense_speckle_px < 0:
-            raise ValueError("dsm_cell_m and dense_speckle_px must be >= 0, dense_min_models >= 1")
+        for name, ok, need in (("dsm_cell_m", self.dsm_cell_m >= 0, ">= 0"),
+                               ("dense_speckle_px", self.dense_speckle_px >= 0, ">= 0"),
+                               ("dense_min_models", self.dense_min_models >= 1, ">= 1")):
+            if not ok:
+                raise ValueError(f"{name} must be {need}, got {getattr(self, name)}")
         if not self.dense_max_sigma_px > 0:
             raise ValueError(f"dense_max_sigma_px must be positive, got {self.dense_max_sigma_px}")
 
@@ -335,6 +338,8 @@ def _dense_dsm(ctx: StageContext, conf: OrthophotoConf, block, eo, images: list[
     reference = tie_surface.sample_grid(grid) if conf.dense_fill == "tie_points" else None
     fused = fuse_windows(models, grid, reference, min_count=conf.dense_min_models)
     t2 = time.perf_counter()
+    # (timings in the log, not in the summary: the stage's outputs stay reproducible)
+    ctx.log.info("dense DSM: %d models matched in %.1f s, fused in %.1f s", len(models), t1 - t0, t2 - t1)
     per_model = [{"model": n, "matched_share": round(m.n_matched / max(m.n_valid, 1), 4),
                   "pixel_um": round(m.pixel_mm * 1e3, 3), "disparity_range_px": m.disparity_range_px}
                  for n, m in zip(names, models)]
@@ -343,8 +348,7 @@ def _dense_dsm(ctx: StageContext, conf: OrthophotoConf, block, eo, images: list[
     return fused, {"n_models": len(models), "fill": conf.dense_fill,
                    "matched_share_mean": round(float(np.mean([r["matched_share"] for r in per_model])), 4),
                    "normalised_pixel_um": [round(float(np.min([r["pixel_um"] for r in per_model])), 1),
-                                           round(float(np.max([r["pixel_um"] for r in per_model])), 1)],
-                   "seconds_matching": round(t1 - t0, 2), "seconds_fusion": round(t2 - t1, 2)}
+                                           round(float(np.max([r["pixel_um"] for r in per_model])), 1)]}
 
 
 def _points_dsm(xyz: np.ndarray, surface: Surface) -> FusedDsm:
