@@ -43,12 +43,29 @@ _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "sgbm_3way": cv2.STEREO_SGBM_MODE_S
 
 
 def _grey(a: np.ndarray) -> np.ndarray:
+    """One band of an image (RGB -> grey), its own dtype."""
     a = np.asarray(a)
     if a.ndim == 3:
         a = cv2.cvtColor(a[..., :3], cv2.COLOR_RGB2GRAY) if a.shape[2] >= 3 else a[..., 0]
-    if a.dtype != np.uint8:
-        a = cv2.normalize(a.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     return a
+
+
+def _grey_pair(left: np.ndarray, right: np.ndarray, valid_left: np.ndarray | None = None,
+               valid_right: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Both images of a pair as uint8 grey with ONE grey mapping: 8-bit images as they are; others stretched
+    from the 0.1 and 99.9 percentiles of their valid pixels together (each image stretched on its own min and
+    max would change the contrast between the two, and one hot pixel would flatten a whole image)."""
+    L, R = _grey(left), _grey(right)
+    if L.dtype == np.uint8 and R.dtype == np.uint8:
+        return L, R
+    vl = np.ones(L.shape, bool) if valid_left is None else valid_left
+    vr = np.ones(R.shape, bool) if valid_right is None else valid_right
+    vals = np.concatenate([L[vl].ravel(), R[vr].ravel()]).astype(np.float64)
+    vals = vals[np.isfinite(vals)]
+    lo, hi = np.percentile(vals, [0.1, 99.9]) if vals.size else (0.0, 1.0)
+    scale = 255.0 / max(hi - lo, 1e-12)
+    return tuple(np.clip((np.nan_to_num(a.astype(np.float64), nan=lo) - lo) * scale, 0, 255).astype(np.uint8)
+                 for a in (L, R))
 
 
 def match_pair(left: np.ndarray, right: np.ndarray, valid_left: np.ndarray, valid_right: np.ndarray,
@@ -56,7 +73,7 @@ def match_pair(left: np.ndarray, right: np.ndarray, valid_left: np.ndarray, vali
     """Disparity (float32, NaN where unmatched) d = col_left - col_right of every left pixel."""
     if opts.mode not in _MODES:
         raise GridError(f"SGBM mode {opts.mode!r} unknown; choose one of {sorted(_MODES)}")
-    L, Rr = _grey(left), _grey(right)
+    L, Rr = _grey_pair(left, right, valid_left, valid_right)
     n = int(np.ceil(max(opts.disparity_range_px, 16) / 16.0)) * 16
     bs = opts.block_size
     kw = dict(numDisparities=n, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs, disp12MaxDiff=-1,
@@ -97,15 +114,15 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarr
 
     SGBM's parabola fit on its aggregated costs locks disparities towards whole pixels (height errors in
     bands along the contour lines). Here the right image is warped by the disparities, I_r(col - d)
-    (bicubic), and a disparity step s and a brightness offset b are fitted per pixel over a Gaussian window
-    of ``window_px``: ``min sum w (I_r(col - d) - g s + b - I_l)^2`` with g the warped image's column
-    gradient; ``iterations`` times, the disparities averaged over the window after each (the fit's model).
-    The fit's own precision, sigma_s = sqrt(var(residual) / (N_eff mean g^2)) with N_eff = 1 / sum w^2 the
-    window's effective pixel count, rejects what it cannot resolve (aliased
-    periodic texture, no texture): pixels with sigma_s above ``max_sigma_px`` or a total change above 1.5 px
-    become NaN. With ``return_sigma`` also sigma_s (px)."""
-    L = _grey(left).astype(np.float32)
-    Rr = _grey(right).astype(np.float32)
+    (bicubic), and a disparity step s, a brightness offset b and a gain k are fitted per pixel over a
+    Gaussian window of ``window_px``: ``min sum w (I_r(col - d) - I_l - g s - b - k (I_l - m))^2``, g the
+    warped image's column gradient, m the left image's mean grey; ``iterations`` times, the disparities averaged over
+    the window after each (the fit's model). The fit's own precision, sigma_s = sqrt(var(residual) (N^-1)_ss
+    / N_eff) with N_eff = 1 / sum w^2 the window's effective pixel count, rejects what it cannot resolve
+    (aliased periodic texture, no texture): pixels with sigma_s above ``max_sigma_px`` or a total change
+    above 1.5 px become NaN. Non-8-bit pairs share one grey mapping (_grey_pair). With ``return_sigma`` also
+    sigma_s (px)."""
+    L, Rr = (a.astype(np.float32) for a in _grey_pair(left, right, valid_left, valid_right))
     d0 = np.asarray(disparity_px, np.float32)
     ok = np.isfinite(d0) & valid_left
     d = np.where(ok, d0, 0).astype(np.float32)
@@ -118,6 +135,7 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarr
         return cv2.GaussianBlur(a, (window_px, window_px), sigma_w)
 
     okf = ok.astype(np.float32)
+    m_left = float(L[ok].mean()) if ok.any() else 0.0
 
     vr = valid_right.astype(np.float32)
 
@@ -128,19 +146,34 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarr
         g = cv2.Sobel(rw, cv2.CV_32F, 1, 0, ksize=3) / 8.0
         w = (ok & vw).astype(np.float32)
         e = rw - L
-        gw = g * w
-        s_gg, s_g, s_1 = wsum(gw * g), wsum(gw), wsum(w)
-        s_ge, s_e, s_ee = wsum(gw * e), wsum(e * w), wsum(e * e * w)
-        # normal equations [s_gg, -s_g; -s_g, s_1] (s, b) = (s_ge, -s_e)
-        det = s_gg * s_1 - s_g * s_g
+        # e = g s + b + k (I_l - m): step s, offset b and gain k (on the left image, which unlike the warped
+        # right one does not hold the step itself; about its mean grey m, one constant), per pixel over its
+        # window; normal equations from the windowed sums (the kernel sums to one)
+        s_1 = wsum(w)
+        s1 = np.maximum(s_1, 1e-6)
+        q = L - m_left
+        cols3 = (g, np.ones_like(g), q)
+        N = np.empty(L.shape + (3, 3), np.float32)
+        rhs = np.empty(L.shape + (3,), np.float32)
+        for i in range(3):
+            rhs[..., i] = wsum(cols3[i] * e * w)
+            for j in range(i, 3):
+                N[..., i, j] = N[..., j, i] = wsum(cols3[i] * cols3[j] * w)
+        s_ee = wsum(e * e * w)
+        scale = np.sqrt(np.maximum(np.einsum("...ii->...i", N), 1e-12))  # equilibrated for the solve
+        Ns = N / (scale[..., :, None] * scale[..., None, :])
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            step = (s_ge * s_1 - s_g * s_e) / det
-            off = (s_gg * -s_e + s_g * s_ge) / det
-            # weighted mean of the squared residual e - g s + b after the fit
-            res = (s_ee + s_gg * step ** 2 + s_1 * off ** 2 - 2 * step * s_ge + 2 * off * s_e
-                   - 2 * step * off * s_g) / np.maximum(s_1, 1e-6)
-            sig = np.sqrt(np.maximum(res, 0) / (n_eff * s_gg / np.maximum(s_1, 1e-6)))
-        good = (det > 1e-6 * np.maximum(s_1, 1e-6) ** 2) & (s_1 > 0.5) & np.isfinite(step)
+            det = np.linalg.det(Ns)
+            good = (det > 1e-6) & (s_1 > 0.5)
+            Ns[~good] = np.eye(3)
+            Qs = np.linalg.inv(Ns)
+            x = np.einsum("...ij,...j->...i", Qs, rhs / scale) / scale
+            step = x[..., 0]
+            # weighted mean of the squared residual after the fit, and the step's precision
+            res = (s_ee - np.einsum("...i,...i->...", x, rhs)) / s1
+            q_ss = Qs[..., 0, 0] / scale[..., 0] ** 2
+            sig = np.sqrt(np.maximum(res, 0) * q_ss * s1 / n_eff)
+        good &= np.isfinite(step) & np.isfinite(sig)
         return np.where(good, step, 0).astype(np.float32), np.where(good, sig, np.inf), good
 
     for _ in range(iterations):

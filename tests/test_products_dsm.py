@@ -309,3 +309,33 @@ def test_refinement_passes_do_not_pile_up_noise_and_sigma_describes_the_error():
         assert np.isfinite(e).mean() > 0.95
         assert 1 / 1.3 < ratio < 1.3, (passes, rms[passes], ratio)
     assert rms[10] <= 1.1 * rms[6] <= 1.1 * 1.1 * rms[3], rms
+
+
+def test_refinement_holds_under_a_contrast_difference_and_16_bit_scans():
+    """The right image 1.2 x the contrast of the left (film and scanner differ from frame to frame): the gain
+    term keeps the error at the equal-contrast level; a 16-bit pair with one hot pixel in the right scan is
+    mapped to grey with one mapping for both and still refines."""
+    import cv2
+
+    rng = np.random.default_rng(4)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (200, 260)).astype(np.float32), (0, 0), 1.5)
+    base = cv2.normalize(base, None, 40, 200, cv2.NORM_MINMAX)
+    rows, cols = np.indices(base.shape, dtype=np.float32)
+    true = 2.4
+    right = cv2.remap(base, cols + true, rows, cv2.INTER_CUBIC)
+    valid = np.ones(base.shape, bool)
+    start = np.full(base.shape, 2.0, np.float32)
+    inner = (slice(20, -20), slice(20, -20))
+
+    def rms(left, right):
+        d = refine_disparity(left, right, start, valid, valid, max_sigma_px=1.0)
+        e = (d - true)[inner]
+        assert np.isfinite(e).mean() > 0.95
+        return float(np.sqrt(np.nanmean(e ** 2)))
+
+    equal = rms(base.astype(np.uint8), right.astype(np.uint8))
+    brighter = rms(base.astype(np.uint8), np.clip(1.2 * (right - 120) + 120, 0, 255).astype(np.uint8))
+    assert brighter < 1.5 * equal + 0.01, (equal, brighter)
+    l16, r16 = (a.astype(np.uint16) * 64 for a in (base, right))
+    r16[100, 100] = 65535
+    assert rms(l16, r16) < 1.5 * equal + 0.01
