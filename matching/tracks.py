@@ -361,8 +361,9 @@ def verify_tie_points(tie: TiePoints, threshold_px: float = 2.0, min_pairs: int 
     neighbouring look-alike): per (reference image, image) pair, a fundamental matrix is fitted by RANSAC to
     the refined scan positions (px) with threshold_px, and the non-reference observations outside it are
     dropped; tracks keep >= min_images observations. Pairs with fewer than min_pairs points are kept as they
-    are (too few to judge). The threshold is in full-resolution scan px, the precision of the refined points,
-    not the features' pyramid level of the pair matching.
+    are (too few to judge), and so are near-planar pairs, where a homography explains nearly all of F's inliers
+    (F is ill-determined there). The threshold is in full-resolution scan px, the precision of the refined
+    points, not the features' pyramid level of the pair matching.
     """
     import cv2
 
@@ -375,7 +376,7 @@ def verify_tie_points(tie: TiePoints, threshold_px: float = 2.0, min_pairs: int 
     others = np.flatnonzero(~tie.is_reference & (ref_row[tie.obs_track] >= 0))
     refs = ref_row[tie.obs_track[others]]
     key = tie.obs_image[refs].astype(np.int64) * (int(tie.obs_image.max(initial=0)) + 1) + tie.obs_image[others]
-    n_tested = n_pairs = 0
+    n_tested = n_pairs = n_planar = 0
     for k in np.unique(key):
         sel = key == k
         if sel.sum() < min_pairs:
@@ -387,6 +388,13 @@ def verify_tie_points(tie: TiePoints, threshold_px: float = 2.0, min_pairs: int 
         if F is None or mask is None or F.shape != (3, 3):
             continue
         inl = mask.ravel().astype(bool)
+        # near-planar pairs (flat terrain, little parallax): F is ill-determined there and its RANSAC drops
+        # good points and keeps slid ones; when a homography explains nearly all of F's inliers, the pair is
+        # kept as it is (said in the stats)
+        Hm, hmask = cv2.findHomography(a, b, cv2.RANSAC, threshold_px, maxIters=5000, confidence=confidence)
+        if Hm is not None and hmask is not None and hmask.ravel().astype(bool).sum() >= 0.9 * inl.sum():
+            n_planar += 1
+            continue
         for _ in range(2):  # the minimal-sample model refitted to its inliers (8-point, normalised)
             if inl.sum() < 8:
                 break
@@ -403,7 +411,7 @@ def verify_tie_points(tie: TiePoints, threshold_px: float = 2.0, min_pairs: int 
     new_index = np.cumsum(track_ok) - 1
     rays = np.bincount(new_index[tie.obs_track[keep]], minlength=int(track_ok.sum()))
     stats = dict(tie.stats, n_tracks=int(track_ok.sum()), n_observations=int(keep.sum()),
-                 n_epipolar_tested=n_tested, n_epipolar_pairs=n_pairs,
+                 n_epipolar_tested=n_tested, n_epipolar_pairs=n_pairs, n_epipolar_planar_pairs=n_planar,
                  n_epipolar_rejected=int(m - keep.sum()), epipolar_threshold_px=float(threshold_px),
                  rays_histogram={int(r): int(n) for r, n in zip(*np.unique(rays, return_counts=True))},
                  fraction_3_or_more_rays=float(np.mean(rays >= 3)) if rays.size else 0.0)

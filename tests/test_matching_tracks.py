@@ -220,3 +220,29 @@ def test_verify_tie_points_drops_observations_off_the_epipolar_geometry():
     np.testing.assert_array_equal(np.unique(out.obs_track), np.arange(out.n_tracks))
     with pytest.raises(TrackError):
         verify_tie_points(tie, threshold_px=0.0)
+
+
+def test_verify_tie_points_keeps_near_planar_pairs_as_they_are():
+    """Relief of 0.5 % of the distance (about 1 px of parallax): the fundamental matrix is ill-determined, so the
+    pair is not judged (no good observation dropped) and the stats say so; with 20 % relief it is judged."""
+    from matching.tracks import TiePoints, verify_tie_points
+
+    for relief, planar in ((0.5, True), (20.0, False)):
+        rng = np.random.default_rng(5)
+        n = 200
+        X = np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-50, 50, n),
+                             100.0 + rng.uniform(-relief / 2, relief / 2, n)])
+
+        def view(shift):
+            q = X - shift
+            return 1000.0 * q[:, :2] / q[:, 2:3] + 500.0 + rng.normal(0, 0.3, (n, 2))
+
+        colrow = np.stack([view(np.zeros(3)), view(np.array([20.0, 0, 0]))], axis=1).reshape(-1, 2)
+        track, image = np.repeat(np.arange(n), 2), np.tile([0, 1], n)
+        tie = TiePoints(obs_track=track, obs_image=image, colrow_px=colrow, xy_film_mm=colrow * 0.01,
+                        sigma_px=np.full(2 * n, 0.1), sigma_mm=np.full(2 * n, 0.001), correlation=np.ones(2 * n),
+                        is_reference=image == 0, n_tracks=n, stats={})
+        out = verify_tie_points(tie, threshold_px=1.5)
+        assert out.stats["n_epipolar_planar_pairs"] == int(planar)
+        assert out.stats["n_epipolar_pairs"] == int(not planar)
+        assert out.n_tracks >= 0.99 * n  # the good observations stay either way
