@@ -395,7 +395,8 @@ def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, option
         r = lsm_windows(ref_patches[sl], win, init[sl] - origin, A0[sl], options, pool=False)
         r.colrow_px = r.colrow_px + origin
         if shape_px is not None:
-            ext = h * np.abs(r.affine).sum(axis=2) + 2.0  # patch half-extent (col, row) plus the interpolation
+            # patch half-extent (col, row) plus the interpolation and the prefilter's reach into the zero padding
+            ext = h * np.abs(r.affine).sum(axis=2) + 2.0 + np.ceil(3.0 * options.prefilter_sigma_px)
             beyond = np.any((r.colrow_px - ext < 0) | (r.colrow_px + ext > [shape_px[1] - 1, shape_px[0] - 1]),
                             axis=1)
             r.status[beyond] = OUTSIDE

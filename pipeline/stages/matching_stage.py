@@ -252,4 +252,4 @@ def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:
 
 
 STAGE = Stage(name="matching", config=MatchingConf, upstream=("import", "inner_orientation"), run=run,
-              inputs=_inputs, version="3", description="automatic tie-point transfer")
+              inputs=_inputs, version="4", description="automatic tie-point transfer")
