@@ -152,26 +152,29 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarr
         s_1 = wsum(w)
         s1 = np.maximum(s_1, 1e-6)
         q = L - m_left
-        cols3 = (g, np.ones_like(g), q)
-        N = np.empty(L.shape + (3, 3), np.float32)
-        rhs = np.empty(L.shape + (3,), np.float32)
-        for i in range(3):
-            rhs[..., i] = wsum(cols3[i] * e * w)
-            for j in range(i, 3):
-                N[..., i, j] = N[..., j, i] = wsum(cols3[i] * cols3[j] * w)
+        gw, qw = g * w, q * w
+        # the symmetric normal matrix [[a, b, c], [b, d, e], [c, e, f]] and right-hand side, per pixel
+        a_, b_, c_ = wsum(gw * g), wsum(gw), wsum(gw * q)
+        d_, e_, f_ = s_1, wsum(qw), wsum(qw * q)
+        r0, r1, r2 = wsum(gw * e), wsum(e * w), wsum(qw * e)
         s_ee = wsum(e * e * w)
-        scale = np.sqrt(np.maximum(np.einsum("...ii->...i", N), 1e-12))  # equilibrated for the solve
-        Ns = N / (scale[..., :, None] * scale[..., None, :])
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            det = np.linalg.det(Ns)
-            good = (det > 1e-6) & (s_1 > 0.5)
-            Ns[~good] = np.eye(3)
-            Qs = np.linalg.inv(Ns)
-            x = np.einsum("...ij,...j->...i", Qs, rhs / scale) / scale
-            step = x[..., 0]
+            # equilibrated (unit diagonal) and solved by the adjugate: closed form, whole images at once
+            sa, sd, sf = (np.sqrt(np.maximum(v, 1e-12)) for v in (a_, d_, f_))
+            b, c, e2 = b_ / (sa * sd), c_ / (sa * sf), e_ / (sd * sf)
+            A, B, C = 1 - e2 * e2, c * e2 - b, b * e2 - c
+            D, E, F = 1 - c * c, b * c - e2, 1 - b * b
+            det = A + b * B + c * C
+            # (and texture: a flat window has no gradient, nor grey variance for the gain)
+            good = (det > 1e-6) & (s_1 > 0.5) & (a_ > 1e-4 * s1) & (f_ > 1e-4 * s1)
+            y0, y1, y2 = r0 / sa, r1 / sd, r2 / sf
+            x0 = (A * y0 + B * y1 + C * y2) / det / sa
+            x1 = (B * y0 + D * y1 + E * y2) / det / sd
+            x2 = (C * y0 + E * y1 + F * y2) / det / sf
+            step = x0
             # weighted mean of the squared residual after the fit, and the step's precision
-            res = (s_ee - np.einsum("...i,...i->...", x, rhs)) / s1
-            q_ss = Qs[..., 0, 0] / scale[..., 0] ** 2
+            res = (s_ee - x0 * r0 - x1 * r1 - x2 * r2) / s1
+            q_ss = A / det / (sa * sa)
             sig = np.sqrt(np.maximum(res, 0) * q_ss * s1 / n_eff)
         good &= np.isfinite(step) & np.isfinite(sig)
         return np.where(good, step, 0).astype(np.float32), np.where(good, sig, np.inf), good
