@@ -20,7 +20,8 @@ from adjustment.camera import ideal_from_film, project
 from adjustment.posmodel import PosCalibration, apply_pos_calibration, eo_from_pos
 from adjustment.rotation import rotation_from_angles
 from adjustment.threads import blas_threads
-from sample_data.block import TEST1, TEST2, BlockParams, Terrain, imu_angles, make_camera, multi_ray, simulate_block
+from sample_data.block import (TEST1, TEST2, BlockParams, Terrain, flight_layout, imu_angles, make_camera, multi_ray,
+                               simulate_block)
 
 DEG = np.pi / 180.0
 LARGE = BlockParams(seed=3, n_strips=40, images_per_strip=50, points_per_footprint=14, n_check=100)
@@ -61,13 +62,10 @@ def simulate_large_block(p: BlockParams) -> LargeSim:
     image at once)."""
     rng = np.random.default_rng(p.seed)
     camera = make_camera(p)
-    footprint = p.format_mm * 1e-3 * p.photo_scale
-    base = (1.0 - p.forward_overlap) * footprint
-    spacing = (1.0 - p.side_overlap) * footprint
-    height = p.focal_mm * 1e-3 * p.photo_scale
-    length = base * (p.images_per_strip - 1)
-    width = spacing * (p.n_strips - 1)
-    extent = (-0.5 * footprint, -0.5 * footprint, length + 0.5 * footprint, width + 0.5 * footprint)
+    lay = flight_layout(p)
+    footprint, base, spacing, height = lay.footprint_m, lay.base_m, lay.spacing_m, lay.height_m
+    length, width = lay.length_m, lay.width_m
+    extent = lay.extent_m()
     terrain = Terrain.random(rng, extent, p.terrain_mean_m, p.terrain_relief_m)
     C, A, T, S = [], [], [], []
     t = 0.0

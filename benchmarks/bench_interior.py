@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from benchmarks.memory import peak_rss
+from sample_data.render import dot_ring_patches
 import rasterio
 
 ROWS = COLS = 11_000
@@ -64,26 +65,6 @@ def _canvas(res_mm: float = 0.05) -> np.ndarray:
     return img
 
 
-def _mark_patches(m: np.ndarray, c: np.ndarray, ss: int = 4) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
-    """(row0, col0, coverage of the dark backing disc, coverage of the dot_ring) per mark, supersampled."""
-    minv = np.linalg.inv(m)
-    h = int(2.7 * 1000 / PIXEL_UM) + 2
-    n = 2 * h + 1
-    sub = (np.arange(n * ss) + 0.5) / ss - 0.5
-    out = []
-    for fx, fy in FIDUCIALS_MM:
-        p = c + m @ np.array([fx, fy])
-        c0, r0 = int(p[0]) - h, int(p[1]) - h
-        sc, sr = np.meshgrid(c0 + sub, r0 + sub)
-        dx = minv[0, 0] * (sc - c[0]) + minv[0, 1] * (sr - c[1]) - fx
-        dy = minv[1, 0] * (sc - c[0]) + minv[1, 1] * (sr - c[1]) - fy
-        r = np.hypot(dx, dy)
-        disc = (r <= 2.5).reshape(n, ss, n, ss).mean(axis=(1, 3))
-        ink = (((r <= 0.8) & (r >= 0.65)) | (r <= 0.25)).reshape(n, ss, n, ss).mean(axis=(1, 3))
-        out.append((r0, c0, disc.astype(np.float32), ink.astype(np.float32)))
-    return out
-
-
 def write_scan(path: Path, strip_rows: int = 1024) -> np.ndarray:
     """Render the scan strip by strip into a tiled uint8 GeoTIFF; returns the true mark positions (col, row)."""
     m, c = _truth()
@@ -91,7 +72,7 @@ def write_scan(path: Path, strip_rows: int = 1024) -> np.ndarray:
     canvas = _canvas(res)
     x0 = -126 + res / 2
     base = np.hstack([m @ np.diag([res, -res]), (c + m @ np.array([x0, -x0]))[:, None]])
-    patches = _mark_patches(m, c)
+    patches = dot_ring_patches(m, c, FIDUCIALS_MM)
     profile = dict(driver="GTiff", width=COLS, height=ROWS, count=1, dtype="uint8", tiled=True,
                    blockxsize=TILE, blockysize=TILE, compress="deflate",
                    transform=rasterio.Affine(PIXEL_UM * 1e-6, 0, 0, 0, -PIXEL_UM * 1e-6, 0))  # film metres

@@ -183,19 +183,42 @@ def multi_ray(ii: np.ndarray, pp: np.ndarray, xy: np.ndarray, n_points: int, min
     return ii[sel], remap[pp[sel]], xy[sel], keep
 
 
+@dataclass(frozen=True)
+class FlightLayout:
+    """Ground sizes of a flight plan (m): footprint of a frame, air base, strip spacing, flying height above
+    the mean terrain, and the length and width between the first and last exposure centres."""
+
+    footprint_m: float
+    base_m: float
+    spacing_m: float
+    height_m: float
+    length_m: float
+    width_m: float
+
+    def extent_m(self, origin_m: tuple[float, float] = (0.0, 0.0)) -> tuple[float, float, float, float]:
+        """(x0, y0, x1, y1) covered by the frames of a block whose first exposure is at origin_m."""
+        ox, oy, half = origin_m[0], origin_m[1], 0.5 * self.footprint_m
+        return (ox - half, oy - half, ox + self.length_m + half, oy + self.width_m + half)
+
+
+def flight_layout(p: BlockParams) -> FlightLayout:
+    """The flight plan's ground sizes from the photo scale, format, focal length and overlaps."""
+    footprint = p.format_mm * 1e-3 * p.photo_scale
+    base = (1.0 - p.forward_overlap) * footprint
+    spacing = (1.0 - p.side_overlap) * footprint
+    return FlightLayout(footprint, base, spacing, p.focal_mm * 1e-3 * p.photo_scale,
+                        base * (p.images_per_strip - 1), spacing * (p.n_strips - 1))
+
+
 def simulate_block(p: BlockParams = TEST1) -> SimBlock:
     """Simulate a block with known truth and noisy observations (image, GNSS, IMU, GCP)."""
     rng = np.random.default_rng(p.seed)
     camera = make_camera(p)
-    footprint = p.format_mm * 1e-3 * p.photo_scale
-    base = (1.0 - p.forward_overlap) * footprint
-    spacing = (1.0 - p.side_overlap) * footprint
-    height = p.focal_mm * 1e-3 * p.photo_scale
+    lay = flight_layout(p)
+    footprint, base, spacing, height = lay.footprint_m, lay.base_m, lay.spacing_m, lay.height_m
+    length, width = lay.length_m, lay.width_m
     ox, oy = p.origin_m
-    length = base * (p.images_per_strip - 1)
-    width = spacing * (p.n_strips - 1)
-    extent = (ox - 0.5 * footprint, oy - 0.5 * footprint, ox + length + 0.5 * footprint,
-              oy + width + 0.5 * footprint)
+    extent = lay.extent_m(p.origin_m)
     terrain = Terrain.random(rng, extent, p.terrain_mean_m, p.terrain_relief_m)
 
     # exposures: strips along X, alternating direction, times along the flight

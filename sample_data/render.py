@@ -411,3 +411,26 @@ def render_scan(sim: SimBlock, image_index: int, texture: GroundTexture, geometr
 def fiducials_px(geometry: ScanGeometry, camera: Camera) -> np.ndarray:
     """True scan pixel positions (n, 2) (col, row) of the camera's fiducial marks."""
     return geometry.pixel_from_film_xy(np.asarray(camera.fiducials_mm, float).reshape(-1, 2))
+
+
+def dot_ring_patches(m: np.ndarray, c: np.ndarray, xy_mm, ss: int = 4
+                     ) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Coverage patches of synthetic dot_ring fiducials for tests and benchmarks: per mark at film xy_mm (mm),
+    with scan (col, row) = c + m @ xy, (row0, col0, coverage of the dark 2.5 mm backing disc, coverage of the
+    mark: ring 0.65-0.8 mm and dot 0.25 mm in radius), float32, exact to ss x ss supersampling."""
+    minv = np.linalg.inv(m)
+    h = int(2.7 * float(np.sqrt(abs(np.linalg.det(m))))) + 2
+    n = 2 * h + 1
+    sub = (np.arange(n * ss) + 0.5) / ss - 0.5
+    out = []
+    for fx, fy in np.asarray(xy_mm, float).reshape(-1, 2):
+        p = c + m @ np.array([fx, fy])
+        c0, r0 = int(p[0]) - h, int(p[1]) - h
+        sc, sr = np.meshgrid(c0 + sub, r0 + sub)
+        dx = minv[0, 0] * (sc - c[0]) + minv[0, 1] * (sr - c[1]) - fx
+        dy = minv[1, 0] * (sc - c[0]) + minv[1, 1] * (sr - c[1]) - fy
+        r = np.hypot(dx, dy)
+        disc = (r <= 2.5).reshape(n, ss, n, ss).mean(axis=(1, 3))
+        ink = (((r <= 0.8) & (r >= 0.65)) | (r <= 0.25)).reshape(n, ss, n, ss).mean(axis=(1, 3))
+        out.append((r0, c0, disc.astype(np.float32), ink.astype(np.float32)))
+    return out

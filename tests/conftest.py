@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +145,11 @@ def array_reader(img: np.ndarray):
         return out
 
     return read_window
+
+
+def pipeline_cli(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
+    """`python -m pipeline ARGS` from the project root, as a user runs it; asserts exit code 0."""
+    p = subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=Path(__file__).resolve().parents[1],
+                       capture_output=True, text=True, timeout=timeout)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p

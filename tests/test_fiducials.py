@@ -22,6 +22,7 @@ from adjustment.camera import Camera
 from matching.fiducials import (ALL_ORIENTATIONS, DetectionOptions, DrawnMark, FiducialDetectionError,
                                 MarkDescriptionError, MarkTemplate, Orientation, detect_fiducials, find_frame,
                                 inner_orientation, learn_template, overview_from_reader, render_mark)
+from sample_data.render import dot_ring_patches
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -74,21 +75,8 @@ def film_canvas(seed: int, res_mm: float = 0.1):
 def draw_dot_rings(img, m, c, xy_mm, ss=6):
     """Draw dot_ring marks (exact area coverage by ss x ss supersampling) at film positions xy_mm."""
     rows, cols = img.shape
-    minv = np.linalg.inv(m)
-    s = float(np.sqrt(abs(np.linalg.det(m))))
-    h = int(2.7 * s) + 2
-    n = 2 * h + 1
-    sub = (np.arange(n * ss) + 0.5) / ss - 0.5
-    for fx, fy in xy_mm:
-        p = c + m @ np.array([fx, fy])
-        c0, r0 = int(p[0]) - h, int(p[1]) - h
-        sc, sr = np.meshgrid(c0 + sub, r0 + sub)
-        dx = minv[0, 0] * (sc - c[0]) + minv[0, 1] * (sr - c[1]) - fx
-        dy = minv[1, 0] * (sc - c[0]) + minv[1, 1] * (sr - c[1]) - fy
-        r = np.hypot(dx, dy)
-        ink = ((r <= 0.8) & (r >= 0.65)) | (r <= 0.25)
-        disc = (r <= 2.5).reshape(n, ss, n, ss).mean(axis=(1, 3))
-        mark = ink.reshape(n, ss, n, ss).mean(axis=(1, 3))
+    for r0, c0, disc, mark in dot_ring_patches(m, c, xy_mm, ss):
+        n = disc.shape[0]
         rs0, cs0, rs1, cs1 = max(0, r0), max(0, c0), min(rows, r0 + n), min(cols, c0 + n)
         if rs1 <= rs0 or cs1 <= cs0:
             continue

@@ -7,8 +7,6 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,18 +14,12 @@ import pytest
 
 from adjustment.rotation import rotation_from_angles
 from adjustment.stereo import make_model
+from conftest import pipeline_cli
 from orthophoto.dense import ModelHeights, fuse_dsms, fuse_windows, refine_disparity
 from orthophoto.epipolar import EpipolarGeometry, disparity_of_height, triangulate_disparity
 from orthophoto.grid import Grid, fill_from_reference
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cli(*args):
-    p = subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=ROOT, capture_output=True, text=True,
-                       timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return p
 
 
 def _read(path):
@@ -73,7 +65,7 @@ def test_dense_dsm_within_twice_the_tie_point_height_sigma(sample_project):
     default speckle filter (mismatched patches on periodic field texture: errors of 10 m and more)."""
     import rasterio
 
-    out = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     work = Path(out["work_dir"])
     summary = json.loads((work / "orthophoto" / "summary.json").read_text())
     assert summary["surface"] == "dense"
@@ -110,7 +102,7 @@ def test_dense_dsm_within_twice_the_tie_point_height_sigma(sample_project):
 def _orthophoto_in_a_copy(sample_project: Path, folder: Path, name: str, surface_lines: str) -> tuple[dict, Path]:
     """Run the orthophoto stage alone with other [orthophoto] surface options, in a copy of the sample's
     work folder (the upstream stages reused); returns its summary and the copy's orthophoto folder."""
-    out = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     work = Path(out["work_dir"])
     copy = folder / "work"
     copy.mkdir(parents=True)
@@ -128,7 +120,7 @@ def _orthophoto_in_a_copy(sample_project: Path, folder: Path, name: str, surface
     assert surface_lines in lines
     proj = sample_project.with_name(f"project_{name}.toml")
     proj.write_text("\n".join(lines) + "\n")
-    run = json.loads(_cli("--json", "run", str(proj), "--only", "orthophoto").stdout)
+    run = json.loads(pipeline_cli("--json", "run", str(proj), "--only", "orthophoto").stdout)
     assert [s["stage"] for s in run["stages"] if s["ran"]] == ["orthophoto"]
     return run["stages"][-1]["summary"], copy / "orthophoto"
 
@@ -150,7 +142,7 @@ def test_tie_point_surface_is_written_as_the_dsm(sample_project, tmp_path):
 
 def test_external_dem_is_written_as_the_dsm(sample_project, tmp_path):
     """surface = "dem" with the dense run's dsm.tif as the external DEM: the same heights come back out."""
-    out = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     dem = tmp_path / "dem.tif"
     shutil.copy2(Path(out["work_dir"]) / "orthophoto" / "dsm.tif", dem)
     s, folder = _orthophoto_in_a_copy(sample_project, tmp_path, "dem", f'surface = "dem"\ndem = "{dem.as_posix()}"')

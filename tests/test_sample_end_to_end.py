@@ -5,20 +5,11 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cli(*args):
-    p = subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=ROOT, capture_output=True, text=True,
-                       timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return p
+from conftest import pipeline_cli
 
 
 def _rows(path):
@@ -27,15 +18,15 @@ def _rows(path):
 
 
 def test_sample_runs_then_reuses_everything(sample_project):
-    first = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    first = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     names = [s["stage"] for s in first["stages"]]
     assert names[0] == "import" and names[-1] == "report" and "adjustment" in names
     work = Path(first["work_dir"])
     for n in names:
         assert (work / n / "manifest.json").is_file(), n
-    second = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    second = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     assert [s["ran"] for s in second["stages"]] == [False] * len(names)
-    status = _cli("status", str(sample_project)).stdout
+    status = pipeline_cli("status", str(sample_project)).stdout
     assert all(line.split()[1] == "fresh" for line in status.strip().splitlines()), status
 
     # inner orientation recovers the simulated scan geometry: fiducial RMS below half a pixel on every scan
@@ -99,7 +90,7 @@ def test_sample_products(sample_project):
     is a Cloud-Optimized GeoTIFF in the project CRS."""
     import rasterio
 
-    first = json.loads(_cli("--json", "run", str(sample_project)).stdout)
+    first = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     work = Path(first["work_dir"])
     dg = json.loads((work / "dg" / "summary.json").read_text())["comparison"]["orientations"]
     # adjusted models: y-parallax a fraction of the 80 um scan pixel (the manual GCP measurements, 0.3 px,
