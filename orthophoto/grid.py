@@ -152,11 +152,20 @@ class Surface:
         ci, ri = ci - clo, ri - rlo
         ci1 = np.minimum(ci + 1, h.shape[1] - 1)
         ri1 = np.minimum(ri + 1, h.shape[0] - 1)
-        cols = h[:, ci] * (1 - tc)[None, :] + h[:, ci1] * tc[None, :]
-        out = cols[ri] * (1 - tr)[:, None] + cols[ri1] * tr[:, None]
-        out[~okr, :] = np.nan
-        out[:, ~okc] = np.nan
-        return out.astype(np.float32)
+        cols = h[:, ci1] - h[:, ci]
+        cols *= tc[None, :]
+        cols += h[:, ci]  # the DEM rows interpolated to the window's columns (few rows)
+        # out = top + (bottom - top) * tr, in place on the window-sized arrays
+        out = np.take(cols, ri, axis=0)
+        bottom = np.take(cols, ri1, axis=0)
+        bottom -= out
+        bottom *= tr[:, None]
+        out += bottom
+        if not okr.all():
+            out[~okr, :] = np.nan
+        if not okc.all():
+            out[:, ~okc] = np.nan
+        return out
 
 
 def _weights(pos: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
