@@ -230,11 +230,34 @@ class _Overviews:
         ds.write(np.moveaxis(out, -1, 0), window=Window(c0, r0, out.shape[1], out.shape[0]))
         return v, wgt
 
+    def _first_level_uint8(self, r0: int, c0: int, a: np.ndarray, valid: np.ndarray):
+        """The 2x2 level of a partly valid uint8 tile (nodata 0, even size) in integers: sums of the valid
+        pixels over their count, rounded; returns the level's (mean, weight) as _reduce does."""
+        h, w, nb = a.shape
+        m = valid.view(np.uint8)
+        s16 = cv2.copyTo(a, m).reshape(a.shape).astype(np.uint16)
+        np.left_shift(s16, 2, out=s16)  # x 4: OpenCV's exact 2x2 area mean of integers is then the sum
+        size = (w // 2, h // 2)
+        sums = cv2.resize(s16, size, interpolation=cv2.INTER_AREA).reshape(h // 2, w // 2, nb)
+        count = cv2.resize(m * np.uint8(4), size, interpolation=cv2.INTER_AREA)  # valid pixels per cell, 0..4
+        n = cv2.merge([count.astype(np.uint16)] * nb) if nb > 1 else count.astype(np.uint16)
+        out = cv2.divide(sums, n.reshape(sums.shape)).astype(np.uint8)  # rounded; 0 (nodata) where no pixel
+        ds = self.ds[0]
+        ds.write(np.moveaxis(out.reshape(h // 2, w // 2, nb), -1, 0),
+                 window=Window(c0 // 2, r0 // 2, w // 2, h // 2))
+        return sums.astype(np.float32) * np.float32(0.25), count.astype(np.float32) * np.float32(0.25)
+
     def add(self, r0: int, c0: int, a: np.ndarray, valid: np.ndarray) -> None:
         """Average a level-0 tile (h, w, bands) with its validity into every streamed level."""
         valid = np.asarray(valid, bool)
         if valid.all() and a.dtype.kind in "uif" and a.shape[2] <= 4:
             v, wgt = a, None
+        elif a.dtype == np.uint8 and self.nodata == 0 and a.shape[2] <= 4 and a.shape[0] % 2 == 0 \
+                and a.shape[1] % 2 == 0 and self.streamed:
+            v, wgt = self._first_level_uint8(r0, c0, a, valid)
+            for f, ds in zip(self.streamed[1:], self.ds[1:]):
+                v, wgt = self._reduce(ds, r0 // f, c0 // f, v, wgt)
+            return
         elif a.shape[2] <= 4 and a.dtype.kind in "uif":  # OpenCV's masked copy: zeros where not valid
             v, wgt = cv2.copyTo(a, valid.view(np.uint8)).reshape(a.shape).astype(np.float32), \
                 valid.astype(np.float32)
@@ -253,6 +276,22 @@ class _Overviews:
         for p, _ in self.files:
             if p.exists():
                 p.unlink()
+
+
+def _bumped(a: np.ndarray, valid: np.ndarray | None, nodata, dt: np.dtype) -> np.ndarray:
+    """A tile as the raster's type with valid pixels equal to nodata moved off it (_bump), as a new array
+    (the caller's tile is left as it is)."""
+    if nodata == 0 and dt == np.uint8 and a.dtype == dt and a.ndim == 3 and a.shape[2] <= 4:
+        # one pass to a new array: max(a, 1), then the pixels outside the valid mask copied back unchanged
+        out = np.maximum(a, dt.type(1))
+        if valid is not None:
+            invalid = ~np.asarray(valid, bool)
+            if invalid.any():
+                cv2.copyTo(np.ascontiguousarray(a), invalid.view(np.uint8), out)
+        return out
+    out = a.astype(dt, copy=True)
+    _bump(out, valid, nodata, dt)
+    return out
 
 
 def _bump(a: np.ndarray, valid: np.ndarray, nodata, dt: np.dtype) -> None:
@@ -338,8 +377,7 @@ def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int
                     a = arr.reshape(h, w, -1) if arr.ndim == 3 else arr.reshape(h, w, 1)
                     if a.shape[2] != count:
                         raise RasterError(f"tile has {a.shape[2]} bands, the raster {count}", path)
-                    a = a.astype(dt, copy=True)
-                    _bump(a, valid, nodata, dt)
+                    a = _bumped(a, valid, nodata, dt)
                     ds.write(np.moveaxis(a, -1, 0), window=Window(c0, r0, w, h))
                     if ovr is not None:
                         if r0 % (block) or c0 % (block) or (h % block and r0 + h != grid.height) or \

@@ -40,8 +40,10 @@ def test_cog_overviews_are_nodata_aware_means(tmp_path, block, aligned):
     a[~valid] = 0
     a[5:7, 150:152] = 0  # valid zeros: nudged to 1
     valid[5:7, 150:152] = True
+    given = a.copy()
     path = write_geotiff(tmp_path / "t.tif", grid, "EPSG:32633", _tiles(a, valid, block if aligned else 50),
                          count=2, dtype="uint8", nodata=0, block=block)
+    assert np.array_equal(a, given)  # the caller's tiles are not modified (valid zeros nudged in a copy)
     expect = np.where(valid[..., None], np.maximum(a, 1), 0)
     with rasterio.open(path) as ds:
         assert ds.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
