@@ -152,13 +152,15 @@ def filmtri_orthos(out_dir: Path, grids: list, interp: str = "cubic", data: Path
     from pipeline.rasters import read_surface, write_orthophotos
 
     crs = rasterio.crs.CRS.from_string(ngi_crs(data))
-    jobs = [(im, grid, read_surface(data / "ngi" / "dem.tif", grid.bounds)[0], out_dir / f"{im.name}_filmtri.tif")
-            for im, grid in zip(ngi_images(data), grids)]
+    b = np.array([g.bounds for g in grids])  # the DEM read once for the block, as the orthophoto stage does
+    dem = read_surface(data / "ngi" / "dem.tif", (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max()))[0]
+    jobs = [(im, grid, dem, out_dir / f"{im.name}_filmtri.tif") for im, grid in zip(ngi_images(data), grids)]
     return write_orthophotos(jobs, crs, workers=workers, interp=interp, level=level, compress=compress)
 
 
 def _filmtri_worker(spec_path: str) -> None:
     """Subprocess entry: orthorectify with filmtri onto the grids in a spec file; print timing and memory."""
+    import pipeline.rasters  # noqa: F401  (imported before the timer starts, as orthority's worker does)
     from orthophoto import Grid
 
     spec = json.loads(Path(spec_path).read_text())
