@@ -192,3 +192,30 @@ def test_lsm_options_check_the_prefilter_and_lag():
             LsmOptions(**bad)
     with pytest.raises(LsmError, match="correlation_lag_px"):
         LsmOptions(half_window_px=5, correlation_lag_px=6)
+
+
+def _fractal(size, blur_px, rng):
+    """A 1/f^2 random field (power; a scene's spectrum), blurred by a Gaussian of blur_px in the Fourier domain."""
+    f = np.fft.fftfreq(size)
+    fr = np.hypot(*np.meshgrid(f, f))
+    amp = np.where(fr > 0, 1.0 / np.maximum(fr, 1e-9), 0.0) * np.exp(-2 * np.pi**2 * blur_px**2 * fr**2)
+    z = np.real(np.fft.ifft2(amp * np.exp(2j * np.pi * rng.uniform(size=(size, size)))))
+    return z / z.std()
+
+
+@pytest.mark.parametrize("blur_px", [0.0, 2.0])
+def test_effective_resolution_finds_where_the_scene_signal_meets_the_floor(blur_px):
+    """Scene: a 1/f^2 field blurred by blur_px; floor: an independent sharp 1/f^2 field 20 dB weaker (what the
+    blocks of a JPEG look like). The scene's whitened power exp(-4 pi^2 s^2 f^2) meets the floor 0.01 at
+    f = sqrt(ln 100) / (2 pi s): 0.171 cycles/px for s = 2 px (effective pixel 2.9 px); a sharp scan: 1."""
+    from matching.lsm import Resolution, effective_resolution
+
+    rng = np.random.default_rng(7)
+    img = 100.0 + 20.0 * (_fractal(2048, blur_px, rng) + 0.1 * _fractal(2048, 0.0, rng))
+    res = effective_resolution(_reader(img.astype(np.float32)), img.shape, tiles=16, size=512, margin_px=100)
+    expected = 1.0 if blur_px == 0 else 0.5 / (np.sqrt(np.log(100.0)) / (2 * np.pi * blur_px))
+    assert res.factor == pytest.approx(expected, rel=0.15), res
+    opt = res.options(LsmOptions(half_window_px=10, prefilter_sigma_px=0.7))
+    assert opt.half_window_px == round(10 * res.factor) and opt.prefilter_sigma_px == pytest.approx(0.7 * res.factor,
+                                                                                                    abs=0.01)
+    assert Resolution(crossover_cycles_px=0.5, floor=0.0, factor=1.0).options(LsmOptions()) == LsmOptions()

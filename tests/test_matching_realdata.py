@@ -3,24 +3,32 @@
 DBAT SXB (../shared/data/dbat-sxb, 5 digital aerial frames of 8858 x 12996 px over Strasbourg): SIFT on
 pyramid level 2 in tiles, exhaustive pairing (5 images, no attitudes: 10 pairs, stated by select_pairs),
 ratio test + RANSAC, multi-image tracks, Gruber-region thinning and least-squares matching at full
-resolution; exactly the library functions the matching stage chains. The tie points replace DBAT's
+resolution; exactly the library functions the matching stage chains, with the stage's LSM options
+(lsm_half_window_px, lsm_prefilter_sigma_px) set from the frames' measured effective pixel (below; the stage
+does not measure it itself). The tie points replace DBAT's
 PhotoModeler SmartPoints and keep their prior (1 px), DBAT's manual marks (0.5 px) give the control and
 check points, and the block is adjusted with DBAT's set-up (tests/test_dbat_sxb.py: IO fixed, 14 control,
 check points 351 and 410 whose rays are tie observations, no POS) plus the pipeline's quality control
 (data snooping of the image points; no variance components, so the weights stay DBAT's). The criterion is
-DBAT's published check-point RMS with its own tie points, 0.421 m (RMS of the two 3-D differences).
-Only two check points decide it, so it is a coarse figure: their 3-D differences move by ~0.1 m with the
-set of tie points (see the printed figures); the other assertions are properties of the tie points.
+DBAT's published check-point RMS with its own tie points, 0.421 m (RMS of the two 3-D differences); measured
+0.398 m (351: (0.22, -0.01, -0.47) m, 410: (0.07, -0.18, -0.11) m). Only two check points decide it, so it is a
+coarse figure: the adjustment's own sigma of their heights is 0.14 and 0.11 m, and LSM windows of 16-36 px
+give 0.40-0.47 m (the window here is not chosen by this figure but by the rule below); a change of a few cm
+is not by itself a change of the tie points' precision. The other assertions are properties of the tie points.
 A second SXB test adds tracks.verify_tie_points (not yet chained by the stage): LSM observations off their
 pair's epipolar geometry, re-fitted at full resolution, are dropped before the adjustment; asserted is
 that the snooping then finds far fewer blunders (the pair matching's RANSAC works at the features'
 level, 1.5 level px = 6 scan px, so a point that LSM moved onto a look-alike is not caught there).
 
-The JPEGs are heavily compressed (~0.07 bit/px) and blurred well beyond one pixel, so LSM uses a larger
-window (half size 16 px) and a looser convergence tolerance (0.02 px) than the stage's film defaults; the
-tie-point sigma0 is the RMS of their residuals after the adjustment in pixels, bounded by 1.5 px: DBAT's own
-SmartPoints come out at sigma0 1.18 x 0.5 px ~ 0.6 px for the marks, and automatic points on urban
-relief, trees and cars are worse.
+The JPEGs are heavily compressed (~0.07 bit/px) and blurred well beyond one pixel: their scene signal meets
+the floor of the JPEG blocks' edges at ~0.18 cycles/px (lsm.effective_resolution), an effective pixel of
+2.8 px, so LSM's film window and prefilter are scaled by it (half window 10 -> 28 px, prefilter 0.7 -> 1.95
+px; Resolution.options), with a looser convergence tolerance (0.02 px). Against the 16 px window used before,
+this brings the tie-point sigma0 (the RMS of their residuals after the adjustment, per coordinate, over their
+redundancy) from 0.74 to 0.66 px and the snooping's rejections from 35 of 1107 to 22 of 1294 rays. The bound
+is 1.5 px: DBAT's own SmartPoints, adjusted the same way, come out at 1.05 px (DBAT's "0.589 px" is its
+sigma0 1.18 times the marks' 0.5 px prior; the SmartPoints' prior is 1 px), and automatic points on urban
+relief, trees and cars carry a heavy tail (a tenth of the rays hold 60 % of the sum of squares).
 
 ODM Toledo (../shared/data/odm-toledo-dji, 16 DJI drone frames, 2400 x 1800 px, UTM positions from EXIF in
 cameras_32617.txt): pairs from the positions alone (pairs.select_pairs: spatial, the 6 nearest centres), SIFT
@@ -48,7 +56,7 @@ from adjustment.quality import adjust_with_quality
 from adjustment.rotation import AngleConvention
 from conftest import array_reader, shared_data
 from matching.features import FeatureOptions, FilmMask, extract_features
-from matching.lsm import reference_patches, refine_points
+from matching.lsm import effective_resolution, reference_patches, refine_points
 from matching.matchers import MatchOptions, match_pair
 from matching.pairs import PairOptions, select_pairs
 from matching.thinning import ThinningOptions
@@ -123,9 +131,13 @@ def sxb_tie_points():
     steps["matching"] = time.perf_counter() - t0 - sum(steps.values())
     tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=(8, 8), per_region=6))
     plan = plan_refinement(tracks, feats)
-    # the matching stage's [matching] options for compressed digital frames
-    lopt = MatchingConf(lsm_half_window_px=16, lsm_max_iterations=50, lsm_tolerance_px=0.02,
-                        lsm_max_shift_px=8.0).lsm_options()
+    # the matching stage's [matching] LSM options for compressed digital frames: the film window and prefilter
+    # scaled by the frames' measured effective pixel (median over the images; lsm.effective_resolution)
+    resolution = sorted((effective_resolution(array_reader(img), img.shape) for img in imgs),
+                        key=lambda r: r.factor)[len(imgs) // 2]
+    lopt = resolution.options(MatchingConf(lsm_max_iterations=50, lsm_tolerance_px=0.02,
+                                           lsm_max_shift_px=8.0).lsm_options())
+    steps["resolution"] = time.perf_counter() - t0 - sum(steps.values())
     patches, refined = {}, {}
     for i, img in enumerate(imgs):
         ks, at = plan.reference_positions(i)
@@ -139,7 +151,7 @@ def sxb_tie_points():
     seconds = time.perf_counter() - t0
     steps["tracks + lsm"] = seconds - sum(steps.values())
     return dict(cam=cam, files=files, feats=feats, pairs=pairs, matches=matches, tracks=tracks, tie=tie,
-                seconds=seconds, steps=steps)
+                seconds=seconds, steps=steps, resolution=resolution, lsm_options=lopt)
 
 
 def _rms3(delta_m: np.ndarray) -> float:
@@ -155,7 +167,9 @@ def test_sxb_tie_points_cover_every_image_with_multi_ray_points(sxb_tie_points):
     rays = np.bincount(tie.obs_track, minlength=tie.n_tracks)
     print(f"\nSXB: {tie.n_tracks} tie points, {len(tie.obs_track)} rays, per image {per_image.tolist()}, rays "
           f"histogram {tie.stats['rays_histogram']}, pair inliers {[len(m) for m in s['matches']]}, LSM rejected "
-          f"{tie.stats['n_lsm_rejected']}, median LSM sigma {tie.stats['median_sigma_px']:.2f} px, "
+          f"{tie.stats['n_lsm_rejected']}, median LSM sigma {tie.stats['median_sigma_px']:.2f} px; effective pixel "
+          f"{s['resolution'].factor:.2f} px (crossover {s['resolution'].crossover_cycles_px:.3f} cycles/px): LSM half "
+          f"window {s['lsm_options'].half_window_px} px, prefilter {s['lsm_options'].prefilter_sigma_px} px; "
           f"{s['seconds']:.1f} s (" + ", ".join(f"{k} {v:.1f} s" for k, v in s["steps"].items()) + ")")
     assert (per_image >= 50).all(), per_image
     # the three strip images overlap ~60 %, the two cross-strip images less: most points are seen 3+ times
@@ -165,6 +179,7 @@ def test_sxb_tie_points_cover_every_image_with_multi_ray_points(sxb_tie_points):
     g = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_img, n_img))
     assert connected_components(g, directed=False)[0] == 1
     assert np.median(tie.sigma_px[~tie.is_reference]) < 0.3  # LSM's own (optimistic) precision
+    assert 2.2 < s["resolution"].factor < 3.5  # measured 2.6-3.0 on the five frames (blur and JPEG blocks)
 
 
 def _adjust_sxb(s: dict, tie, label: str) -> dict:
@@ -222,10 +237,12 @@ def test_sxb_epipolar_verification_removes_blunders_before_the_adjustment(sxb_ti
     assert (np.bincount(ver.obs_image, minlength=len(sxb_tie_points["files"])) >= 50).all()
 
 
-@pytest.mark.xfail(strict=True, reason="measured check RMS 0.427 m (351: dZ -0.50 m) with our tie points vs DBAT's "
-                                       "0.421 m with its SmartPoints (2026-12-13)")
 def test_sxb_check_rms_no_worse_than_dbat(sxb_adjusted):
+    """Issue 6 on real frames: measured 0.398 m against DBAT's 0.421 m (a coarse figure, see the module)."""
     rms = sxb_adjusted["rms"]
+    sig = sxb_adjusted["res"].check_sigma_m
+    print(f"SXB check RMS {rms:.3f} m (DBAT {DBAT_CHECK_RMS_M} m); the adjustment's sigmas of the check points "
+          f"{np.round(sig, 3).tolist()} m")
     assert rms <= DBAT_CHECK_RMS_M, f"check RMS {rms:.3f} m > DBAT's {DBAT_CHECK_RMS_M} m"
 
 
