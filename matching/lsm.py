@@ -28,10 +28,11 @@ Effective resolution: window and prefilter are designed for a scan resolved to i
 blurred well beyond one pixel, or a JPEG whose blocks' edges bury the detail (DBAT's SXB frames, ~0.07 bit/px),
 carries scene signal only up to a lower frequency; effective_resolution measures it from the power spectrum
 (where the whitened spectrum f^2 P meets its high-frequency floor) and Resolution.options scales window and
-prefilter by the effective pixel, so that they span the same number of resolved elements. On SXB (effective
-pixel 2.8 px: half window 10 -> 28 px, prefilter 0.7 -> 1.95 px) the tie points' a-posteriori sigma drops from
-0.74 to 0.66 px with fewer blunders (35 -> 22 of ~1.2k rays); on the rendered film block of
-tests/test_matching_rendered.py (1.8 px) the errors against the truth drop by a third (rms 0.027 -> 0.018 px).
+prefilter (and the residual-correlation lag of the sigma) by the effective pixel, so that they span the same
+number of resolved elements. On SXB (effective pixel 2.8 px: half window 10 -> 28 px, prefilter 0.7 -> 1.95 px,
+lag 3 -> 8 px) the tie points' a-posteriori sigma drops from 0.74 px (the hand-set 16 px window) to 0.64 px with
+fewer blunders (35 -> 17 of ~1.2k rays); on the rendered film block of tests/test_matching_rendered.py (1.8 px)
+the errors against the truth drop by a third (rms 0.027 -> 0.018 px).
 
 Window reading goes through ``read_window(row0, col0, height, width) -> ndarray`` (zero outside the scan).
 """
@@ -433,11 +434,13 @@ class Resolution:
 
     def options(self, base: "LsmOptions") -> "LsmOptions":
         """``base`` (designed for a scan resolved to its Nyquist frequency) at this effective resolution:
-        window and prefilter scaled by ``factor``, so that they span the same number of resolved elements."""
+        window and prefilter scaled by ``factor``, so that they span the same number of resolved elements, and
+        the residual-correlation lag of the sigma with them (the residuals are correlated over the blur)."""
         from dataclasses import replace
 
-        return replace(base, half_window_px=int(round(base.half_window_px * self.factor)),
-                       prefilter_sigma_px=round(base.prefilter_sigma_px * self.factor, 2))
+        h = int(round(base.half_window_px * self.factor))
+        return replace(base, half_window_px=h, prefilter_sigma_px=round(base.prefilter_sigma_px * self.factor, 2),
+                       correlation_lag_px=min(h, int(round(base.correlation_lag_px * self.factor))))
 
 
 def effective_resolution(read_window: ReadWindow, shape_px: tuple[int, int], tiles: int = 24, size: int = 512,

@@ -218,4 +218,5 @@ def test_effective_resolution_finds_where_the_scene_signal_meets_the_floor(blur_
     opt = res.options(LsmOptions(half_window_px=10, prefilter_sigma_px=0.7))
     assert opt.half_window_px == round(10 * res.factor) and opt.prefilter_sigma_px == pytest.approx(0.7 * res.factor,
                                                                                                     abs=0.01)
+    assert opt.correlation_lag_px == round(3 * res.factor)
     assert Resolution(crossover_cycles_px=0.5, floor=0.0, factor=1.0).options(LsmOptions()) == LsmOptions()
