@@ -3,10 +3,9 @@
 DBAT SXB (../shared/data/dbat-sxb, 5 digital aerial frames of 8858 x 12996 px over Strasbourg): SIFT on
 pyramid level 2 in tiles, exhaustive pairing (5 images, no attitudes: 10 pairs, stated by select_pairs),
 ratio test + RANSAC, multi-image tracks, Gruber-region thinning and least-squares matching at full
-resolution; exactly the library functions the matching stage chains, with the stage's LSM options
-(lsm_half_window_px, lsm_prefilter_sigma_px) set from the frames' measured effective pixel (below; the stage
-does not measure it itself). The tie points replace DBAT's
-PhotoModeler SmartPoints and keep their prior (1 px), DBAT's manual marks (0.5 px) give the control and
+resolution; exactly the library functions the matching stage chains, with the stage's LSM options for such
+frames ([matching] lsm_resolution = "measured": the LSM sizes scaled by the frames' measured effective pixel,
+MatchingConf.lsm_options_at, below). The tie points replace DBAT's PhotoModeler SmartPoints and keep their prior (1 px), DBAT's manual marks (0.5 px) give the control and
 check points, and the block is adjusted with DBAT's set-up (tests/test_dbat_sxb.py: IO fixed, 14 control,
 check points 351 and 410 whose rays are tie observations, no POS) plus the pipeline's quality control
 (data snooping of the image points; no variance components, so the weights stay DBAT's). The criterion is
@@ -132,12 +131,12 @@ def sxb_tie_points():
     steps["matching"] = time.perf_counter() - t0 - sum(steps.values())
     tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=(8, 8), per_region=6))
     plan = plan_refinement(tracks, feats)
-    # the matching stage's [matching] LSM options for compressed digital frames: the film window and prefilter
-    # scaled by the frames' measured effective pixel (median over the images; lsm.effective_resolution)
-    resolution = sorted((effective_resolution(array_reader(img), img.shape) for img in imgs),
-                        key=lambda r: r.factor)[len(imgs) // 2]
-    lopt = resolution.options(MatchingConf(lsm_max_iterations=50, lsm_tolerance_px=0.02,
-                                           lsm_max_shift_px=8.0).lsm_options())
+    # the matching stage's [matching] LSM options for compressed digital frames: lsm_resolution = "measured"
+    # (the film window and prefilter scaled by the frames' median effective pixel, lsm.effective_resolution)
+    resolutions = [effective_resolution(array_reader(img), img.shape) for img in imgs]
+    resolution = sorted(resolutions, key=lambda r: r.factor)[len(imgs) // 2]
+    lopt = MatchingConf(lsm_resolution="measured", lsm_max_iterations=50, lsm_tolerance_px=0.02,
+                        lsm_max_shift_px=8.0).lsm_options_at(resolutions)
     steps["resolution"] = time.perf_counter() - t0 - sum(steps.values())
     patches, refined = {}, {}
     for i, img in enumerate(imgs):

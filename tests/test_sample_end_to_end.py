@@ -17,6 +17,26 @@ def _rows(path):
         return [r for r in csv.reader(f) if r and not r[0].startswith("#")]
 
 
+def _tie_point_figures(work: Path, pixel_mm: float, label: str) -> tuple[float, float, float]:
+    """Share of the tie-point and of all image observations rejected by the adjustment, and the a-posteriori
+    sigma of a tie-point coordinate (scan px) over the used ones: sqrt(sum v^2 / sum r)."""
+    tie_obs = {(r[0], r[1]) for r in _rows(work / "matching" / "tie_points.csv")[1:]}
+    rel = [r for r in _rows(work / "adjustment" / "reliability.csv")[1:] if r[0] == "image"]
+    image_obs = {(r[2], r[3]) for r in rel}
+    rejected_image = {(r[2], r[3]) for r in _rows(work / "adjustment" / "rejected.csv")[1:] if r[0] == "image"}
+    share_tie = len(rejected_image & tie_obs) / len(tie_obs)
+    share_image = len(rejected_image) / len(image_obs)
+    used = [r for r in rel if (r[2], r[3]) in tie_obs and r[5] == "used"]
+    vr = np.array([[float(r[6]), float(r[8])] for r in used])
+    vr = vr[np.all(np.isfinite(vr), axis=1)]
+    sigma0_tie_px = float(np.sqrt(np.sum(vr[:, 0] ** 2) / np.sum(vr[:, 1]))) / (pixel_mm * 1e3)
+    rays = np.bincount(np.unique([int(p[1:]) for p, _ in tie_obs], return_inverse=True)[1])
+    print(f"\n{label}: {len(rays)} tie points, {np.mean(rays >= 3):.1%} with >= 3 rays; rejected {share_tie:.2%} of "
+          f"{len(tie_obs)} tie-point and {share_image:.2%} of {len(image_obs)} image observations; tie-point "
+          f"sigma0 {sigma0_tie_px:.3f} scan px")
+    return share_tie, share_image, sigma0_tie_px
+
+
 def test_sample_runs_then_reuses_everything(sample_project):
     first = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     names = [s["stage"] for s in first["stages"]]
@@ -63,24 +83,46 @@ def test_sample_runs_then_reuses_everything(sample_project):
     # issue 6: the adjustment rejects at most 0.5% of the matched tie-point observations (and of all image
     # observations, the manual GCP measurements included) as blunders, and the a-posteriori sigma of a tie-point
     # coordinate, sqrt(sum v^2 / sum r) over the used ones, is at most 0.3 scan px
-    tie_obs = {(r[0], r[1]) for r in _rows(work / "matching" / "tie_points.csv")[1:]}
-    rel = [r for r in _rows(work / "adjustment" / "reliability.csv")[1:] if r[0] == "image"]
-    image_obs = {(r[2], r[3]) for r in rel}
-    rejected_image = {(r[2], r[3]) for r in _rows(work / "adjustment" / "rejected.csv")[1:] if r[0] == "image"}
-    share_tie = len(rejected_image & tie_obs) / len(tie_obs)
-    share_image = len(rejected_image) / len(image_obs)
-    used = [r for r in rel if (r[2], r[3]) in tie_obs and r[5] == "used"]
-    vr = np.array([[float(r[6]), float(r[8])] for r in used])
-    vr = vr[np.all(np.isfinite(vr), axis=1)]
-    sigma0_tie_px = float(np.sqrt(np.sum(vr[:, 0] ** 2) / np.sum(vr[:, 1]))) / (pixel_mm * 1e3)
-    rays = np.bincount(np.unique([int(p[1:]) for p, _ in tie_obs], return_inverse=True)[1])
-    print(f"\nsample: {len(rays)} tie points, {np.mean(rays >= 3):.1%} with >= 3 rays; rejected {share_tie:.2%} of "
-          f"{len(tie_obs)} tie-point and {share_image:.2%} of {len(image_obs)} image observations; tie-point "
-          f"sigma0 {sigma0_tie_px:.3f} scan px")
+    share_tie, share_image, sigma0_tie_px = _tie_point_figures(work, pixel_mm, "sample")
     assert share_tie <= 0.005, f"{share_tie:.2%} of the tie-point observations rejected"
     assert share_image <= 0.005, f"{share_image:.2%} of the image observations rejected"
     assert sigma0_tie_px <= 0.3, sigma0_tie_px
     # check points as accurate as the adjustment says they should be (survey noise included)
+    assert adj["check_rmse_xy_m"] < 1.3 * adj["check_expected_xy_m"]
+    assert adj["check_rmse_z_m"] < 1.3 * adj["check_expected_z_m"]
+
+
+def test_sample_matching_at_the_measured_resolution(sample_project, tmp_path):
+    """[matching] lsm_resolution = "measured" on the sample (a copy of the project): each scan's effective pixel
+    is measured (the renders are blurred to ~1.9 px), the LSM sizes are scaled by the block's median, and the
+    tie points come out more precise after the adjustment than with the nominal film sizes (measured here:
+    tie-point sigma0 0.028 -> 0.019 scan px, rejected 0.43 % -> 0.50 %: the default stays nominal)."""
+    import shutil
+
+    nominal = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)  # reused when already run
+    nominal_work = Path(nominal["work_dir"])
+    copy = tmp_path / "sample"
+    shutil.copytree(sample_project.parent, copy)
+    text = (copy / "project.toml").read_text()
+    text = "\n".join(f'work_dir = "{tmp_path / "work"}"' if line.startswith("work_dir") else line
+                     for line in text.splitlines())
+    (copy / "project.toml").write_text(text + '\n\n[matching]\nlsm_resolution = "measured"\n')
+    for stage in ("import", "inner_orientation", "matching", "adjustment"):
+        pipeline_cli("-q", "run", "--only", stage, str(copy / "project.toml"))
+    work = tmp_path / "work"
+    lsm = json.loads((work / "matching" / "summary.json").read_text())["lsm"]
+    factors = np.array(list(lsm["effective_pixel_px"].values()))
+    assert lsm["resolution"] == "measured" and len(factors) == 21
+    assert np.all((factors > 1.5) & (factors < 2.5)), factors
+    median = float(np.sort(factors)[len(factors) // 2])
+    assert lsm["half_window_px"] == round(10 * median) and lsm["prefilter_sigma_px"] == round(0.7 * median, 2)
+    pixel_mm = float(json.loads((sample_project.parent / "truth" / "truth.json").read_text())
+                     ["scan_params"]["pixel_um"]) * 1e-3
+    share_m, _, sigma_m = _tie_point_figures(work, pixel_mm, "sample, lsm_resolution measured")
+    _, _, sigma_n = _tie_point_figures(nominal_work, pixel_mm, "sample, lsm_resolution nominal")
+    assert sigma_m < 0.8 * sigma_n, (sigma_m, sigma_n)
+    assert share_m <= 0.01
+    adj = json.loads((work / "adjustment" / "summary.json").read_text())
     assert adj["check_rmse_xy_m"] < 1.3 * adj["check_expected_xy_m"]
     assert adj["check_rmse_z_m"] < 1.3 * adj["check_expected_z_m"]
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from adjustment.rotation import rotation_from_angles
 from matching.features import FeatureOptions, FilmMask, extract_features
-from matching.lsm import LsmError, LsmOptions, reference_patches, refine_points
+from matching.lsm import LsmError, LsmOptions, Resolution, effective_resolution, reference_patches, refine_points
 from matching.matchers import MatchOptions, PairPrediction, match_pair, tolerance_from_pos
 from matching.pairs import PairOptions, select_pairs
 from matching.thinning import ThinningOptions
@@ -48,6 +48,10 @@ class MatchingConf:
                                           "position (scan px)")
     lsm_min_correlation: float = option(0.85, "least-squares matching drops a point whose final correlation is "
                                               "lower")
+    lsm_resolution: str = option("nominal", "'measured': each scan's effective pixel is measured from its power "
+                                            "spectrum and the LSM window, prefilter and residual lag are scaled by "
+                                            "the block's median (blurred or block-compressed scans); 'nominal': "
+                                            "the lsm_* sizes as given")
     max_sigma_px: float = option(0.5, "tie-point observations with a larger LSM sigma are dropped (scan px)")
     min_sigma_px: float = option(0.01, "floor of the tie-point sigma given to the adjustment (scan px): 8-bit "
                                        "scans and interpolation limit LSM to about this")
@@ -60,6 +64,8 @@ class MatchingConf:
     def validate(self) -> None:
         if self.grid[0] < 3 or self.grid[1] < 3:
             raise ValueError("grid must be at least 3 x 3 (the Gruber positions)")
+        if self.lsm_resolution not in ("nominal", "measured"):
+            raise ValueError(f"lsm_resolution must be 'nominal' or 'measured', got {self.lsm_resolution!r}")
         if not 0.0 < self.lsm_min_correlation <= 1.0:
             raise ValueError(f"lsm_min_correlation must be in (0, 1], got {self.lsm_min_correlation}")
         try:
@@ -72,6 +78,17 @@ class MatchingConf:
         return LsmOptions(half_window_px=self.lsm_half_window_px, prefilter_sigma_px=self.lsm_prefilter_sigma_px,
                           max_iterations=self.lsm_max_iterations, tolerance_px=self.lsm_tolerance_px,
                           max_shift_px=self.lsm_max_shift_px, min_correlation=self.lsm_min_correlation)
+
+
+    def lsm_options_at(self, resolutions: list[Resolution] | None) -> LsmOptions:
+        """The LSM options for scans of these measured resolutions: with lsm_resolution 'measured', the
+        lsm_* sizes scaled by the median effective pixel of the block (Resolution.options); else as given."""
+        base = self.lsm_options()
+        if self.lsm_resolution != "measured":
+            return base
+        if not resolutions:
+            raise ValueError("lsm_resolution 'measured' needs the scans' measured resolutions")
+        return sorted(resolutions, key=lambda r: r.factor)[len(resolutions) // 2].options(base)
 
 
 class _ViewTransform:
@@ -141,6 +158,11 @@ def _match(args):
     return match_pair(fa, fb, MatchOptions(), pred, a, b)
 
 
+def _resolution(scan: str) -> Resolution:
+    with _ViewReader(scan, False) as r:
+        return effective_resolution(r, r.shape)
+
+
 def _references(args):
     scan, flip, at, lopt = args
     with _ViewReader(scan, flip) as r:
@@ -200,8 +222,9 @@ def run(ctx: StageContext) -> dict:
     tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=tuple(conf.grid),
                                                                             per_region=conf.per_region))
     plan = plan_refinement(tracks, feats)
-    lopt = conf.lsm_options()
     scans = [r["scan"] for r in rows]
+    resolutions = ctx.map(_resolution, scans, "effective resolution") if conf.lsm_resolution == "measured" else None
+    lopt = conf.lsm_options_at(resolutions)
     views = [_view_transform(transforms[i], int(r["width_px"])) for i, r in zip(ids, rows)]
     flips = [v.flip for v in views]
     refs = ctx.map(_references, [(scans[i], flips[i], plan.reference_positions(i)[1], lopt)
@@ -244,7 +267,11 @@ def run(ctx: StageContext) -> dict:
             "n_tie_points": int(tie.n_tracks), "n_observations": int(len(tie.obs_track)),
             "share_3_or_more_rays": float(np.mean(rays >= 3)) if rays.size else 0.0,
             "median_sigma_px": float(np.median(tie.sigma_px)) if len(tie.sigma_px) else None,
-            "images": stats, "tie_stats": tie.stats}
+            "images": stats, "tie_stats": tie.stats,
+            "lsm": {"resolution": conf.lsm_resolution, "half_window_px": lopt.half_window_px,
+                    "prefilter_sigma_px": lopt.prefilter_sigma_px, "correlation_lag_px": lopt.correlation_lag_px,
+                    "effective_pixel_px": ({i: round(float(r.factor), 3) for i, r in zip(ids, resolutions)}
+                                           if resolutions else None)}}
 
 
 def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:
@@ -252,4 +279,4 @@ def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:
 
 
 STAGE = Stage(name="matching", config=MatchingConf, upstream=("import", "inner_orientation"), run=run,
-              inputs=_inputs, version="4", description="automatic tie-point transfer")
+              inputs=_inputs, version="5", description="automatic tie-point transfer")
