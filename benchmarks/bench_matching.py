@@ -94,6 +94,16 @@ def render_block(folder: Path, n_strips: int, per_strip: int, pixel_um: float, s
     return sim, mats, paths
 
 
+def film_mask(cam):
+    """The film area our features may come from: the format less a 3 mm margin, the fiducials and the data strip."""
+    from matching.features import FilmMask
+    from sample_data.render import FilmStyle
+
+    style = FilmStyle()
+    strip = (style.data_strip_x_mm[0], style.data_strip_y_mm[0], style.data_strip_x_mm[1], style.data_strip_y_mm[1])
+    return FilmMask.from_camera(cam, margin_mm=3.0, fiducial_radius_mm=4.0, exclude_rects_mm=(strip,))
+
+
 def run_ours(sim, mats, paths, level: int, max_features: int) -> dict:
     """Our tie-point transfer, serially in this process; timings per stage and the done-criteria figures."""
     import cv2
@@ -117,9 +127,7 @@ def run_ours(sim, mats, paths, level: int, max_features: int) -> dict:
     pairs = select_pairs(n, centers_m=pos.antenna_xyz_m, R=R, camera=cam, z_m=p.terrain_mean_m)
     t["pairs"] = time.perf_counter() - t0
 
-    style = FilmStyle()
-    strip = (style.data_strip_x_mm[0], style.data_strip_y_mm[0], style.data_strip_x_mm[1], style.data_strip_y_mm[1])
-    mask = FilmMask.from_camera(cam, margin_mm=3.0, fiducial_radius_mm=4.0, exclude_rects_mm=(strip,))
+    mask = film_mask(cam)
     fopt = FeatureOptions(level=level, tile_px=640, max_features=max_features)
     t0 = time.perf_counter()
     readers = [WindowReader(pth) for pth in paths]
@@ -158,19 +166,8 @@ def run_ours(sim, mats, paths, level: int, max_features: int) -> dict:
     t["lsm"] = time.perf_counter() - t0
 
     # done-criteria figures against the truth
-    from adjustment.camera import project, ray_from_film
-
-    C, Rt = sim.truth.centers_m, rotation_from_angles(*sim.truth.angles_rad.T)
-    d = ray_from_film(tie.xy_film_mm, Rt[tie.obs_image], cam)
-    P = np.eye(3) - d[:, :, None] * d[:, None, :]
-    A = np.zeros((tie.n_tracks, 3, 3))
-    rhs = np.zeros((tie.n_tracks, 3))
-    np.add.at(A, tie.obs_track, P)
-    np.add.at(rhs, tie.obs_track, np.einsum("nij,nj->ni", P, C[tie.obs_image]))
-    X = np.linalg.solve(A, rhs[..., None])[..., 0]
     pixel_mm = float(np.sqrt(abs(np.linalg.det(mats[0][:, :2]))))
-    e = np.linalg.norm(tie.xy_film_mm - project(X[tie.obs_track], C[tie.obs_image], Rt[tie.obs_image], cam),
-                       axis=1) / pixel_mm
+    e = truth_reprojection_px(sim, tie.obs_image, tie.obs_track, tie.xy_film_mm, pixel_mm)
     strip_of = sim.block.pos.strip
     n_strips = int(strip_of.max()) + 1
     links = []
@@ -188,7 +185,111 @@ def run_ours(sim, mats, paths, level: int, max_features: int) -> dict:
             "empty_gruber_regions": empty_overlapping,
             "lsm_rejected": tie.stats["n_lsm_rejected"], "n_obs": len(tie.obs_track),
             "median_sigma_px": tie.stats["median_sigma_px"], "truth_rms_px": float(np.sqrt(np.mean(e**2))),
-            "truth_max_px": float(e.max()), "peak_mb": peak_rss_mb()}
+            "truth_max_px": float(e.max()), "peak_mb": peak_rss_mb(),
+            "adjusted": adjusted_precision(sim, tie.obs_image, tie.obs_track, tie.xy_film_mm,
+                                           np.maximum(tie.sigma_mm, 0.01 * pixel_mm), pixel_mm)}
+
+
+def truth_reprojection_px(sim, obs_image, obs_track, xy_mm, pixel_mm: float) -> np.ndarray:
+    """Per observation: the distance (scan px) between the measured film point and the projection of its track
+    intersected with the TRUE orientations (the precision of the tie points themselves, orientation-free)."""
+    from adjustment.camera import project, ray_from_film
+    from adjustment.rotation import rotation_from_angles
+
+    cam = sim.block.camera
+    n_tracks = int(obs_track.max()) + 1
+    C, Rt = sim.truth.centers_m, rotation_from_angles(*sim.truth.angles_rad.T)
+    d = ray_from_film(xy_mm, Rt[obs_image], cam)
+    P = np.eye(3) - d[:, :, None] * d[:, None, :]
+    A = np.zeros((n_tracks, 3, 3))
+    rhs = np.zeros((n_tracks, 3))
+    np.add.at(A, obs_track, P)
+    np.add.at(rhs, obs_track, np.einsum("nij,nj->ni", P, C[obs_image]))
+    X = np.linalg.solve(A, rhs[..., None])[..., 0]
+    return np.linalg.norm(xy_mm - project(X[obs_track], C[obs_image], Rt[obs_image], cam), axis=1) / pixel_mm
+
+
+def adjusted_precision(sim, obs_image, obs_track, xy_mm, sigma_mm, pixel_mm: float) -> dict:
+    """These tie points in place of the simulated ones, with the simulation's GCP / check-point image
+    measurements, GNSS and IMU, adjusted as the pipeline does (POS model, data snooping, variance components):
+    the tie points' a-posteriori sigma per coordinate (scan px, sqrt(sum v^2 / sum r) over the used ones), the
+    share rejected, and the check-point RMSE."""
+    from dataclasses import replace
+
+    from adjustment.block import ImageObservations
+    from adjustment.bundle import AdjustmentOptions
+    from adjustment.quality import adjust_with_quality
+
+    b = sim.block
+    g = np.asarray(b.ground.point_index)
+    keep = np.isin(b.observations.point_index, g)
+    remap = np.full(len(b.point_ids), -1)
+    remap[g] = np.arange(len(g))
+    _, track = np.unique(obs_track, return_inverse=True)
+    n_t = int(track.max()) + 1
+    obs = ImageObservations(image_index=np.r_[b.observations.image_index[keep], obs_image].astype(int),
+                            point_index=np.r_[remap[b.observations.point_index[keep]], len(g) + track].astype(int),
+                            xy_film_mm=np.vstack([b.observations.xy_film_mm[keep], xy_mm]),
+                            sigma_mm=np.r_[b.observations.sigma_mm[keep], sigma_mm])
+    blk = replace(b, point_ids=[b.point_ids[k] for k in g] + [f"T{k}" for k in range(n_t)], observations=obs,
+                  ground=replace(b.ground, point_index=np.arange(len(g))), approx_points_m=None)
+    t0 = time.perf_counter()
+    res = adjust_with_quality(blk, AdjustmentOptions(lever_arm_m=tuple(sim.truth.lever_arm_m)))
+    is_tie = np.arange(len(obs)) >= int(keep.sum())
+    grp = res.quality.groups["image"]
+    used = is_tie & (grp.status == "used")
+    v = res.v_image_mm[used] / pixel_mm
+    r = grp.redundancy[used]
+    out = {"sigma0_tie_px": float(np.sqrt(np.nansum(v**2) / np.nansum(r))),
+           "rejected_share": float((is_tie & (grp.status == "rejected")).sum() / is_tie.sum()),
+           "n_tracks": n_t, "n_obs": int(is_tie.sum()), "seconds": time.perf_counter() - t0}
+    out.update({f"check_rmse_{k}_m": float(np.sqrt(np.mean(res.check_delta_m[:, j] ** 2))) for j, k in enumerate("xyz")})
+    return out
+
+
+def pycolmap_tie_points(db_path: Path, image_ids: list[str], mats, mask=None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """pycolmap's verified matches as multi-image tie points: (image, track, film mm) per observation. Tracks
+    are the connected components of the two-view inlier matches over (image, keypoint) nodes; a track holding
+    two keypoints of one image is dropped (as our tracks' consistency check does), and with ``mask`` (a
+    FilmMask) so is a track with a keypoint outside it: pycolmap's extraction has no film mask, and the
+    fiducials and data strip, alike in every frame, match each other. COLMAP's keypoints put the first pixel's
+    centre at (0.5, 0.5); ours at (0, 0)."""
+    import pycolmap
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        images = sorted(db.read_all_images(), key=lambda im: im.image_id)
+        index = {im.image_id: image_ids.index(Path(im.name).stem) for im in images}
+        kps = {im.image_id: np.asarray(db.read_keypoints(im.image_id))[:, :2] for im in images}
+        offset, n = {}, 0
+        for im in images:
+            offset[im.image_id], n = n, n + len(kps[im.image_id])
+        ends = []
+        for pid, geo in zip(*db.read_two_view_geometries()):
+            m = np.asarray(geo.inlier_matches).reshape(-1, 2)
+            if len(m):
+                i1, i2 = pycolmap.pair_id_to_image_pair(pid)
+                ends.append(np.column_stack([offset[i1] + m[:, 0], offset[i2] + m[:, 1]]))
+    finally:
+        db.close()
+    ends = np.vstack(ends)
+    _, label = connected_components(coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])), shape=(n, n)),
+                                    directed=False)
+    node_image = np.concatenate([np.full(len(kps[im.image_id]), index[im.image_id]) for im in images])
+    node_xy = np.vstack([kps[im.image_id] for im in images]).astype(float) - 0.5
+    nodes = np.unique(ends)
+    lab, img = label[nodes], node_image[nodes]
+    xy = np.einsum("nij,nj->ni", np.asarray(mats)[img], np.column_stack([node_xy[nodes], np.ones(len(nodes))]))
+    key = lab.astype(np.int64) * len(image_ids) + img
+    keys, counts = np.unique(key, return_counts=True)
+    bad = np.unique(keys[counts > 1] // len(image_ids))
+    if mask is not None:
+        bad = np.union1d(bad, lab[~mask.contains(xy)])
+    ok = ~np.isin(lab, bad)
+    return img[ok], np.unique(lab[ok], return_inverse=True)[1], xy[ok]
 
 
 def _empty_overlapping_regions(sim, counts: np.ndarray) -> int:
@@ -235,6 +336,41 @@ def run_pycolmap(image_dir: Path, db_path: Path, threads: int) -> dict:
            "n_features_mean": db.num_keypoints() / max(db.num_images(), 1), "peak_mb": peak_rss_mb()}
     db.close()
     return out
+
+
+ORACLE_PX = 1.0  # pycolmap's observations further than this from the truth are removed before its adjustment
+ADJUSTED_TRACKS = 6000  # pycolmap's tracks adjusted (a random subset)
+
+
+def pycolmap_precision(sim, db_path: Path, mats) -> dict:
+    """The precision of pycolmap's verified matches as tie points (pycolmap_tie_points), measured as ours are:
+    against the truth, and after the adjustment (flat 0.5 px prior; the variance components rescale it). Its
+    tracks carry gross errors (chained wrong matches) that stop the least-squares adjustment from converging,
+    so before the adjustment an oracle removes every observation more than ORACLE_PX from the truth (and the
+    tracks left with one ray): a cleaning in pycolmap's favour, ours gets none."""
+    pixel_mm = float(np.sqrt(abs(np.linalg.det(mats[0][:, :2]))))
+    img, track, xy = pycolmap_tie_points(db_path, list(sim.block.image_ids), mats, film_mask(sim.block.camera))
+    e = truth_reprojection_px(sim, img, track, xy, pixel_mm)
+    rays = np.bincount(track)
+    good = e <= ORACLE_PX
+    good &= np.bincount(track[good], minlength=len(rays))[track] >= 2
+    e_clean = truth_reprojection_px(sim, img[good], np.unique(track[good], return_inverse=True)[1], xy[good],
+                                    pixel_mm)
+    # the adjustment on a random subset of the tracks (the sigma0 is per observation; all of them take minutes)
+    pick = np.random.default_rng(0).permutation(len(rays))[:ADJUSTED_TRACKS]
+    sub = good & np.isin(track, pick)
+    return {"n_tracks": len(rays), "n_obs": len(track), "fraction_3_rays": float(np.mean(rays >= 3)),
+            "truth_rms_px": float(np.sqrt(np.mean(e**2))), "truth_median_px": float(np.median(e)),
+            "oracle_removed": float(1.0 - good.mean()), "truth_rms_clean_px": float(np.sqrt(np.mean(e_clean**2))),
+            "adjusted": adjusted_precision(sim, img[sub], track[sub], xy[sub],
+                                           np.full(int(sub.sum()), 0.5 * pixel_mm), pixel_mm)}
+
+
+def _adjusted_line(a: dict) -> str:
+    return (f"after the adjustment: tie-point sigma0 {a['sigma0_tie_px']:.3f} px, rejected {a['rejected_share']:.2%} "
+            f"of {a['n_obs']} observations ({a['n_tracks']} points), check RMSE X/Y/Z "
+            f"{a['check_rmse_x_m']:.3f} / {a['check_rmse_y_m']:.3f} / {a['check_rmse_z_m']:.3f} m "
+            f"({a['seconds']:.0f} s)")
 
 
 def make_big_scan(path: Path, source: Path, size_px: int = 11000) -> np.ndarray:
@@ -329,6 +465,7 @@ def main(argv: list[str] | None = None) -> int:
               f"LSM rejected {ours['lsm_rejected']}, "
               f"LSM sigma {ours['median_sigma_px']:.3f} px, vs truth rms {ours['truth_rms_px']:.3f} px "
               f"max {ours['truth_max_px']:.2f} px")
+        print("          " + _adjusted_line(ours["adjusted"]))
         if not args.no_colmap:
             col = _in_child(run_pycolmap, tmp / "scans", tmp / "colmap.db", args.colmap_threads)
             cs = col["seconds"]
@@ -337,9 +474,20 @@ def main(argv: list[str] | None = None) -> int:
                   f"{col['n_features_mean']:.0f} features/image; seconds per image: "
                   + ", ".join(f"{k} {v / n:.2f}" for k, v in cs.items())
                   + f"; total {ctotal:.0f} s ({args.colmap_threads} thread(s)); peak {col['peak_mb']:.0f} MB")
+            prec = _in_child(pycolmap_precision, sim, tmp / "colmap.db", mats)
+            print(f"          its verified matches as tracks: {prec['n_tracks']} tie points, {prec['n_obs']} "
+                  f"observations, {prec['fraction_3_rays']:.0%} in >= 3 images; vs truth rms "
+                  f"{prec['truth_rms_px']:.3g} px (median {prec['truth_median_px']:.3f} px); an oracle removes the "
+                  f"{prec['oracle_removed']:.2%} further than {ORACLE_PX:g} px from the truth: rms "
+                  f"{prec['truth_rms_clean_px']:.3f} px")
+            print("          " + _adjusted_line(prec["adjusted"]))
             ours_fm = s["features"] + s["matching"]
             print(f"speed-up: features + matching {ctotal / ours_fm:.1f} x; whole transfer with tracks and LSM "
                   f"{ctotal / total:.1f} x")
+            ok = (ctotal / total >= 5.0 and ours["adjusted"]["sigma0_tie_px"] <= prec["adjusted"]["sigma0_tie_px"]
+                  and ours["peak_mb"] < 2048 and n >= 30)
+            print(f"target (issue 6): >= 5 x exhaustive pycolmap on >= 30 images (whole transfer), tie-point sigma0 "
+                  f"after the adjustment no worse, peak < 2 GB -> {'met' if ok else 'NOT met'}")
         if not args.no_big:
             t0 = time.perf_counter()
             m = make_big_scan(tmp / "big.tif", paths[n // 2])
