@@ -283,7 +283,8 @@ def _bumped(a: np.ndarray, valid: np.ndarray | None, nodata, dt: np.dtype) -> np
     (the caller's tile is left as it is)."""
     if nodata == 0 and dt == np.uint8 and a.dtype == dt and a.ndim == 3 and a.shape[2] <= 4:
         # one pass to a new array: max(a, 1), then the pixels outside the valid mask copied back unchanged
-        out = np.maximum(a, dt.type(1))
+        out = np.empty(a.shape, dt)  # C-contiguous whatever the tile's layout (OpenCV's masked copy needs it)
+        np.maximum(a, dt.type(1), out=out)
         if valid is not None:
             invalid = ~np.asarray(valid, bool)
             if invalid.any():

@@ -60,6 +60,54 @@ def test_cog_overviews_are_nodata_aware_means(tmp_path, block, aligned):
     assert max(grid.width, grid.height) / 2 ** (n_levels - 1) > block  # down to one below a block
 
 
+@pytest.mark.parametrize("bands,top", [(1, 3), (3, 255), (4, 2)])
+def test_integer_first_overview_level_equals_the_float_path(tmp_path, bands, top):
+    """The 2x2 level of a partly valid uint8 tile in integers (_Overviews._first_level_uint8) writes the same
+    pixels, and hands the same (mean, weight) to the next level, as the float path (_reduce); small values give
+    many rounding ties."""
+    import cv2
+
+    from pipeline.rasters import _bumped, _Overviews
+
+    rng = np.random.default_rng(bands)
+    grid = Grid(0.0, 0.0, 1.0, 512, 512)
+    a = rng.integers(0, top + 1, (512, 512, bands)).astype(np.uint8)
+    valid = rng.random((512, 512)) < 0.6
+    valid[:64] = True
+    valid[448:] = False
+    a = _bumped(a, valid, 0, np.dtype(np.uint8))
+    out = {}
+    for mode in ("integer", "float"):
+        ov = _Overviews(tmp_path / mode, grid, [2, 4], bands, np.uint8, 0, None, 512)
+        if mode == "integer":
+            v, w = ov._first_level_uint8(0, 0, a, valid)
+            ov._reduce(ov.ds[1], 0, 0, v, w)
+        else:
+            v = cv2.copyTo(a, valid.view(np.uint8)).reshape(a.shape).astype(np.float32)
+            v, w = ov._reduce(ov.ds[0], 0, 0, v, valid.astype(np.float32))
+            ov._reduce(ov.ds[1], 0, 0, v, w)
+        ov.close()
+        out[mode] = [rasterio.open(p).read() for p, _ in ov.files]
+        ov.remove()
+    for k in range(2):
+        assert np.array_equal(out["integer"][k], out["float"][k]), k
+
+
+def test_tiles_of_any_memory_layout_are_written(tmp_path):
+    """A band-first array seen pixel-interleaved (np.moveaxis, not C-contiguous) is a valid tile."""
+    grid = Grid(0.0, 100.0, 1.0, 40, 30)
+    bands = np.random.default_rng(2).integers(0, 256, (3, 30, 40)).astype(np.uint8)
+    a = np.moveaxis(bands, 0, -1)
+    valid = np.ones((30, 40), bool)
+    valid[:, :5] = False
+    path = write_geotiff(tmp_path / "m.tif", grid, "EPSG:32633", [((0, 0, 30, 40), a, valid)], count=3,
+                         dtype="uint8", nodata=0, block=128)
+    with rasterio.open(path) as ds:
+        out = ds.read()
+    assert np.array_equal(out[:, :, 5:], np.maximum(bands[:, :, 5:], 1))
+    assert np.array_equal(out[:, :, :5], bands[:, :, :5])  # outside the valid mask: as given
+
+
 def test_window_reader_and_surface_reader(tmp_path):
     grid = Grid(500.0, 800.0, 2.0, 40, 30)
     h = np.add.outer(np.arange(30.0), np.arange(40.0)).astype(np.float32)
