@@ -484,10 +484,13 @@ def main(argv: list[str] | None = None) -> int:
             ours_fm = s["features"] + s["matching"]
             print(f"speed-up: features + matching {ctotal / ours_fm:.1f} x; whole transfer with tracks and LSM "
                   f"{ctotal / total:.1f} x")
-            ok = (ctotal / total >= 5.0 and ours["adjusted"]["sigma0_tie_px"] <= prec["adjusted"]["sigma0_tie_px"]
-                  and ours["peak_mb"] < 2048 and n >= 30)
+            oa, pa = ours["adjusted"], prec["adjusted"]
+            ok = (ctotal / total >= 5.0 and oa["sigma0_tie_px"] <= pa["sigma0_tie_px"]
+                  and oa["rejected_share"] <= pa["rejected_share"] and ours["peak_mb"] < 2048 and n >= 30)
             print(f"target (issue 6): >= 5 x exhaustive pycolmap on >= 30 images (whole transfer), tie-point sigma0 "
-                  f"after the adjustment no worse, peak < 2 GB -> {'met' if ok else 'NOT met'}")
+                  f"after the adjustment no worse (with no larger share rejected; pycolmap's flat 0.5 px prior and "
+                  f"ours per-point LSM sigmas are rescaled by the variance components), peak < 2 GB -> "
+                  f"{'met' if ok else 'NOT met'}")
         if not args.no_big:
             t0 = time.perf_counter()
             m = make_big_scan(tmp / "big.tif", paths[n // 2])

@@ -29,10 +29,12 @@ blurred well beyond one pixel, or a JPEG whose blocks' edges bury the detail (DB
 carries scene signal only up to a lower frequency; effective_resolution measures it from the power spectrum
 (where the whitened spectrum f^2 P meets its high-frequency floor) and Resolution.options scales window and
 prefilter (and the residual-correlation lag of the sigma) by the effective pixel, so that they span the same
-number of resolved elements. On SXB (effective pixel 2.8 px: half window 10 -> 28 px, prefilter 0.7 -> 1.95 px,
-lag 3 -> 8 px) the tie points' a-posteriori sigma drops from 0.74 px (the hand-set 16 px window) to 0.64 px with
-fewer blunders (35 -> 17 of ~1.2k rays); on the rendered film block of tests/test_matching_rendered.py (1.8 px)
-the errors against the truth drop by a third (rms 0.027 -> 0.018 px).
+number of resolved elements. On SXB (effective pixel 2.7 px: half window 10 -> 27 px, prefilter 0.7 -> 1.89 px,
+lag 3 -> 8 px) the tie points' a-posteriori sigma drops from 0.74 px (the hand-set 16 px window) to 0.67 px with
+fewer blunders (35 -> 17 of ~1.3k rays); on the rendered film block of tests/test_matching_rendered.py (1.84 px
+with the estimate's first version, whose floor was flat only) the errors against the truth dropped by a third
+(rms 0.027 -> 0.018 px); on the sample block (1.8-2.1 px) the tie points' sigma after the adjustment drops
+from 0.028 to 0.019 scan px.
 
 Window reading goes through ``read_window(row0, col0, height, width) -> ndarray`` (zero outside the scan).
 """
@@ -443,30 +445,30 @@ class Resolution:
                        correlation_lag_px=min(h, int(round(base.correlation_lag_px * self.factor))))
 
 
-def effective_resolution(read_window: ReadWindow, shape_px: tuple[int, int], tiles: int = 24, size: int = 512,
-                         margin_px: int = 1000, floor_band: tuple[float, float] = (0.3, 0.5), seed: int = 0
-                         ) -> Resolution:
-    """Where a scan's detail ends: the radially averaged power spectrum P(f) of ``tiles`` Hann-windowed tiles
-    (size^2 px, at random positions at least margin_px inside the scan), whitened by f^2 (a scene's spectrum
-    falls about as 1/f^2, so f^2 P is flat for a sharp scan). Its floor is the median of f^2 P over floor_band
-    (cycles/px): noise, grain, and for block-compressed JPEGs the blocks' edges (random steps on the 8 px
-    grid, also ~1/f^2). The crossover is the lowest frequency where f^2 P falls to twice the floor (scene
-    signal = floor), and the effective pixel 0.5 / crossover (>= 1) is the factor by which LSM's window and
-    prefilter, designed for a scan resolved to its Nyquist frequency, are scaled (Resolution.options).
-    The spectrum's lines on the 8 px lattice (f a multiple of 1/8 along either axis) are left out. A crossover
-    inside floor_band is not resolved (factor 1): the estimate covers effective pixels above 0.5 / 0.3 = 1.7 px."""
-    if tiles < 1 or size < 64 or not 0.0 < floor_band[0] < floor_band[1] <= 0.5:
-        raise LsmError(f"tiles {tiles} must be >= 1, size {size} >= 64 and floor_band {floor_band} within (0, 0.5]")
+MAX_EFFECTIVE_PIXEL = 4.0  # effective_resolution caps its factor here (flat scenes: water, snow, defocus)
+
+
+def whitened_spectrum(read_window: ReadWindow, shape_px: tuple[int, int], tiles: int = 24, size: int = 512,
+                      margin_px: int = 1000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(ring centres in cycles/px, f^2 P(f)): the radially averaged power spectrum of ``tiles`` Hann-windowed
+    mean-free tiles of size^2 px at random positions (at least min(margin_px, 15 % of the side) inside the scan
+    along each axis), whitened by f^2, in 32 rings up to 0.5 cycles/px; the lines of the 8 px lattice (f a
+    multiple of 1/8 along either axis: JPEG blocks) are left out."""
+    if tiles < 1 or size < 128 or margin_px < 0:
+        raise LsmError(f"tiles {tiles} must be >= 1, size {size} >= 128 and margin_px {margin_px} >= 0")
     H, W = int(shape_px[0]), int(shape_px[1])
-    m = margin_px if min(H, W) > 2 * margin_px + size else max(0, (min(H, W) - size) // 2)
     if min(H, W) < size:
         raise LsmError(f"scan {shape_px} is smaller than one {size} px tile; give a smaller size")
     rng = np.random.default_rng(seed)
     win = np.outer(np.hanning(size), np.hanning(size))
     P = np.zeros((size, size))
+    lo = []
+    for n in (H, W):  # per axis: a margin that still leaves room for the tiles to spread
+        m = min(margin_px, int(0.15 * n))
+        lo.append((m, max(m, n - m - size)) if n - 2 * m >= size else ((n - size) // 2, (n - size) // 2))
     for _ in range(tiles):
-        r0 = int(rng.integers(m, H - m - size + 1))
-        c0 = int(rng.integers(m, W - m - size + 1))
+        r0 = int(rng.integers(lo[0][0], lo[0][1] + 1))
+        c0 = int(rng.integers(lo[1][0], lo[1][1] + 1))
         t = np.asarray(read_window(r0, c0, size, size), np.float64)
         P += np.abs(np.fft.fft2((t - t.mean()) * win)) ** 2
     f = np.fft.fftfreq(size)
@@ -476,16 +478,55 @@ def effective_resolution(read_window: ReadWindow, shape_px: tuple[int, int], til
     lattice = (np.abs(fx * 8 - np.round(fx * 8)) < 8 * near) | (np.abs(fy * 8 - np.round(fy * 8)) < 8 * near)
     edges = np.linspace(0.0, 0.5, 33)
     centre = 0.5 * (edges[:-1] + edges[1:])
-    ring = np.array([P[(fr >= a) & (fr < b) & ~lattice].mean() for a, b in zip(edges[:-1], edges[1:])])
-    white = centre**2 * ring
-    white = white / white[1:].max()
-    band = (centre >= floor_band[0]) & (centre <= floor_band[1])
-    floor = float(np.median(white[band]))
-    peak = int(np.argmax(white[1:])) + 1  # white[peak] == 1
-    below = np.flatnonzero((np.arange(len(centre)) > peak) & (white <= 2.0 * floor))
+    ring = np.array([P[(fr >= a) & (fr < b) & ~lattice].mean() if np.any((fr >= a) & (fr < b) & ~lattice)
+                     else np.nan for a, b in zip(edges[:-1], edges[1:])])
+    return centre, centre**2 * ring
+
+
+def _floor_fit(f: np.ndarray, w: np.ndarray) -> tuple[float, float]:
+    """Non-negative a, b of the floor a + b f^2 (whitened power) fitted to (f, w) by least squares: a is a floor
+    falling as 1/f^2 in P (JPEG blocks' edges), b f^2 a white one (grain, scanner noise)."""
+    A = np.column_stack([np.ones_like(f), f**2])
+    (a, b), *_ = np.linalg.lstsq(A, w, rcond=None)
+    if a < 0:
+        return 0.0, max(float(np.sum(w * f**2) / np.sum(f**4)), 0.0)
+    if b < 0:
+        return max(float(np.mean(w)), 0.0), 0.0
+    return float(a), float(b)
+
+
+def effective_resolution(read_window: ReadWindow, shape_px: tuple[int, int], tiles: int = 24, size: int = 512,
+                         margin_px: int = 1000, floor_band: tuple[float, float] = (0.3, 0.5), seed: int = 0
+                         ) -> Resolution:
+    """Where a scan's detail ends, from its whitened spectrum f^2 P(f) (whitened_spectrum; a scene's spectrum
+    falls about as 1/f^2, so f^2 P is flat for a sharp scan). The floor is a + b f^2 fitted over floor_band
+    (cycles/px): a for the edges of JPEG blocks (random steps on the 8 px grid, ~1/f^2 in P), b f^2 for white
+    noise and grain. The crossover is the lowest frequency above the spectrum's peak where f^2 P falls to
+    twice the floor (scene signal = floor), and the effective pixel 0.5 / crossover (1 .. MAX_EFFECTIVE_PIXEL)
+    is the factor by which LSM's window and prefilter, designed for a scan resolved to its Nyquist frequency,
+    are scaled (Resolution.options). A crossover inside floor_band is not resolved (factor 1): the estimate
+    covers effective pixels above 0.5 / 0.3 = 1.7 px; a scene with no floor at all (noise-free synthetic
+    images) also gives 1. Scans smaller than ``size`` are measured on the largest power-of-two tile that fits
+    (at least 128 px)."""
+    if not 0.0 < floor_band[0] < floor_band[1] <= 0.5:
+        raise LsmError(f"floor_band {floor_band} must lie within (0, 0.5]")
+    H, W = int(shape_px[0]), int(shape_px[1])
+    while size > 128 and min(H, W) < size:
+        size //= 2
+    centre, white = whitened_spectrum(read_window, shape_px, tiles, size, margin_px, seed)
+    top = np.nanmax(white[1:]) if np.isfinite(white[1:]).any() else 0.0
+    if not top > 0:  # a constant scan: nothing to measure
+        return Resolution(crossover_cycles_px=0.5, floor=0.0, factor=1.0)
+    white = white / top
+    band = (centre >= floor_band[0]) & (centre <= floor_band[1]) & np.isfinite(white)
+    a, b = _floor_fit(centre[band], white[band])
+    fl = a + b * centre**2
+    floor = float(np.median(fl[band]))
+    peak = int(np.nanargmax(white[1:])) + 1  # white[peak] == 1
+    below = np.flatnonzero((np.arange(len(centre)) > peak) & (white <= 2.0 * fl))
     cross = 0.5  # no scene signal above twice the floor (flat: sharp), or its crossing lies in the floor band
-    if 2.0 * floor < 1.0 and below.size and centre[below[0]] < floor_band[0]:
+    if 2.0 * fl[peak] < 1.0 and below.size and centre[below[0]] < floor_band[0]:
         j = int(below[0])  # linear between the last bin above twice the floor (j - 1 >= peak) and the first below
-        a, b = white[j - 1] - 2.0 * floor, white[j] - 2.0 * floor
-        cross = float(centre[j - 1] + (centre[j] - centre[j - 1]) * a / (a - b))
-    return Resolution(crossover_cycles_px=cross, floor=floor, factor=max(1.0, 0.5 / cross))
+        d0, d1 = white[j - 1] - 2.0 * fl[j - 1], white[j] - 2.0 * fl[j]
+        cross = float(centre[j - 1] + (centre[j] - centre[j - 1]) * d0 / (d0 - d1))
+    return Resolution(crossover_cycles_px=cross, floor=floor, factor=min(max(1.0, 0.5 / cross), MAX_EFFECTIVE_PIXEL))

@@ -220,3 +220,35 @@ def test_effective_resolution_finds_where_the_scene_signal_meets_the_floor(blur_
                                                                                                     abs=0.01)
     assert opt.correlation_lag_px == round(3 * res.factor)
     assert Resolution(crossover_cycles_px=0.5, floor=0.0, factor=1.0).options(LsmOptions()) == LsmOptions()
+
+
+@pytest.mark.parametrize("floor", ["jpeg-like", "white"])
+def test_effective_resolution_crossover_is_where_scene_and_floor_powers_meet(floor):
+    """Scene: a 1/f^2 field blurred by 1.5 px; floor: a sharp 1/f^2 field (JPEG-like, flat when whitened) or
+    white noise (grain; rising as f^2 when whitened). The expected crossover is where the two components'
+    own spectra (measured alone on the same tiles) are equal; the estimate, from their sum, lies within 10 %."""
+    from matching.lsm import effective_resolution, whitened_spectrum
+
+    rng = np.random.default_rng(11)
+    scene = 20.0 * _fractal(2048, 1.5, rng)
+    noise = 20.0 * (0.1 * _fractal(2048, 0.0, rng) if floor == "jpeg-like" else 0.15 * rng.standard_normal((2048, 2048)))
+    kw = dict(tiles=16, size=512, margin_px=100)
+    f, ws = whitened_spectrum(_reader(scene.astype(np.float32)), scene.shape, **kw)
+    _, wn = whitened_spectrum(_reader(noise.astype(np.float32)), scene.shape, **kw)
+    d = np.log(ws[1:]) - np.log(wn[1:])
+    j = int(np.flatnonzero(d <= 0)[0])  # first ring where the floor is as strong as the scene
+    f_true = f[j] + (f[j + 1] - f[j]) * d[j - 1] / (d[j - 1] - d[j])
+    res = effective_resolution(_reader((100.0 + scene + noise).astype(np.float32)), scene.shape, **kw)
+    assert res.factor == pytest.approx(0.5 / f_true, rel=0.10), (res, 0.5 / f_true)
+
+
+def test_effective_resolution_edge_cases():
+    from matching.lsm import MAX_EFFECTIVE_PIXEL, effective_resolution
+
+    flat = np.full((300, 300), 80.0, np.float32)
+    assert effective_resolution(_reader(flat), flat.shape).factor == 1.0  # constant: nothing to measure
+    rng = np.random.default_rng(3)
+    soft = (100.0 + 20.0 * _fractal(1024, 12.0, rng) + 0.2 * rng.standard_normal((1024, 1024))).astype(np.float32)
+    assert effective_resolution(_reader(soft), soft.shape, tiles=8).factor == MAX_EFFECTIVE_PIXEL  # capped
+    with pytest.raises(LsmError, match="margin_px"):
+        effective_resolution(_reader(soft), soft.shape, margin_px=-1)

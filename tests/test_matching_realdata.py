@@ -10,9 +10,10 @@ check points, and the block is adjusted with DBAT's set-up (tests/test_dbat_sxb.
 check points 351 and 410 whose rays are tie observations, no POS) plus the pipeline's quality control
 (data snooping of the image points; no variance components, so the weights stay DBAT's). The criterion is
 DBAT's published check-point RMS with its own tie points, 0.421 m (RMS of the two 3-D differences); measured
-0.406 m (351: (0.22, -0.01, -0.48) m, 410: (0.06, -0.18, -0.11) m). Only two check points decide it, so it is a
+0.417 m (351: (0.22, -0.01, -0.50) m, 410: (0.06, -0.18, -0.12) m). Only two check points decide it, so it is a
 coarse figure: the adjustment's own sigma of their heights is 0.14 and 0.11 m, and LSM windows of 16-36 px
-give 0.40-0.47 m (the window here is not chosen by this figure but by the rule below); a change of a few cm
+give 0.40-0.47 m, and the estimate of the effective pixel 2.78 or 2.70 px (before / after the review's fixes to
+it) gave 0.406 / 0.417 m (the window here is not chosen by this figure but by the rule below); a change of a few cm
 is not by itself a change of the tie points' precision. The other assertions are properties of the tie points.
 A second SXB test adds tracks.verify_tie_points (not yet chained by the stage): LSM observations off their
 pair's epipolar geometry, re-fitted at full resolution, are dropped before the adjustment; asserted is
@@ -20,11 +21,11 @@ that the snooping then finds far fewer blunders (the pair matching's RANSAC work
 level, 1.5 level px = 6 scan px, so a point that LSM moved onto a look-alike is not caught there).
 
 The JPEGs are heavily compressed (~0.07 bit/px) and blurred well beyond one pixel: their scene signal meets
-the floor of the JPEG blocks' edges at ~0.18 cycles/px (lsm.effective_resolution), an effective pixel of
-2.8 px, so LSM's film window, prefilter and residual-correlation lag are scaled by it (half window 10 -> 28 px,
-prefilter 0.7 -> 1.95 px, lag 3 -> 8 px; Resolution.options), with a looser convergence tolerance (0.02 px).
+the floor of the JPEG blocks' edges at ~0.185 cycles/px (lsm.effective_resolution), an effective pixel of
+2.7 px, so LSM's film window, prefilter and residual-correlation lag are scaled by it (half window 10 -> 27 px,
+prefilter 0.7 -> 1.89 px, lag 3 -> 8 px; Resolution.options), with a looser convergence tolerance (0.02 px).
 Against the 16 px window used before, this brings the tie-point sigma0 (the RMS of their residuals after the
-adjustment, per coordinate, over their redundancy) from 0.74 to 0.64 px and the snooping's rejections from 35
+adjustment, per coordinate, over their redundancy) from 0.74 to 0.67 px and the snooping's rejections from 35
 of 1107 to 17 of 1286 rays. The bound
 is 1.5 px: DBAT's own SmartPoints, adjusted the same way, come out at 1.05 px (DBAT's "0.589 px" is its
 sigma0 1.18 times the marks' 0.5 px prior; the SmartPoints' prior is 1 px), and automatic points on urban
@@ -238,7 +239,7 @@ def test_sxb_epipolar_verification_removes_blunders_before_the_adjustment(sxb_ti
 
 
 def test_sxb_check_rms_no_worse_than_dbat(sxb_adjusted):
-    """Issue 6 on real frames: measured 0.406 m against DBAT's 0.421 m (a coarse figure, see the module)."""
+    """Issue 6 on real frames: measured 0.417 m against DBAT's 0.421 m (a coarse figure, see the module)."""
     rms = sxb_adjusted["rms"]
     sig = sxb_adjusted["res"].check_sigma_m
     print(f"SXB check RMS {rms:.3f} m (DBAT {DBAT_CHECK_RMS_M} m); the adjustment's sigmas of the check points "

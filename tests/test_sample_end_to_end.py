@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from conftest import pipeline_cli
 
@@ -96,7 +97,7 @@ def test_sample_matching_at_the_measured_resolution(sample_project, tmp_path):
     """[matching] lsm_resolution = "measured" on the sample (a copy of the project): each scan's effective pixel
     is measured (the renders are blurred to ~1.9 px), the LSM sizes are scaled by the block's median, and the
     tie points come out more precise after the adjustment than with the nominal film sizes (measured here:
-    tie-point sigma0 0.028 -> 0.019 scan px, rejected 0.43 % -> 0.50 %: the default stays nominal)."""
+    tie-point sigma0 0.028 -> 0.019 scan px, rejected 0.43 % -> 0.46 %, matching 26 -> 40 s: the default stays nominal)."""
     import shutil
 
     nominal = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)  # reused when already run
@@ -114,7 +115,8 @@ def test_sample_matching_at_the_measured_resolution(sample_project, tmp_path):
     factors = np.array(list(lsm["effective_pixel_px"].values()))
     assert lsm["resolution"] == "measured" and len(factors) == 21
     assert np.all((factors > 1.5) & (factors < 2.5)), factors
-    median = float(np.sort(factors)[len(factors) // 2])
+    median = lsm["median_effective_pixel_px"]
+    assert median == pytest.approx(float(np.sort(factors)[len(factors) // 2]), abs=1e-3)
     assert lsm["half_window_px"] == round(10 * median) and lsm["prefilter_sigma_px"] == round(0.7 * median, 2)
     pixel_mm = float(json.loads((sample_project.parent / "truth" / "truth.json").read_text())
                      ["scan_params"]["pixel_um"]) * 1e-3

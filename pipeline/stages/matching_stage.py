@@ -20,6 +20,7 @@ from matching.thinning import ThinningOptions
 from matching.tracks import assemble_tracks, collect_tie_points, image_statistics, plan_refinement
 
 from ..config import option
+from ..errors import InputError
 from ..normalized import load_normalized
 from ..project import Project
 from ..runner import Stage, StageContext
@@ -88,6 +89,7 @@ class MatchingConf:
             return base
         if not resolutions:
             raise ValueError("lsm_resolution 'measured' needs the scans' measured resolutions")
+        # the median scan (the upper one of an even count)
         return sorted(resolutions, key=lambda r: r.factor)[len(resolutions) // 2].options(base)
 
 
@@ -160,7 +162,11 @@ def _match(args):
 
 def _resolution(scan: str) -> Resolution:
     with _ViewReader(scan, False) as r:
-        return effective_resolution(r, r.shape)
+        try:
+            return effective_resolution(r, r.shape)
+        except LsmError as e:
+            raise InputError(f"cannot measure the effective resolution ({e}); set [matching] lsm_resolution = "
+                             "\"nominal\"", scan) from None
 
 
 def _references(args):
@@ -271,7 +277,9 @@ def run(ctx: StageContext) -> dict:
             "lsm": {"resolution": conf.lsm_resolution, "half_window_px": lopt.half_window_px,
                     "prefilter_sigma_px": lopt.prefilter_sigma_px, "correlation_lag_px": lopt.correlation_lag_px,
                     "effective_pixel_px": ({i: round(float(r.factor), 3) for i, r in zip(ids, resolutions)}
-                                           if resolutions else None)}}
+                                           if resolutions else None),
+                    "median_effective_pixel_px": (float(sorted(r.factor for r in resolutions)[len(resolutions) // 2])
+                                                  if resolutions else None)}}
 
 
 def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:
