@@ -265,7 +265,8 @@ def main() -> None:
     print("orthority: its defaults (cubic image resampling, GDAL's threads on every CPU) except where they must equal "
           "filmtri's: dem_interp=bilinear, lossless compression (deflate, or ZSTD level 1 through creation options "
           "equal to its own COG profile) instead of JPEG, write_mask=False (nodata 0), the resolution, driver GTiff "
-          "(its default) and COG")
+          "(its default) and COG; it reads the DEM once per frame (its API), filmtri once for the block (as its "
+          "orthophoto stage does)")
     print(f"{'tool':>24} {'MP':>6} {'wall s':>7} {'median':>7} {'MP/s':>6} {'proc s':>7} {'CPU s':>6} "
           f"{'MP/CPU s':>8} {'peak MB':>7}")
     verdicts = []
