@@ -271,18 +271,24 @@ def test_lattice_maps_equal_the_exact_collinearity_maps(small_sim):
             assert np.abs(c1 - c2)[both].max() < 0.01 and np.abs(r1 - r2)[both].max() < 0.01
 
 
+def _shifted_pair(rng, grey_range: tuple[int, int], shift_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """A blurred random texture (200 x 260, float32, stretched to grey_range) and its copy shifted by shift_px
+    along the rows (the right image of a normalised pair with a constant disparity)."""
+    import cv2
+
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (200, 260)).astype(np.float32), (0, 0), 1.5)
+    base = cv2.normalize(base, None, grey_range[0], grey_range[1], cv2.NORM_MINMAX)
+    rows, cols = np.indices(base.shape, dtype=np.float32)
+    return base, cv2.remap(base, cols + shift_px, rows, cv2.INTER_CUBIC)
+
+
 def test_refinement_passes_do_not_pile_up_noise_and_sigma_describes_the_error():
     """A noisy pair with a constant sub-pixel disparity: more refinement passes do not make the disparities
     worse (each pass keeps the window's constant-disparity model), and the reported precision describes the
     real error (RMS ratio within 1.3: ~10^4 pixels but strongly correlated over the 9 px window)."""
-    import cv2
-
     rng = np.random.default_rng(3)
-    base = cv2.GaussianBlur(rng.uniform(0, 255, (200, 260)).astype(np.float32), (0, 0), 1.5)
-    base = cv2.normalize(base, None, 20, 235, cv2.NORM_MINMAX)
-    rows, cols = np.indices(base.shape, dtype=np.float32)
     true = 3.3
-    right = cv2.remap(base, cols + true, rows, cv2.INTER_CUBIC)
+    base, right = _shifted_pair(rng, (20, 235), true)
 
     def noisy(a):
         return np.clip(a + rng.normal(0, 3.0, a.shape), 0, 255).astype(np.uint8)
@@ -307,14 +313,8 @@ def test_refinement_holds_under_a_contrast_difference_and_16_bit_scans():
     """The right image 1.2 x the contrast of the left (film and scanner differ from frame to frame): the gain
     term keeps the error at the equal-contrast level; a 16-bit pair with one hot pixel in the right scan is
     mapped to grey with one mapping for both and still refines."""
-    import cv2
-
-    rng = np.random.default_rng(4)
-    base = cv2.GaussianBlur(rng.uniform(0, 255, (200, 260)).astype(np.float32), (0, 0), 1.5)
-    base = cv2.normalize(base, None, 40, 200, cv2.NORM_MINMAX)
-    rows, cols = np.indices(base.shape, dtype=np.float32)
     true = 2.4
-    right = cv2.remap(base, cols + true, rows, cv2.INTER_CUBIC)
+    base, right = _shifted_pair(np.random.default_rng(4), (40, 200), true)
     valid = np.ones(base.shape, bool)
     start = np.full(base.shape, 2.0, np.float32)
     inner = (slice(20, -20), slice(20, -20))
