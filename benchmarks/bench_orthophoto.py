@@ -3,7 +3,8 @@
 Inputs: the NGI aerial frames, orientations and DEM of ../shared/data/orthority-ngi-odm. Both tools
 orthorectify every frame onto the same output grid (orthority's own choice at the given resolution), each in
 a subprocess of its own so that the peak resident memory (VmHWM) is the tool's alone; runs alternate
-between the tools and repeat. orthority runs in the gitignored venv .venv-orthority (``python -m venv
+between the tools and repeat, each into a new folder (replacing last run's files costs both tools a file
+system flush: ext4 forces the data of a file written over another out at close or rename). orthority runs in the gitignored venv .venv-orthority (``python -m venv
 .venv-orthority && .venv-orthority/bin/pip install orthority``); it is a reference only, never a dependency
 of filmtri.
 
@@ -279,12 +280,14 @@ def main() -> None:
                 runs: dict[str, list] = {f"orthority {d}": [] for d in drivers}
                 runs["filmtri cog"] = []
                 grids = None
-                for _ in range(REPEATS):
+                for rep in range(REPEATS):  # every run writes into a new folder: no file is replaced
                     for d in drivers:
-                        r = run_orthority(tmp / f"orthority_{d}", res, driver=d, compress=compress, level=level)
+                        r = run_orthority(tmp / f"orthority_{d}_{rep}", res, driver=d, compress=compress,
+                                          level=level)
                         runs[f"orthority {d}"].append(r)
                         grids = grids or grids_of(r["outputs"])
-                    runs["filmtri cog"].append(run_filmtri(tmp / "filmtri", grids, level=level, compress=compress))
+                    runs["filmtri cog"].append(run_filmtri(tmp / f"filmtri_{rep}", grids, level=level,
+                                                           compress=compress))
                 mp = sum(g.width * g.height for g in grids) / 1e6
                 rows = {name: _row(name, mp, r) for name, r in runs.items()}
                 agree = agreement(rows["orthority cog"]["outputs"], rows["filmtri cog"]["outputs"])
