@@ -109,14 +109,13 @@ def run_ours(sim, mats, paths, level: int, max_features: int) -> dict:
     import cv2
 
     from adjustment.rotation import rotation_from_angles
-    from matching.features import FeatureOptions, FilmMask, extract_features
+    from matching.features import FeatureOptions, extract_features
     from matching.lsm import LsmOptions, reference_patches, refine_points
     from matching.matchers import MatchOptions, PairPrediction, match_pair, tolerance_from_pos
     from matching.pairs import select_pairs
     from matching.thinning import ThinningOptions
     from matching.tracks import assemble_tracks, collect_tie_points, image_statistics, plan_refinement
     from pipeline.scans import WindowReader
-    from sample_data.render import FilmStyle
 
     cv2.setNumThreads(1)
     p, cam, n = sim.params, sim.block.camera, len(paths)

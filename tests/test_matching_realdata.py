@@ -62,7 +62,7 @@ from matching.matchers import MatchOptions, match_pair
 from matching.pairs import PairOptions, select_pairs
 from matching.thinning import ThinningOptions
 from matching.tracks import assemble_tracks, build_tracks, collect_tie_points, plan_refinement, verify_tie_points
-from pipeline.stages.matching_stage import MatchingConf
+from pipeline.stages.matching_stage import MatchingConf, median_resolution
 from test_dbat_sxb import CHECK_IDS, FOCAL_MM, PIXEL_MM, PP_CORNER_MM, SENSOR_PX, _film_from_pixel, _table
 
 pytestmark = pytest.mark.shared_data
@@ -135,7 +135,7 @@ def sxb_tie_points():
     # the matching stage's [matching] LSM options for compressed digital frames: lsm_resolution = "measured"
     # (the film window and prefilter scaled by the frames' median effective pixel, lsm.effective_resolution)
     resolutions = [effective_resolution(array_reader(img), img.shape) for img in imgs]
-    resolution = sorted(resolutions, key=lambda r: r.factor)[len(imgs) // 2]
+    resolution = median_resolution(resolutions)
     lopt = MatchingConf(lsm_resolution="measured", lsm_max_iterations=50, lsm_tolerance_px=0.02,
                         lsm_max_shift_px=8.0).lsm_options_at(resolutions)
     steps["resolution"] = time.perf_counter() - t0 - sum(steps.values())

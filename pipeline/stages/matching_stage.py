@@ -89,8 +89,12 @@ class MatchingConf:
             return base
         if not resolutions:
             raise ValueError("lsm_resolution 'measured' needs the scans' measured resolutions")
-        # the median scan (the upper one of an even count)
-        return sorted(resolutions, key=lambda r: r.factor)[len(resolutions) // 2].options(base)
+        return median_resolution(resolutions).options(base)
+
+
+def median_resolution(resolutions: list[Resolution]) -> Resolution:
+    """The block's median scan by effective pixel (the upper one of an even count)."""
+    return sorted(resolutions, key=lambda r: r.factor)[len(resolutions) // 2]
 
 
 class _ViewTransform:
@@ -278,7 +282,7 @@ def run(ctx: StageContext) -> dict:
                     "prefilter_sigma_px": lopt.prefilter_sigma_px, "correlation_lag_px": lopt.correlation_lag_px,
                     "effective_pixel_px": ({i: round(float(r.factor), 3) for i, r in zip(ids, resolutions)}
                                            if resolutions else None),
-                    "median_effective_pixel_px": (float(sorted(r.factor for r in resolutions)[len(resolutions) // 2])
+                    "median_effective_pixel_px": (float(median_resolution(resolutions).factor)
                                                   if resolutions else None)}}
 
 
