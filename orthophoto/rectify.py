@@ -403,6 +403,7 @@ def pixel_maps(image: OrientedImage, win: Grid, heights: np.ndarray, frame: Grou
     return col, row, valid
 
 
+_REMAP_TYPES = (np.uint8, np.uint16, np.int16, np.float32, np.float64)  # what cv2.remap takes as it is
 MAX_SOURCE_PX = 4096 * 4096  # largest scan window one resampling call reads; larger needs are split
 
 
@@ -419,12 +420,6 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
     pad = _PAD[interp]
     w, h = image.size_px
     vmask = np.asarray(valid, bool).view(np.uint8)
-    cmin, cmax = cv2.minMaxLoc(col, vmask)[:2]  # one pass each, no copy of the valid values
-    rmin, rmax = cv2.minMaxLoc(row, vmask)[:2]
-    c0 = max(int(np.floor(cmin)) - pad, 0)
-    r0 = max(int(np.floor(rmin)) - pad, 0)
-    c1 = min(int(np.ceil(cmax)) + pad + 1, w)
-    r1 = min(int(np.ceil(rmax)) + pad + 1, h)
     # scan pixels per output cell along the map's rows and columns (median over the valid cells)
     step = 1.0
     if col.shape[1] > 1 and col.shape[0] > 1:
@@ -433,6 +428,17 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
         both = np.concatenate([dcol[np.isfinite(dcol)], drow[np.isfinite(drow)]])
         step = float(np.median(both)) if both.size else 1.0
     k = max(int(np.floor(step)), 1)
+    whole = getattr(image.read_window, "pixels", None)  # a scan held in memory (pipeline.rasters._WholeScan)
+    if k == 1 and whole is not None and max(w, h) < 32767 and whole.dtype in _REMAP_TYPES:
+        # the whole scan is the source: no window to find, and the maps are used as they are (the window's
+        # cubic taps would be the same pixels)
+        return _resampled(whole, col, row, valid, vmask, 0, 0, 1, interp, nodata)
+    cmin, cmax = cv2.minMaxLoc(col, vmask)[:2]  # one pass each, no copy of the valid values
+    rmin, rmax = cv2.minMaxLoc(row, vmask)[:2]
+    c0 = max(int(np.floor(cmin)) - pad, 0)
+    r0 = max(int(np.floor(rmin)) - pad, 0)
+    c1 = min(int(np.ceil(cmax)) + pad + 1, w)
+    r1 = min(int(np.ceil(rmax)) + pad + 1, h)
     if k > 1:  # decimation blocks on a lattice common to every window: results do not depend on the split
         c0, r0 = (c0 // k) * k, (r0 // k) * k
         c1, r1 = min(-(-c1 // k) * k, w), min(-(-r1 // k) * k, h)
@@ -459,12 +465,23 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
     if src.shape[:2] != (r1 - r0, c1 - c0):
         raise OrthoError(f"image {image.name}: read_window({r0}, {c0}, {r1 - r0}, {c1 - c0}) returned "
                          f"{src.shape}; it must return (height, width[, bands]) pixels")
+    return _resampled(src, col, row, valid, vmask, c0, r0, k, interp, nodata, image.name)
+
+
+def _resampled(src: np.ndarray, col: np.ndarray, row: np.ndarray, valid: np.ndarray, vmask: np.ndarray,
+               c0: int, r0: int, k: int, interp: Interp, nodata: float, name: str = "") -> np.ndarray:
+    """sample_scan's resampling of the scan window ``src`` (whose first pixel is scan (c0, r0)), averaged
+    down by k first when k > 1."""
     if src.ndim == 3 and src.shape[2] > 4:
-        raise OrthoError(f"image {image.name}: {src.shape[2]} bands; at most 4 bands per read")
+        raise OrthoError(f"image {name}: {src.shape[2]} bands; at most 4 bands per read")
     if src.dtype in (np.int64, np.uint32, np.int8, bool):
         src = src.astype(np.float32)
-    mx = col - np.float32(c0)
-    my = row - np.float32(r0)
+    invalid = None if valid.all() else ~valid
+    if c0 or r0 or k > 1 or invalid is not None:  # new maps (the caller's are not changed)
+        mx = col - np.float32(c0)
+        my = row - np.float32(r0)
+    else:
+        mx, my = col, row
     if k > 1:  # average down by k: decimated pixel i covers scan pixels k i .. k i + k - 1
         hh, ww = (src.shape[0] // k) * k, (src.shape[1] // k) * k
         if hh >= k and ww >= k:
@@ -472,7 +489,6 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
             src = dst.reshape(dst.shape[:2] + src.shape[2:])
             mx = (mx - np.float32(0.5 * (k - 1))) / np.float32(k)
             my = (my - np.float32(0.5 * (k - 1))) / np.float32(k)
-    invalid = None if valid.all() else ~valid
     if invalid is not None:  # far outside the window (any finite value would do: the cells are masked below)
         np.copyto(mx, -10.0, where=invalid)
         np.copyto(my, -10.0, where=invalid)

@@ -174,31 +174,51 @@ def _overview_factors(grid: Grid, block: int) -> list[int]:
 
 
 class _Overviews:
-    """Nodata-aware 2x2 averaging of written tiles into one temporary GeoTIFF per overview level."""
+    """Nodata-aware 2x2 averaging of written tiles into every overview level: one temporary GeoTIFF per
+    level, or (in_memory) one array per level, seen by GDAL as a MEM dataset (``sources``)."""
 
-    def __init__(self, path: Path, grid: Grid, factors: list[int], count: int, dtype, nodata, crs, block: int):
+    def __init__(self, path: Path, grid: Grid, factors: list[int], count: int, dtype, nodata, crs, block: int,
+                 in_memory: bool = False):
         self.factors, self.dtype, self.nodata, self.files, self.ds = factors, np.dtype(dtype), nodata, [], []
+        self.arrays: list[np.ndarray] = []
         self.streamed = [f for f in factors if f <= block]  # coarser levels: from the coarsest streamed one
         for f in factors:
             g = Grid(grid.x0_m, grid.y0_m, grid.cell_m * f, -(-grid.width // f), -(-grid.height // f))
+            if in_memory:
+                self.arrays.append(_canvas(g, count, self.dtype, nodata))
+                continue
             p = path.with_name(f"{path.name}.ovr{f}.tif")
             prof = _profile(g, crs, count, dtype, nodata, 256, "none")
             prof.pop("compress")
             self.files.append((p, g))
             self.ds.append(rasterio.open(p, "w+", sparse_ok=True, **prof))
 
+    @property
+    def sources(self) -> list[str]:
+        """The GDAL dataset names of the levels, finest first (for the VRT of the COG copy)."""
+        return [_mem_name(a) for a in self.arrays] if self.arrays else [str(p) for p, _ in self.files]
+
+    def _write(self, k: int, r0: int, c0: int, out: np.ndarray) -> None:
+        """Put (h, w, bands) pixels at (r0, c0) of level k."""
+        if self.arrays:
+            self.arrays[k][r0:r0 + out.shape[0], c0:c0 + out.shape[1]] = out
+        else:
+            self.ds[k].write(np.moveaxis(out, -1, 0), window=Window(c0, r0, out.shape[1], out.shape[0]))
+
+    def _read(self, k: int) -> np.ndarray:
+        """The whole of level k, (h, w, bands)."""
+        return self.arrays[k] if self.arrays else np.moveaxis(self.ds[k].read(), 0, -1)
+
     def finish(self) -> None:
         """Levels coarser than a tile, each from the level before it (small rasters, read whole)."""
         for k in range(len(self.streamed), len(self.factors)):
-            prev = self.ds[k - 1]
-            a = np.moveaxis(prev.read(), 0, -1)
+            a = self._read(k - 1)
             valid = np.any(a != self.nodata, axis=2) if self.nodata is not None else np.ones(a.shape[:2], bool)
-            self._reduce(self.ds[k], 0, 0, a.astype(np.float32) * valid[..., None], valid.astype(np.float32))
+            self._reduce(k, 0, 0, a.astype(np.float32) * valid[..., None], valid.astype(np.float32))
 
-
-    def _reduce(self, ds, r0: int, c0: int, v: np.ndarray, wgt: np.ndarray | None):
+    def _reduce(self, k: int, r0: int, c0: int, v: np.ndarray, wgt: np.ndarray | None):
         """Write the 2x2 mean of v (weighted by wgt; None: all valid, v in the raster's type) at (r0, c0) of
-        ds; return the level's (v, wgt) for the next level."""
+        level k; return the level's (v, wgt) for the next level."""
         h, w = v.shape[:2]
         if h % 2 or w % 2:
             if wgt is None:
@@ -209,7 +229,7 @@ class _Overviews:
         size = (w // 2, h // 2)
         if wgt is None:  # every pixel valid: OpenCV's exact 2x2 area mean in the raster's type
             out = cv2.resize(v, size, interpolation=cv2.INTER_AREA).reshape(h // 2, w // 2, -1)
-            ds.write(np.moveaxis(out, -1, 0), window=Window(c0, r0, out.shape[1], out.shape[0]))
+            self._write(k, r0, c0, out)
             return out, None
         v = cv2.resize(v, size, interpolation=cv2.INTER_AREA).reshape(h // 2, w // 2, -1)
         wgt = cv2.resize(wgt, size, interpolation=cv2.INTER_AREA)
@@ -218,7 +238,7 @@ class _Overviews:
             # OpenCV's rounding, saturating conversion; valid zeros nudged to 1, no-image cells 0
             out = cv2.convertScaleAbs(mean).reshape(mean.shape)
             out = cv2.copyTo(np.maximum(out, np.uint8(1)), (wgt > 0).view(np.uint8)).reshape(mean.shape)
-            ds.write(np.moveaxis(out, -1, 0), window=Window(c0, r0, out.shape[1], out.shape[0]))
+            self._write(k, r0, c0, out)
             return v, wgt
         if self.dtype.kind in "ui":
             info = np.iinfo(self.dtype)
@@ -227,7 +247,7 @@ class _Overviews:
         if self.nodata is not None:
             _bump(out, wgt > 0, self.nodata, self.dtype)
             out[wgt == 0] = self.nodata
-        ds.write(np.moveaxis(out, -1, 0), window=Window(c0, r0, out.shape[1], out.shape[0]))
+        self._write(k, r0, c0, out)
         return v, wgt
 
     def _first_level_uint8(self, r0: int, c0: int, a: np.ndarray, valid: np.ndarray):
@@ -242,9 +262,7 @@ class _Overviews:
         count = cv2.resize(m * np.uint8(4), size, interpolation=cv2.INTER_AREA)  # valid pixels per cell, 0..4
         n = cv2.merge([count.astype(np.uint16)] * nb) if nb > 1 else count.astype(np.uint16)
         out = cv2.divide(sums, n.reshape(sums.shape)).astype(np.uint8)  # rounded; 0 (nodata) where no pixel
-        ds = self.ds[0]
-        ds.write(np.moveaxis(out.reshape(h // 2, w // 2, nb), -1, 0),
-                 window=Window(c0 // 2, r0 // 2, w // 2, h // 2))
+        self._write(0, r0 // 2, c0 // 2, out.reshape(h // 2, w // 2, nb))
         return sums.astype(np.float32) * np.float32(0.25), count.astype(np.float32) * np.float32(0.25)
 
     def add(self, r0: int, c0: int, a: np.ndarray, valid: np.ndarray) -> None:
@@ -255,16 +273,17 @@ class _Overviews:
         elif a.dtype == np.uint8 and self.nodata == 0 and a.shape[2] <= 4 and a.shape[0] % 2 == 0 \
                 and a.shape[1] % 2 == 0 and self.streamed:
             v, wgt = self._first_level_uint8(r0, c0, a, valid)
-            for f, ds in zip(self.streamed[1:], self.ds[1:]):
-                v, wgt = self._reduce(ds, r0 // f, c0 // f, v, wgt)
+            for k in range(1, len(self.streamed)):
+                f = self.streamed[k]
+                v, wgt = self._reduce(k, r0 // f, c0 // f, v, wgt)
             return
         elif a.shape[2] <= 4 and a.dtype.kind in "uif":  # OpenCV's masked copy: zeros where not valid
             v, wgt = cv2.copyTo(a, valid.view(np.uint8)).reshape(a.shape).astype(np.float32), \
                 valid.astype(np.float32)
         else:
             v, wgt = a.astype(np.float32) * valid.astype(np.float32)[..., None], valid.astype(np.float32)
-        for f, ds in zip(self.streamed, self.ds):
-            v, wgt = self._reduce(ds, r0 // f, c0 // f, v, wgt)
+        for k, f in enumerate(self.streamed):
+            v, wgt = self._reduce(k, r0 // f, c0 // f, v, wgt)
 
     def close(self) -> None:
         """Close the level files."""
@@ -278,21 +297,48 @@ class _Overviews:
                 p.unlink()
 
 
-def _bumped(a: np.ndarray, valid: np.ndarray | None, nodata, dt: np.dtype) -> np.ndarray:
-    """A tile as the raster's type with valid pixels equal to nodata moved off it (_bump), as a new array
-    (the caller's tile is left as it is)."""
+def _bumped(a: np.ndarray, valid: np.ndarray | None, nodata, dt: np.dtype, out: np.ndarray | None = None
+            ) -> np.ndarray:
+    """A tile as the raster's type with valid pixels equal to nodata moved off it (_bump), as a new array or
+    into ``out`` (an array or view of the tile's shape); the caller's tile is left as it is."""
     if nodata == 0 and dt == np.uint8 and a.dtype == dt and a.ndim == 3 and a.shape[2] <= 4:
-        # one pass to a new array: max(a, 1), then the pixels outside the valid mask copied back unchanged
-        out = np.empty(a.shape, dt)  # C-contiguous whatever the tile's layout (OpenCV's masked copy needs it)
+        # one pass: max(a, 1), then the pixels outside the valid mask copied back unchanged
+        if out is None:
+            out = np.empty(a.shape, dt)  # C-contiguous whatever the tile's layout (OpenCV's masked copy needs it)
         np.maximum(a, dt.type(1), out=out)
         if valid is not None:
             invalid = ~np.asarray(valid, bool)
             if invalid.any():
                 cv2.copyTo(np.ascontiguousarray(a), invalid.view(np.uint8), out)
         return out
-    out = a.astype(dt, copy=True)
+    if out is None:
+        out = a.astype(dt, copy=True)
+    else:
+        out[...] = a
     _bump(out, valid, nodata, dt)
     return out
+
+
+def _canvas(grid: Grid, count: int, dt: np.dtype, nodata) -> np.ndarray:
+    """A (height, width, count) array of the raster's type filled with nodata (0 without one), as a sparse
+    GeoTIFF reads where no tile was written."""
+    fill = 0 if nodata is None else nodata
+    if fill == 0:
+        return np.zeros((grid.height, grid.width, count), dt)  # pages the tiles never touch stay unmapped
+    return np.full((grid.height, grid.width, count), fill, dt)
+
+
+def _mem_name(a: np.ndarray) -> str:
+    """GDAL's name of a MEM dataset over a C-contiguous (h, w, bands) array (no copy): valid while ``a`` is
+    alive, and only with GDAL_MEM_ENABLE_OPEN (and, in a VRT, VRT_ALLOW_MEM_DRIVER) set."""
+    from rasterio.dtypes import _gdal_typename
+
+    if not a.flags.c_contiguous or a.ndim != 3:
+        raise ValueError("a MEM dataset needs a C-contiguous (rows, cols, bands) array")
+    h, w, nb = a.shape
+    return (f"MEM:::DATAPOINTER={a.ctypes.data},PIXELS={w},LINES={h},BANDS={nb},"
+            f"DATATYPE={_gdal_typename(a.dtype.name)},PIXELOFFSET={a.strides[1]},LINEOFFSET={a.strides[0]},"
+            f"BANDOFFSET={a.strides[2]}")
 
 
 def _bump(a: np.ndarray, valid: np.ndarray, nodata, dt: np.dtype) -> None:
@@ -316,36 +362,51 @@ def _bump(a: np.ndarray, valid: np.ndarray, nodata, dt: np.dtype) -> None:
     a[clash] = bump
 
 
-def _vrt(path: Path, base: Path, levels, grid: Grid, crs, count: int, dtype, nodata) -> None:
-    """A VRT of the base raster with the overview files as its explicit overviews (for the COG copy)."""
+def _xml_escape(text: str) -> str:
+    """Text for an XML element or a double-quoted attribute (xml.sax.saxutils would import urllib and ssl,
+    20 ms at the first orthophoto of a process)."""
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace('"', "&quot;")
+
+
+def _vrt(base: str, levels: list[str], grid: Grid, crs, count: int, dtype, nodata, tags: dict | None = None
+         ) -> str:
+    """The XML of a VRT of the base raster with the given overview datasets as its explicit overviews (the
+    source of the COG copy); dataset names are absolute paths or MEM dataset names, opened unshared."""
     from rasterio.dtypes import _gdal_typename
+
+    def src(name: str, b: int) -> str:
+        return (f'<SourceFilename relativeToVRT="0" shared="0">{_xml_escape(name)}</SourceFilename>'
+                f"<SourceBand>{b}</SourceBand>")
 
     nd = f"<NoDataValue>{nodata}</NoDataValue>" if nodata is not None else ""
     bands = []
     for b in range(1, count + 1):
-        ovr = "".join(f'<Overview><SourceFilename relativeToVRT="0">{p}</SourceFilename>'
-                      f"<SourceBand>{b}</SourceBand></Overview>" for p, _ in levels)
+        ovr = "".join(f"<Overview>{src(p, b)}</Overview>" for p in levels)
         bands.append(f'<VRTRasterBand dataType="{_gdal_typename(np.dtype(dtype).name)}" band="{b}">{nd}'
-                     f'<SimpleSource><SourceFilename relativeToVRT="0">{base}</SourceFilename>'
-                     f"<SourceBand>{b}</SourceBand></SimpleSource>{ovr}</VRTRasterBand>")
+                     f"<SimpleSource>{src(base, b)}</SimpleSource>{ovr}</VRTRasterBand>")
     t = grid.transform
     srs = rasterio.crs.CRS.from_user_input(crs).to_wkt() if crs is not None else ""
-    from xml.sax.saxutils import escape
+    md = "".join(f'<MDI key="{_xml_escape(str(k))}">{_xml_escape(str(v))}</MDI>' for k, v in (tags or {}).items())
+    return (f'<VRTDataset rasterXSize="{grid.width}" rasterYSize="{grid.height}">'
+            f"<SRS>{_xml_escape(srs)}</SRS><GeoTransform>{t[2]!r},{t[0]!r},{t[1]!r},{t[5]!r},{t[3]!r},{t[4]!r}"
+            f"</GeoTransform>{f'<Metadata>{md}</Metadata>' if md else ''}{''.join(bands)}</VRTDataset>")
 
-    path.write_text(f'<VRTDataset rasterXSize="{grid.width}" rasterYSize="{grid.height}">'
-                    f"<SRS>{escape(srs)}</SRS><GeoTransform>{t[2]!r},{t[0]!r},{t[1]!r},{t[5]!r},{t[3]!r},{t[4]!r}"
-                    f"</GeoTransform>{''.join(bands)}</VRTDataset>")
+
+IN_MEMORY_BYTES = 256 << 20  # a COG up to this size (uncompressed) is assembled in memory before the copy
 
 
 def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int, dtype, nodata=None,
                   cog: bool = True, compress: str = "deflate", block: int = 512, overviews: bool = True,
-                  level: int | None = None, tags: dict | None = None) -> Path:
+                  level: int | None = None, tags: dict | None = None,
+                  in_memory_bytes: int = IN_MEMORY_BYTES) -> Path:
     """Write ((row0, col0, h, w), array[, valid]) tiles into a tiled, compressed GeoTIFF; COG layout if cog.
 
     Cells outside every tile are nodata. Where a ``valid`` mask is given, valid pixels that equal nodata are
     nudged by one (uint8 0 -> 1) so that nodata means "no image". Overviews (2x2 averages of the valid
     pixels) are computed from the tiles as they stream past when tiles are aligned to the block grid;
-    otherwise GDAL computes them. Written to temporary files and renamed; memory is one tile per level.
+    otherwise GDAL computes them. A COG of at most ``in_memory_bytes`` (uncompressed) is assembled in memory
+    and copied from there (GDAL MEM datasets over the arrays); a larger one, and a plain GeoTIFF, go through
+    a temporary file (memory: one tile per level). Written to temporary files and renamed.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -354,70 +415,88 @@ def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int
     stem = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}")
     tmp = stem.with_name(stem.name + ".tmp.tif")
     final_tmp = stem.with_name(stem.name + ".cog.tif")
-    vrt = stem.with_name(stem.name + ".vrt")
     dt = np.dtype(dtype)
     factors = _overview_factors(grid, block) if overviews else []
+    nbytes = grid.width * grid.height * count * dt.itemsize
+    canvas = _canvas(grid, count, dt, nodata) if cog and nbytes <= in_memory_bytes else None
     ovr = None
     streamed = True
+    ds = None
     try:
-        with rasterio.Env(GDAL_NUM_THREADS="2", GDAL_PAM_ENABLED="NO"):
-            prof = _profile(grid, crs, count, dt, nodata, block, compress)
-            if cog:  # a fast intermediate (uncompressed up to 2 GB): the COG copy compresses once
-                if grid.width * grid.height * count * dt.itemsize < 2 << 30:
-                    prof.pop("compress")
-                    prof.pop("predictor", None)
+        with rasterio.Env(GDAL_NUM_THREADS="2", GDAL_PAM_ENABLED="NO", GDAL_MEM_ENABLE_OPEN="YES",
+                          VRT_ALLOW_MEM_DRIVER="YES"):
+            if cog and factors:
+                ovr = _Overviews(stem, grid, factors, count, dt, nodata, crs, block, in_memory=canvas is not None)
+            if canvas is None:
+                prof = _profile(grid, crs, count, dt, nodata, block, compress)
+                if cog:  # a fast intermediate (uncompressed up to 2 GB): the COG copy compresses once
+                    if nbytes < 2 << 30:
+                        prof.pop("compress")
+                        prof.pop("predictor", None)
+                    else:
+                        prof.update(compress="zstd", zstd_level=1, predictor=1)
+                # blocks that no tile touches stay unallocated and read as nodata
+                ds = rasterio.open(tmp, "w", sparse_ok=True, **prof)
+            for item in tiles:
+                (r0, c0, h, w), arr = item[0], np.asarray(item[1])
+                valid = item[2] if len(item) > 2 else None
+                if r0 < 0 or c0 < 0 or r0 + h > grid.height or c0 + w > grid.width or h <= 0 or w <= 0:
+                    raise RasterError(f"tile (row {r0}, col {c0}, {h} x {w}) is outside the raster of "
+                                      f"{grid.height} x {grid.width} cells", path)
+                a = arr.reshape(h, w, -1) if arr.ndim == 3 else arr.reshape(h, w, 1)
+                if a.shape[2] != count:
+                    raise RasterError(f"tile has {a.shape[2]} bands, the raster {count}", path)
+                if canvas is not None:
+                    a = _bumped(a, valid, nodata, dt, out=canvas[r0:r0 + h, c0:c0 + w])
                 else:
-                    prof.update(compress="zstd", zstd_level=1, predictor=1)
-                if factors:
-                    ovr = _Overviews(stem, grid, factors, count, dt, nodata, crs, block)
-            # blocks that no tile touches stay unallocated and read as nodata
-            with rasterio.open(tmp, "w", sparse_ok=True, **prof) as ds:
-                for item in tiles:
-                    (r0, c0, h, w), arr = item[0], np.asarray(item[1])
-                    valid = item[2] if len(item) > 2 else None
-                    a = arr.reshape(h, w, -1) if arr.ndim == 3 else arr.reshape(h, w, 1)
-                    if a.shape[2] != count:
-                        raise RasterError(f"tile has {a.shape[2]} bands, the raster {count}", path)
                     a = _bumped(a, valid, nodata, dt)
                     ds.write(np.moveaxis(a, -1, 0), window=Window(c0, r0, w, h))
-                    if ovr is not None:
-                        if r0 % (block) or c0 % (block) or (h % block and r0 + h != grid.height) or \
-                                (w % block and c0 + w != grid.width):
-                            streamed = False
-                        elif streamed:
-                            v = valid if valid is not None else (
-                                np.any(a != nodata, axis=2) if nodata is not None else np.ones((h, w), bool))
-                            ovr.add(r0, c0, a, v)
+                if ovr is not None:
+                    if r0 % (block) or c0 % (block) or (h % block and r0 + h != grid.height) or \
+                            (w % block and c0 + w != grid.width):
+                        streamed = False
+                    elif streamed:
+                        v = valid if valid is not None else (
+                            np.any(a != nodata, axis=2) if nodata is not None else np.ones((h, w), bool))
+                        ovr.add(r0, c0, a, v)
+            if ds is not None:
                 if tags:
                     ds.update_tags(**{k: str(v) for k, v in tags.items()})
                 if factors and not cog:
                     ds.build_overviews(factors, Resampling.average)
+                ds.close()
             if cog:
                 opts = dict(driver="COG", compress=compress.upper(), BLOCKSIZE=block, BIGTIFF="IF_SAFER",
                             NUM_THREADS="2")
                 if level is not None:
                     opts["LEVEL"] = level
-                source = tmp
-                if ovr is not None:
-                    if streamed:
-                        ovr.finish()
-                    ovr.close()
-                    if streamed:
-                        _vrt(vrt, tmp, ovr.files, grid, crs, count, dt, nodata)
-                        source, opts["OVERVIEWS"] = vrt, "FORCE_USE_EXISTING"
-                    else:
-                        opts.update(OVERVIEWS="AUTO", OVERVIEW_RESAMPLING="AVERAGE")
+                levels = []
+                if ovr is not None and streamed:
+                    ovr.finish()
+                    levels = ovr.sources
+                    opts["OVERVIEWS"] = "FORCE_USE_EXISTING"
+                elif ovr is not None:
+                    opts.update(OVERVIEWS="AUTO", OVERVIEW_RESAMPLING="AVERAGE")
                 else:
                     opts["OVERVIEWS"] = "NONE"
+                if ovr is not None:
+                    ovr.close()
+                if canvas is not None or levels:  # the VRT gives the georeferencing of MEM datasets
+                    base = _mem_name(canvas) if canvas is not None else str(tmp)
+                    source = _vrt(base, levels, grid, crs, count, dt, nodata, tags)
+                else:
+                    source = str(tmp)
                 rasterio.shutil.copy(source, final_tmp, **opts)
                 os.replace(final_tmp, path)
             else:
                 os.replace(tmp, path)
     finally:
+        if ds is not None and not ds.closed:
+            ds.close()
         if ovr is not None:
             ovr.close()
             ovr.remove()
-        for t in (tmp, final_tmp, vrt):
+        for t in (tmp, final_tmp):
             if t.exists():
                 t.unlink()
     return path

@@ -398,6 +398,43 @@ def test_grid_surface_and_fusion_helpers():
                       camera=Camera(focal_mm=100.0), center_m=np.zeros(3), R=2 * np.eye(3))
 
 
+def test_a_scan_held_in_memory_resamples_as_its_windows_do(scene):
+    """sample_scan over a scan held whole in memory (pipeline.rasters._WholeScan: no source window, the maps
+    used as they are) gives the pixels the windowed read gives, at scan borders and for partly valid maps."""
+    import dataclasses
+
+    from orthophoto.rectify import sample_scan
+    from pipeline.rasters import _WholeScan
+
+    class Counted(_WholeScan):
+        calls = 0
+
+        def __call__(self, *window):
+            Counted.calls += 1
+            return super().__call__(*window)
+
+    im = scene.images(*scene.true_eo())[0]
+    w, h = im.size_px
+    whole = dataclasses.replace(im, read_window=Counted(np.asarray(im.read_window(0, 0, h, w))))
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:64, 0:80].astype(np.float32)
+    for c0, r0 in ((-0.45, -0.3), (w - 0.55 - 0.9 * 79 - 0.2 * 63, h - 0.6 - 0.8 * 63)):  # cubic taps past edges
+        col = np.float32(c0) + np.float32(0.9) * xx + np.float32(0.2) * yy
+        row = np.float32(r0) + np.float32(0.8) * yy - np.float32(0.1) * xx
+        row = np.maximum(row, np.float32(-0.5))
+        valid = (rng.random((64, 80)) > 0.3) | (xx < 2)
+        col[~valid & (rng.random((64, 80)) > 0.5)] = np.nan
+        given = col.copy(), row.copy()
+        for interp in ("cubic", "bilinear", "nearest"):
+            for v in (valid, np.ones_like(valid)):
+                c = col if v is valid else np.nan_to_num(col)
+                a = sample_scan(whole, c, row, v, interp)
+                b = sample_scan(im, c, row, v, interp)
+                assert a.shape == b.shape and np.array_equal(a, b), interp
+        assert np.array_equal(col, given[0], equal_nan=True) and np.array_equal(row, given[1])  # maps kept
+    assert Counted.calls == 0  # every call resampled the whole scan (no window read)
+
+
 def test_coarse_orthophoto_is_averaged_and_split_reads_are_identical(scene):
     from orthophoto.rectify import sample_scan
 

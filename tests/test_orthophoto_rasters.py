@@ -60,6 +60,50 @@ def test_cog_overviews_are_nodata_aware_means(tmp_path, block, aligned):
     assert max(grid.width, grid.height) / 2 ** (n_levels - 1) > block  # down to one below a block
 
 
+def _levels(path):
+    """Every level of a GeoTIFF (base first), with its georeferencing, nodata, tags and layout."""
+    with rasterio.open(path) as ds:
+        out = [ds.read()]
+        for f in ds.overviews(1):
+            out.append(ds.read(out_shape=(ds.count, -(-ds.height // f), -(-ds.width // f))))
+        return out, (ds.crs, ds.transform, ds.nodata, ds.dtypes, ds.block_shapes, ds.overviews(1),
+                     ds.tags(), ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT"), ds.compression)
+
+
+@pytest.mark.parametrize("dtype,nodata,aligned", [("uint8", 0, True), ("uint8", 0, False), ("float32", np.nan, True),
+                                                  ("uint16", 7, True), ("uint8", None, True)])
+def test_cog_assembled_in_memory_equals_the_one_through_a_file(tmp_path, dtype, nodata, aligned):
+    """A COG assembled in memory (MEM datasets behind a VRT) and the same COG streamed through a temporary
+    file (in_memory_bytes=0) are the same raster: every level's pixels, CRS, transform, nodata, tags."""
+    rng = np.random.default_rng(11)
+    grid = Grid(1000.0, 2000.0, 0.5, 700, 530)
+    a = (rng.random((grid.height, grid.width, 3)) * 300).astype(dtype)
+    yy, xx = np.mgrid[:grid.height, :grid.width]
+    valid = (xx - 350) ** 2 + (yy - 260) ** 2 < 300 ** 2
+    if nodata is not None:
+        a[~valid] = nodata
+        a[10:12, 300:303] = nodata  # valid pixels equal to nodata: nudged in both
+    tiles = list(_tiles(a, valid, 128 if aligned else 70))
+    kw = dict(count=3, dtype=dtype, nodata=nodata, block=128, tags={"SOURCE": "test <&>"})
+    mem = write_geotiff(tmp_path / "mem.tif", grid, "EPSG:32633", iter(tiles), **kw)
+    disk = write_geotiff(tmp_path / "disk.tif", grid, "EPSG:32633", iter(tiles), in_memory_bytes=0, **kw)
+    (lm, meta_m), (ld, meta_d) = _levels(mem), _levels(disk)
+    assert str(meta_m) == str(meta_d) and meta_m[-2] == "COG" and meta_m[6]["SOURCE"] == "test <&>"
+    assert len(lm) == len(ld) >= 3
+    for x, y in zip(lm, ld):
+        assert np.array_equal(x, y, equal_nan=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["disk.tif", "mem.tif"]  # no temporary file left
+
+
+def test_tiles_outside_the_raster_are_refused(tmp_path):
+    grid = Grid(0.0, 100.0, 1.0, 40, 30)
+    for in_memory in (0, 1 << 20):
+        with pytest.raises(RasterError, match="outside the raster"):
+            write_geotiff(tmp_path / "o.tif", grid, None, [((20, 0, 16, 40), np.ones((16, 40), np.uint8))],
+                          count=1, dtype="uint8", nodata=0, block=128, in_memory_bytes=in_memory)
+        assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("bands,top", [(1, 3), (3, 255), (4, 2)])
 def test_integer_first_overview_level_equals_the_float_path(tmp_path, bands, top):
     """The 2x2 level of a partly valid uint8 tile in integers (_Overviews._first_level_uint8) writes the same
@@ -81,11 +125,11 @@ def test_integer_first_overview_level_equals_the_float_path(tmp_path, bands, top
         ov = _Overviews(tmp_path / mode, grid, [2, 4], bands, np.uint8, 0, None, 512)
         if mode == "integer":
             v, w = ov._first_level_uint8(0, 0, a, valid)
-            ov._reduce(ov.ds[1], 0, 0, v, w)
+            ov._reduce(1, 0, 0, v, w)
         else:
             v = cv2.copyTo(a, valid.view(np.uint8)).reshape(a.shape).astype(np.float32)
-            v, w = ov._reduce(ov.ds[0], 0, 0, v, valid.astype(np.float32))
-            ov._reduce(ov.ds[1], 0, 0, v, w)
+            v, w = ov._reduce(0, 0, 0, v, valid.astype(np.float32))
+            ov._reduce(1, 0, 0, v, w)
         ov.close()
         out[mode] = [rasterio.open(p).read() for p, _ in ov.files]
         ov.remove()
