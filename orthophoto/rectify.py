@@ -328,19 +328,19 @@ def _pixel_maps_projective(image: OrientedImage, win: Grid, heights: np.ndarray,
     if frame.identity:
         dx = win.x_of_col(np.arange(w)) - image.center_m[0]
         dy = win.y_of_row(np.arange(h)) - image.center_m[1]
-        forms = []
-        for k in range(3):  # float64 vectors, one float32 outer sum, plus the heights' term
+        forms, hc = [], np.ascontiguousarray(heights)
+        for k in range(3):  # float64 vectors, one float32 outer sum, plus the heights' term (in place)
             base = np.add.outer((coef[k, 1] * dy - coef[k, 2] * image.center_m[2]).astype(np.float32),
                                 (coef[k, 0] * dx).astype(np.float32))
-            forms.append(cv2.scaleAdd(np.ascontiguousarray(heights), float(coef[k, 2]), base))
+            forms.append(cv2.scaleAdd(hc, float(coef[k, 2]), base, dst=base))
     else:
         dX, dY, dZ = _ground_object_offsets(win, heights, image.center_m, frame)
         forms = [(np.float32(coef[k, 0]) * dX + np.float32(coef[k, 1]) * dY + np.float32(coef[k, 2]) * dZ)
                  for k in range(3)]
     num_c, num_r, zc = forms
     with np.errstate(divide="ignore", invalid="ignore"):
-        col = cv2.divide(num_c, zc)
-        row = cv2.divide(num_r, zc)
+        col = cv2.divide(num_c, zc, dst=num_c)  # the numerators are not needed after
+        row = cv2.divide(num_r, zc, dst=num_r)
     ws, hs = image.size_px
     # NaN heights give NaN maps, which fail every comparison: invalid without a separate test
     valid = (zc < 0) & (col >= -0.5) & (col <= ws - 0.5) & (row >= -0.5) & (row <= hs - 0.5)
