@@ -429,10 +429,11 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
         step = float(np.median(both)) if both.size else 1.0
     k = max(int(np.floor(step)), 1)
     whole = getattr(image.read_window, "pixels", None)  # a scan held in memory (pipeline.rasters._WholeScan)
-    if k == 1 and whole is not None and max(w, h) < 32767 and whole.dtype in _REMAP_TYPES:
+    if k == 1 and whole is not None and whole.shape[:2] == (h, w) and max(w, h) < 32767 \
+            and whole.dtype in _REMAP_TYPES:
         # the whole scan is the source: no window to find, and the maps are used as they are (the window's
-        # cubic taps would be the same pixels)
-        return _resampled(whole, col, row, valid, vmask, 0, 0, 1, interp, nodata)
+        # taps would be the same pixels)
+        return _resampled(whole, col, row, valid, vmask, 0, 0, 1, interp, nodata, image.name)
     cmin, cmax = cv2.minMaxLoc(col, vmask)[:2]  # one pass each, no copy of the valid values
     rmin, rmax = cv2.minMaxLoc(row, vmask)[:2]
     c0 = max(int(np.floor(cmin)) - pad, 0)
@@ -442,6 +443,8 @@ def sample_scan(image: OrientedImage, col: np.ndarray, row: np.ndarray, valid: n
     if k > 1:  # decimation blocks on a lattice common to every window: results do not depend on the split
         c0, r0 = (c0 // k) * k, (r0 // k) * k
         c1, r1 = min(-(-c1 // k) * k, w), min(-(-r1 // k) * k, h)
+    else:  # an even origin: OpenCV's nearest rounds halves to even, so the pixel taken does not depend on it
+        c0, r0 = c0 - c0 % 2, r0 - r0 % 2
     if (c1 - c0) * (r1 - r0) > max_source_px * k * k and min(col.shape) > 8:
         # split the output along its longer side and resample the halves separately
         out = None

@@ -6,6 +6,7 @@ Arrays in memory follow OpenCV's layout, (rows, cols[, bands]); rasterio's band-
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -371,7 +372,8 @@ def _xml_escape(text: str) -> str:
 def _vrt(base: str, levels: list[str], grid: Grid, crs, count: int, dtype, nodata, tags: dict | None = None
          ) -> str:
     """The XML of a VRT of the base raster with the given overview datasets as its explicit overviews (the
-    source of the COG copy); dataset names are absolute paths or MEM dataset names, opened unshared."""
+    source of the COG copy); dataset names are absolute paths or MEM dataset names (the base opened
+    unshared). Three-band 8- and 16-bit rasters are marked red, green, blue (as GDAL's GeoTIFF does)."""
     from rasterio.dtypes import _gdal_typename
 
     def src(name: str, b: int) -> str:
@@ -379,10 +381,12 @@ def _vrt(base: str, levels: list[str], grid: Grid, crs, count: int, dtype, nodat
                 f"<SourceBand>{b}</SourceBand>")
 
     nd = f"<NoDataValue>{nodata}</NoDataValue>" if nodata is not None else ""
+    rgb = count == 3 and np.dtype(dtype) in (np.uint8, np.uint16)
     bands = []
     for b in range(1, count + 1):
         ovr = "".join(f"<Overview>{src(p, b)}</Overview>" for p in levels)
-        bands.append(f'<VRTRasterBand dataType="{_gdal_typename(np.dtype(dtype).name)}" band="{b}">{nd}'
+        ci = f"<ColorInterp>{('Red', 'Green', 'Blue')[b - 1]}</ColorInterp>" if rgb else ""
+        bands.append(f'<VRTRasterBand dataType="{_gdal_typename(np.dtype(dtype).name)}" band="{b}">{nd}{ci}'
                      f"<SimpleSource>{src(base, b)}</SimpleSource>{ovr}</VRTRasterBand>")
     t = grid.transform
     srs = rasterio.crs.CRS.from_user_input(crs).to_wkt() if crs is not None else ""
@@ -392,7 +396,7 @@ def _vrt(base: str, levels: list[str], grid: Grid, crs, count: int, dtype, nodat
             f"</GeoTransform>{f'<Metadata>{md}</Metadata>' if md else ''}{''.join(bands)}</VRTDataset>")
 
 
-IN_MEMORY_BYTES = 256 << 20  # a COG up to this size (uncompressed) is assembled in memory before the copy
+IN_MEMORY_BYTES = 256 << 20  # a COG up to this size (uncompressed; its overviews add a third) is assembled in memory
 
 
 def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int, dtype, nodata=None,
@@ -423,8 +427,7 @@ def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int
     streamed = True
     ds = None
     try:
-        with rasterio.Env(GDAL_NUM_THREADS="2", GDAL_PAM_ENABLED="NO", GDAL_MEM_ENABLE_OPEN="YES",
-                          VRT_ALLOW_MEM_DRIVER="YES"):
+        with rasterio.Env(GDAL_NUM_THREADS="2", GDAL_PAM_ENABLED="NO"):
             if cog and factors:
                 ovr = _Overviews(stem, grid, factors, count, dt, nodata, crs, block, in_memory=canvas is not None)
             if canvas is None:
@@ -486,7 +489,11 @@ def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int
                     source = _vrt(base, levels, grid, crs, count, dt, nodata, tags)
                 else:
                     source = str(tmp)
-                rasterio.shutil.copy(source, final_tmp, **opts)
+                # MEM datasets may be opened by name during the copy only (in the main thread rasterio's
+                # options are the process's; GDAL refuses such names by default, for the sake of user VRTs)
+                with (rasterio.Env(GDAL_MEM_ENABLE_OPEN="YES", VRT_ALLOW_MEM_DRIVER="YES") if canvas is not None
+                      else contextlib.nullcontext()):
+                    rasterio.shutil.copy(source, final_tmp, **opts)
                 os.replace(final_tmp, path)
             else:
                 os.replace(tmp, path)
@@ -585,8 +592,10 @@ def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "c
     Up to ``workers`` images are processed concurrently (threads: numpy, OpenCV and GDAL release the GIL),
     each rectifying and writing its own file, so that the compression of one file overlaps the
     rectification of another. ``compress``: the GeoTIFF compression (deflate, zstd, lzw, none); ``level``: its
-    level (None: GDAL's default, 6 for deflate). Memory: per worker one window, the scan (read once when it
-    is at most WHOLE_SCAN_BYTES, else the scan window of each output window) and GDAL's write buffers.
+    level (None: GDAL's default, 6 for deflate). Memory per worker: the scan (read once when it is at most
+    WHOLE_SCAN_BYTES, else the scan window of each output window), one window, and the orthophoto itself with
+    its overviews while it is at most IN_MEMORY_BYTES uncompressed (else GDAL's write buffers of a
+    temporary file).
     """
     from concurrent.futures import ThreadPoolExecutor
 

@@ -418,9 +418,13 @@ def test_a_scan_held_in_memory_resamples_as_its_windows_do(scene):
     whole = dataclasses.replace(im, read_window=Counted(np.asarray(im.read_window(0, 0, h, w))))
     rng = np.random.default_rng(3)
     yy, xx = np.mgrid[0:64, 0:80].astype(np.float32)
-    for c0, r0 in ((-0.45, -0.3), (w - 0.55 - 0.9 * 79 - 0.2 * 63, h - 0.6 - 0.8 * 63)):  # cubic taps past edges
-        col = np.float32(c0) + np.float32(0.9) * xx + np.float32(0.2) * yy
-        row = np.float32(r0) + np.float32(0.8) * yy - np.float32(0.1) * xx
+    # cubic taps past the scan's edges; then exact halves at an odd window origin (OpenCV's nearest rounds
+    # halves to even: the same pixel only if the origin is even)
+    for c0, r0, sx, sy in ((-0.45, -0.3, 0.9, 0.8), (w - 0.55 - 0.9 * 79 - 0.2 * 63, h - 0.6 - 0.8 * 63, 0.9, 0.8),
+                           (10.5, 20.5, 1.0, 1.0)):
+        shear = 0.2 if sx != 1.0 else 0.0
+        col = np.float32(c0) + np.float32(sx) * xx + np.float32(shear) * yy
+        row = np.float32(r0) + np.float32(sy) * yy - np.float32(shear / 2) * xx
         row = np.maximum(row, np.float32(-0.5))
         valid = (rng.random((64, 80)) > 0.3) | (xx < 2)
         col[~valid & (rng.random((64, 80)) > 0.5)] = np.nan

@@ -67,7 +67,7 @@ def _levels(path):
         for f in ds.overviews(1):
             out.append(ds.read(out_shape=(ds.count, -(-ds.height // f), -(-ds.width // f))))
         return out, (ds.crs, ds.transform, ds.nodata, ds.dtypes, ds.block_shapes, ds.overviews(1),
-                     ds.tags(), ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT"), ds.compression)
+                     ds.tags(), ds.tags(ns="IMAGE_STRUCTURE").get("LAYOUT"), ds.compression, ds.colorinterp)
 
 
 @pytest.mark.parametrize("dtype,nodata,aligned", [("uint8", 0, True), ("uint8", 0, False), ("float32", np.nan, True),
@@ -85,14 +85,51 @@ def test_cog_assembled_in_memory_equals_the_one_through_a_file(tmp_path, dtype, 
         a[10:12, 300:303] = nodata  # valid pixels equal to nodata: nudged in both
     tiles = list(_tiles(a, valid, 128 if aligned else 70))
     kw = dict(count=3, dtype=dtype, nodata=nodata, block=128, tags={"SOURCE": "test <&>"})
+    from concurrent.futures import ThreadPoolExecutor
+
     mem = write_geotiff(tmp_path / "mem.tif", grid, "EPSG:32633", iter(tiles), **kw)
     disk = write_geotiff(tmp_path / "disk.tif", grid, "EPSG:32633", iter(tiles), in_memory_bytes=0, **kw)
+    with ThreadPoolExecutor(2) as ex:  # as write_orthophotos writes: two at once in worker threads
+        threaded = list(ex.map(lambda k: write_geotiff(tmp_path / f"t{k}.tif", grid, "EPSG:32633", iter(tiles),
+                                                       **kw), range(2)))
     (lm, meta_m), (ld, meta_d) = _levels(mem), _levels(disk)
-    assert str(meta_m) == str(meta_d) and meta_m[-2] == "COG" and meta_m[6]["SOURCE"] == "test <&>"
+    assert str(meta_m) == str(meta_d) and meta_m[-3] == "COG" and meta_m[6]["SOURCE"] == "test <&>"
+    if dtype in ("uint8", "uint16"):
+        assert [c.name for c in meta_m[-1]] == ["red", "green", "blue"]
     assert len(lm) == len(ld) >= 3
-    for x, y in zip(lm, ld):
-        assert np.array_equal(x, y, equal_nan=True)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["disk.tif", "mem.tif"]  # no temporary file left
+    for other in [ld] + [_levels(t)[0] for t in threaded]:
+        for x, y in zip(lm, other):
+            assert np.array_equal(x, y, equal_nan=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["disk.tif", "mem.tif", "t0.tif", "t1.tif"]  # no tmp
+
+
+def test_mem_datasets_open_by_name_during_the_copy_only(tmp_path):
+    """GDAL refuses MEM dataset names by default (a user's VRT could read any memory with one); write_geotiff
+    allows them for its own COG copy, not while the tiles (which may read user scans) are computed, in no
+    thread, and not after."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    probe = np.zeros((4, 4), np.uint8)
+    name = f"MEM:::DATAPOINTER={probe.ctypes.data},PIXELS=4,LINES=4,BANDS=1,DATATYPE=Byte"
+
+    def opens() -> bool:
+        try:
+            rasterio.open(name).close()
+            return True
+        except rasterio.errors.RasterioIOError:
+            return False
+
+    seen = []
+
+    def tiles():
+        with ThreadPoolExecutor(1) as ex:
+            seen.append(ex.submit(opens).result())
+        seen.append(opens())
+        yield (0, 0, 30, 40), np.ones((30, 40), np.uint8)
+
+    write_geotiff(tmp_path / "m.tif", Grid(0.0, 100.0, 1.0, 40, 30), None, tiles(), count=1, dtype="uint8",
+                  nodata=0, block=128)
+    assert seen == [False, False] and not opens()
 
 
 def test_tiles_outside_the_raster_are_refused(tmp_path):
