@@ -404,6 +404,7 @@ def pixel_maps(image: OrientedImage, win: Grid, heights: np.ndarray, frame: Grou
 
 
 _REMAP_TYPES = (np.uint8, np.uint16, np.int16, np.float32, np.float64)  # what cv2.remap takes as it is
+_EDGE_STRIP_ROWS = 64  # rows per strip of a partly valid window (its valid cells' box is resampled)
 MAX_SOURCE_PX = 4096 * 4096  # largest scan window one resampling call reads; larger needs are split
 
 
@@ -495,15 +496,26 @@ def _resampled(src: np.ndarray, col: np.ndarray, row: np.ndarray, valid: np.ndar
     if invalid is not None:  # far outside the window (any finite value would do: the cells are masked below)
         np.copyto(mx, -10.0, where=invalid)
         np.copyto(my, -10.0, where=invalid)
-    out = cv2.remap(src, mx, my, _CV_INTERP[interp], borderMode=cv2.BORDER_REPLICATE)
-    if out.ndim == 2 and src.ndim == 3:
-        out = out[..., None]
-    if invalid is not None:
-        if out.ndim == 3 and out.shape[2] <= 4:  # OpenCV's masked copy onto nodata
-            dst = np.full_like(out, nodata)
-            out = cv2.copyTo(out, vmask, dst).reshape(out.shape)
-        else:
-            out[invalid] = nodata
+    flags = dict(interpolation=_CV_INTERP[interp], borderMode=cv2.BORDER_REPLICATE)
+    bands = src.shape[2:] if src.ndim == 3 else ()
+    if invalid is None:
+        return cv2.remap(src, mx, my, **flags).reshape(mx.shape + bands)
+    if not bands or bands[0] > 4:
+        out = cv2.remap(src, mx, my, **flags).reshape(mx.shape + bands)
+        out[invalid] = nodata
+        return out
+    # partly valid (the edge of the footprint): per strip of rows, only the valid cells' bounding box is
+    # resampled, then copied onto nodata through the mask (OpenCV's masked copy)
+    out = np.full(mx.shape + bands, nodata, src.dtype)
+    for r in range(0, mx.shape[0], _EDGE_STRIP_ROWS):
+        v = valid[r:r + _EDGE_STRIP_ROWS]
+        cols = np.flatnonzero(v.any(axis=0))
+        if cols.size == 0:
+            continue
+        rows = np.flatnonzero(v.any(axis=1))
+        a, b, c, d = r + rows[0], r + rows[-1] + 1, cols[0], cols[-1] + 1
+        part = cv2.remap(src, mx[a:b, c:d], my[a:b, c:d], **flags)
+        cv2.copyTo(part, vmask[a:b, c:d], out[a:b, c:d])
     return out
 
 

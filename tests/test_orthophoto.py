@@ -400,8 +400,11 @@ def test_grid_surface_and_fusion_helpers():
 
 def test_a_scan_held_in_memory_resamples_as_its_windows_do(scene):
     """sample_scan over a scan held whole in memory (pipeline.rasters._WholeScan: no source window, the maps
-    used as they are) gives the pixels the windowed read gives, at scan borders and for partly valid maps."""
+    used as they are) gives the pixels the windowed read gives, at scan borders and for partly valid maps
+    (one and three bands), and both give OpenCV's remap of every cell, masked."""
     import dataclasses
+
+    import cv2
 
     from orthophoto.rectify import sample_scan
     from pipeline.rasters import _WholeScan
@@ -415,27 +418,37 @@ def test_a_scan_held_in_memory_resamples_as_its_windows_do(scene):
 
     im = scene.images(*scene.true_eo())[0]
     w, h = im.size_px
-    whole = dataclasses.replace(im, read_window=Counted(np.asarray(im.read_window(0, 0, h, w))))
+    grey = np.asarray(im.read_window(0, 0, h, w))
     rng = np.random.default_rng(3)
-    yy, xx = np.mgrid[0:64, 0:80].astype(np.float32)
-    # cubic taps past the scan's edges; then exact halves at an odd window origin (OpenCV's nearest rounds
-    # halves to even: the same pixel only if the origin is even)
-    for c0, r0, sx, sy in ((-0.45, -0.3, 0.9, 0.8), (w - 0.55 - 0.9 * 79 - 0.2 * 63, h - 0.6 - 0.8 * 63, 0.9, 0.8),
-                           (10.5, 20.5, 1.0, 1.0)):
-        shear = 0.2 if sx != 1.0 else 0.0
-        col = np.float32(c0) + np.float32(sx) * xx + np.float32(shear) * yy
-        row = np.float32(r0) + np.float32(sy) * yy - np.float32(shear / 2) * xx
-        row = np.maximum(row, np.float32(-0.5))
-        valid = (rng.random((64, 80)) > 0.3) | (xx < 2)
-        col[~valid & (rng.random((64, 80)) > 0.5)] = np.nan
-        given = col.copy(), row.copy()
-        for interp in ("cubic", "bilinear", "nearest"):
-            for v in (valid, np.ones_like(valid)):
-                c = col if v is valid else np.nan_to_num(col)
-                a = sample_scan(whole, c, row, v, interp)
-                b = sample_scan(im, c, row, v, interp)
-                assert a.shape == b.shape and np.array_equal(a, b), interp
-        assert np.array_equal(col, given[0], equal_nan=True) and np.array_equal(row, given[1])  # maps kept
+    yy, xx = np.mgrid[0:200, 0:80].astype(np.float32)
+    flag = {"cubic": cv2.INTER_CUBIC, "bilinear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}
+    for pixels in (grey, np.dstack([grey, grey[::-1], grey[:, ::-1]])):
+        whole = dataclasses.replace(im, read_window=Counted(pixels))
+        windowed = dataclasses.replace(im, read_window=lambda r0, c0, hh, ww: pixels[r0:r0 + hh, c0:c0 + ww])
+        # cubic taps past the scan's edges; then exact halves at an odd window origin (OpenCV's nearest rounds
+        # halves to even: the same pixel only if the origin is even)
+        far = (w - 0.55 - 0.9 * 79 - 0.2 * 199, h - 0.6 - 0.8 * 199, 0.9, 0.8)
+        for c0, r0, sx, sy in ((-0.45, -0.3, 0.9, 0.8), far, (10.5, 20.5, 1.0, 1.0)):
+            shear = 0.2 if sx != 1.0 else 0.0
+            col = np.float32(c0) + np.float32(sx) * xx + np.float32(shear) * yy
+            row = np.float32(r0) + np.float32(sy) * yy - np.float32(shear / 2) * xx
+            row = np.maximum(row, np.float32(-0.5))
+            # random holes, a footprint edge (diagonal) and strips of rows with no valid cell
+            valid = ((rng.random(xx.shape) > 0.3) | (xx < 2)) & (xx < 90 - 0.4 * yy)
+            valid[70:140] = False
+            col[~valid & (rng.random(xx.shape) > 0.5)] = np.nan
+            given = col.copy(), row.copy()
+            for interp in ("cubic", "bilinear", "nearest"):
+                for v in (valid, np.ones_like(valid)):
+                    c = col if v is valid else np.nan_to_num(col)
+                    a = sample_scan(whole, c, row, v, interp)
+                    b = sample_scan(windowed, c, row, v, interp)
+                    assert a.shape == b.shape and np.array_equal(a, b), interp
+                    ref = cv2.remap(pixels, np.where(v, c, -10).astype(np.float32),
+                                    np.where(v, row, -10).astype(np.float32), flag[interp],
+                                    borderMode=cv2.BORDER_REPLICATE).reshape(a.shape)
+                    assert np.array_equal(a, np.where(v.reshape(v.shape + (1,) * (a.ndim - 2)), ref, 0)), interp
+            assert np.array_equal(col, given[0], equal_nan=True) and np.array_equal(row, given[1])  # maps kept
     assert Counted.calls == 0  # every call resampled the whole scan (no window read)
 
 
