@@ -461,5 +461,5 @@ def _ortho_inputs(project: Project, conf: OrthophotoConf) -> dict[str, Path]:
 DG_STAGE = Stage(name="dg", config=DgConf, upstream=("import", "inner_orientation", "adjustment"), run=run_dg,
                  inputs=_no_inputs, version="3", description="direct-georeferencing stereo models vs adjusted")
 ORTHO_STAGE = Stage(name="orthophoto", config=OrthophotoConf, upstream=("import", "inner_orientation", "adjustment"),
-                    run=run_orthophoto, inputs=_ortho_inputs, version="5",
+                    run=run_orthophoto, inputs=_ortho_inputs, version="6",
                     description="orthophotos and mosaic (COG)")
