@@ -396,7 +396,7 @@ def _vrt(base: str, levels: list[str], grid: Grid, crs, count: int, dtype, nodat
             f"</GeoTransform>{f'<Metadata>{md}</Metadata>' if md else ''}{''.join(bands)}</VRTDataset>")
 
 
-IN_MEMORY_BYTES = 256 << 20  # a COG up to this size (uncompressed; its overviews add a third) is assembled in memory
+IN_MEMORY_BYTES = 256 << 20  # a COG whose pixels and overviews (uncompressed) fit is assembled in memory
 
 
 def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int, dtype, nodata=None,
@@ -408,9 +408,10 @@ def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int
     Cells outside every tile are nodata. Where a ``valid`` mask is given, valid pixels that equal nodata are
     nudged by one (uint8 0 -> 1) so that nodata means "no image". Overviews (2x2 averages of the valid
     pixels) are computed from the tiles as they stream past when tiles are aligned to the block grid;
-    otherwise GDAL computes them. A COG of at most ``in_memory_bytes`` (uncompressed) is assembled in memory
-    and copied from there (GDAL MEM datasets over the arrays); a larger one, and a plain GeoTIFF, go through
-    a temporary file (memory: one tile per level). Written to temporary files and renamed.
+    otherwise GDAL computes them. A COG whose pixels and overviews take at most ``in_memory_bytes``
+    (uncompressed) is assembled in memory and copied from there (GDAL MEM datasets over the arrays); a larger
+    one, and a plain GeoTIFF, go through a temporary file (memory: one tile per level). Written to temporary
+    files and renamed.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -422,7 +423,8 @@ def write_geotiff(path: str | Path, grid: Grid, crs, tiles: Iterable, count: int
     dt = np.dtype(dtype)
     factors = _overview_factors(grid, block) if overviews else []
     nbytes = grid.width * grid.height * count * dt.itemsize
-    canvas = _canvas(grid, count, dt, nodata) if cog and nbytes <= in_memory_bytes else None
+    in_memory = cog and nbytes + (nbytes // 3 if factors else 0) <= in_memory_bytes  # the levels add < 1/3
+    canvas = _canvas(grid, count, dt, nodata) if in_memory else None
     ovr = None
     streamed = True
     ds = None
@@ -594,8 +596,8 @@ def write_orthophotos(jobs: list[tuple], crs, workers: int = 2, interp: str = "c
     rectification of another. ``compress``: the GeoTIFF compression (deflate, zstd, lzw, none); ``level``: its
     level (None: GDAL's default, 6 for deflate). Memory per worker: the scan (read once when it is at most
     WHOLE_SCAN_BYTES, else the scan window of each output window), one window, and the orthophoto itself with
-    its overviews while it is at most IN_MEMORY_BYTES uncompressed (else GDAL's write buffers of a
-    temporary file).
+    its overviews when they fit in IN_MEMORY_BYTES uncompressed (else GDAL's write buffers of a temporary
+    file).
     """
     from concurrent.futures import ThreadPoolExecutor
 

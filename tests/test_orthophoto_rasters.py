@@ -101,6 +101,20 @@ def test_cog_assembled_in_memory_equals_the_one_through_a_file(tmp_path, dtype, 
         for x, y in zip(lm, other):
             assert np.array_equal(x, y, equal_nan=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["disk.tif", "mem.tif", "t0.tif", "t1.tif"]  # no tmp
+    # the bound counts the overviews: a raster whose pixels alone fit in it goes through the file
+    nbytes = grid.width * grid.height * 3 * np.dtype(dtype).itemsize
+    import pipeline.rasters as rasters
+
+    made = []
+    real = rasters._canvas
+    rasters._canvas = lambda *a: made.append(a) or real(*a)
+    try:
+        write_geotiff(tmp_path / "b1.tif", grid, "EPSG:32633", iter(tiles), in_memory_bytes=nbytes, **kw)
+        n_without = len(made)
+        write_geotiff(tmp_path / "b2.tif", grid, "EPSG:32633", iter(tiles), in_memory_bytes=nbytes * 4 // 3 + 1, **kw)
+    finally:
+        rasters._canvas = real
+    assert n_without == 0 and len(made) >= 2  # the base and its levels in memory only with room for both
 
 
 def test_mem_datasets_open_by_name_during_the_copy_only(tmp_path):
