@@ -194,17 +194,11 @@ def truth_reprojection_px(sim, obs_image, obs_track, xy_mm, pixel_mm: float) -> 
     intersected with the TRUE orientations (the precision of the tie points themselves, orientation-free)."""
     from adjustment.camera import project, ray_from_film
     from adjustment.rotation import rotation_from_angles
+    from adjustment.stereo import intersect_rays
 
     cam = sim.block.camera
-    n_tracks = int(obs_track.max()) + 1
     C, Rt = sim.truth.centers_m, rotation_from_angles(*sim.truth.angles_rad.T)
-    d = ray_from_film(xy_mm, Rt[obs_image], cam)
-    P = np.eye(3) - d[:, :, None] * d[:, None, :]
-    A = np.zeros((n_tracks, 3, 3))
-    rhs = np.zeros((n_tracks, 3))
-    np.add.at(A, obs_track, P)
-    np.add.at(rhs, obs_track, np.einsum("nij,nj->ni", P, C[obs_image]))
-    X = np.linalg.solve(A, rhs[..., None])[..., 0]
+    X, _ = intersect_rays(C[obs_image], ray_from_film(xy_mm, Rt[obs_image], cam), obs_track)
     return np.linalg.norm(xy_mm - project(X[obs_track], C[obs_image], Rt[obs_image], cam), axis=1) / pixel_mm
 
 
@@ -242,7 +236,8 @@ def adjusted_precision(sim, obs_image, obs_track, xy_mm, sigma_mm, pixel_mm: flo
     out = {"sigma0_tie_px": float(np.sqrt(np.nansum(v**2) / np.nansum(r))),
            "rejected_share": float((is_tie & (grp.status == "rejected")).sum() / is_tie.sum()),
            "n_tracks": n_t, "n_obs": int(is_tie.sum()), "seconds": time.perf_counter() - t0}
-    out.update({f"check_rmse_{k}_m": float(np.sqrt(np.mean(res.check_delta_m[:, j] ** 2))) for j, k in enumerate("xyz")})
+    out.update({f"check_rmse_{k}_m": float(np.sqrt(np.mean(res.check_delta_m[:, j] ** 2)))
+                for j, k in enumerate("xyz")})
     return out
 
 

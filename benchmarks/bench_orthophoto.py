@@ -4,9 +4,9 @@ Inputs: the NGI aerial frames, orientations and DEM of ../shared/data/orthority-
 orthorectify every frame onto the same output grid (orthority's own choice at the given resolution), each in
 a subprocess of its own so that the peak resident memory (VmHWM) is the tool's alone; runs alternate
 between the tools and repeat, each into a new folder (replacing last run's files costs both tools a file
-system flush: ext4 forces the data of a file written over another out at close or rename). orthority runs in the gitignored venv .venv-orthority (``python -m venv
-.venv-orthority && .venv-orthority/bin/pip install orthority``); it is a reference only, never a dependency
-of filmtri.
+system flush: ext4 forces the data of a file written over another out at close or rename). orthority runs
+in the gitignored venv .venv-orthority (``python -m venv .venv-orthority && .venv-orthority/bin/pip install
+orthority``); it is a reference only, never a dependency of filmtri.
 
 orthority keeps its defaults except where the settings must be equal: ``dem_interp="bilinear"`` (its default
 is cubic; filmtri samples the DEM bilinearly), ``compress="deflate"`` and ``write_mask=False`` (its default for

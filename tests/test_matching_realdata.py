@@ -5,16 +5,17 @@ pyramid level 2 in tiles, exhaustive pairing (5 images, no attitudes: 10 pairs, 
 ratio test + RANSAC, multi-image tracks, Gruber-region thinning and least-squares matching at full
 resolution; exactly the library functions the matching stage chains, with the stage's LSM options for such
 frames ([matching] lsm_resolution = "measured": the LSM sizes scaled by the frames' measured effective pixel,
-MatchingConf.lsm_options_at, below). The tie points replace DBAT's PhotoModeler SmartPoints and keep their prior (1 px), DBAT's manual marks (0.5 px) give the control and
-check points, and the block is adjusted with DBAT's set-up (tests/test_dbat_sxb.py: IO fixed, 14 control,
-check points 351 and 410 whose rays are tie observations, no POS) plus the pipeline's quality control
-(data snooping of the image points; no variance components, so the weights stay DBAT's). The criterion is
-DBAT's published check-point RMS with its own tie points, 0.421 m (RMS of the two 3-D differences); measured
-0.417 m (351: (0.22, -0.01, -0.50) m, 410: (0.06, -0.18, -0.12) m). Only two check points decide it, so it is a
-coarse figure: the adjustment's own sigma of their heights is 0.14 and 0.11 m, and LSM windows of 16-36 px
-give 0.40-0.47 m, and the estimate of the effective pixel 2.78 or 2.70 px (before / after the review's fixes to
-it) gave 0.406 / 0.417 m (the window here is not chosen by this figure but by the rule below); a change of a few cm
-is not by itself a change of the tie points' precision. The other assertions are properties of the tie points.
+MatchingConf.lsm_options_at, below). The tie points replace DBAT's PhotoModeler SmartPoints and keep their
+prior (1 px), DBAT's manual marks (0.5 px) give the control and check points, and the block is adjusted with
+DBAT's set-up (tests/test_dbat_sxb.py: IO fixed, 14 control, check points 351 and 410 whose rays are tie
+observations, no POS) plus the pipeline's quality control (data snooping of the image points; no variance
+components, so the weights stay DBAT's). The criterion is DBAT's published check-point RMS with its own tie
+points, 0.421 m (RMS of the two 3-D differences); measured 0.417 m (351: (0.22, -0.01, -0.50) m, 410: (0.06,
+-0.18, -0.12) m). Only two check points decide it, so it is a coarse figure: the adjustment's own sigma of
+their heights is 0.14 and 0.11 m, LSM windows of 16-36 px give 0.40-0.47 m, and the estimate of the effective
+pixel 2.78 or 2.70 px (before / after the review's fixes to it) gave 0.406 / 0.417 m (the window here is not
+chosen by this figure but by the rule below); a change of a few cm is not by itself a change of the tie
+points' precision. The other assertions are properties of the tie points.
 A second SXB test adds tracks.verify_tie_points (not yet chained by the stage): LSM observations off their
 pair's epipolar geometry, re-fitted at full resolution, are dropped before the adjustment; asserted is
 that the snooping then finds far fewer blunders (the pair matching's RANSAC works at the features'
@@ -26,10 +27,10 @@ the floor of the JPEG blocks' edges at ~0.185 cycles/px (lsm.effective_resolutio
 prefilter 0.7 -> 1.89 px, lag 3 -> 8 px; Resolution.options), with a looser convergence tolerance (0.02 px).
 Against the 16 px window used before, this brings the tie-point sigma0 (the RMS of their residuals after the
 adjustment, per coordinate, over their redundancy) from 0.74 to 0.67 px and the snooping's rejections from 35
-of 1107 to 17 of 1286 rays. The bound
-is 1.5 px: DBAT's own SmartPoints, adjusted the same way, come out at 1.05 px (DBAT's "0.589 px" is its
-sigma0 1.18 times the marks' 0.5 px prior; the SmartPoints' prior is 1 px), and automatic points on urban
-relief, trees and cars carry a heavy tail (a tenth of the rays hold 60 % of the sum of squares).
+of 1107 to 17 of 1286 rays. The bound is 1.5 px: DBAT's own SmartPoints, adjusted the same way, come out at
+1.05 px (DBAT's "0.589 px" is its sigma0 1.18 times the marks' 0.5 px prior; the SmartPoints' prior is 1 px),
+and automatic points on urban relief, trees and cars carry a heavy tail (a tenth of the rays hold 60 % of the
+sum of squares).
 
 ODM Toledo (../shared/data/odm-toledo-dji, 16 DJI drone frames, 2400 x 1800 px, UTM positions from EXIF in
 cameras_32617.txt): pairs from the positions alone (pairs.select_pairs: spatial, the 6 nearest centres), SIFT

@@ -80,7 +80,6 @@ class MatchingConf:
                           max_iterations=self.lsm_max_iterations, tolerance_px=self.lsm_tolerance_px,
                           max_shift_px=self.lsm_max_shift_px, min_correlation=self.lsm_min_correlation)
 
-
     def lsm_options_at(self, resolutions: list[Resolution] | None) -> LsmOptions:
         """The LSM options for scans of these measured resolutions: with lsm_resolution 'measured', the
         lsm_* sizes scaled by the median effective pixel of the block (Resolution.options); else as given."""
