@@ -15,11 +15,13 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from .accuracy import check_statistics, point_covariances, theoretical_accuracy
 from .additional import ap_set
 from .block import Block
-from .diagnosis import REMEDY, describe, geometric_confounding, global_schur, null_space_drops, weak_modes
+from .diagnosis import describe, global_schur
+from .estimability import REMEDY, Constraints, Context, Estimability, analyse, remove_datum
 from .errors import AdjustmentInputError, ConvergenceError, RankDefectError
 from .intersection import intersect_points, resect_vertical
 from .jacobians import gnss_model, image_model, imu_model, wrap_angle
@@ -53,7 +55,8 @@ class AdjustmentResult:
     global_names: list[str]
     global_values: np.ndarray
     global_sigmas: np.ndarray  # 0 for parameters that are not estimated
-    global_status: list[str]  # estimated / known / merged / dropped
+    global_status: list[str]  # estimated / known / not estimable (fixed by a minimal constraint) / dropped
+    #   (no observation is sensitive to it) / insignificant or correlated (fixed by the AP tests)
     global_correlation: np.ndarray  # (n_free, n_free) among the estimated globals
     global_free_names: list[str]
     v_image_mm: np.ndarray  # (n_obs, 2) adjusted - observed film coordinates; NaN for unused observations
@@ -75,6 +78,10 @@ class AdjustmentResult:
     diagnosis: list[dict] = field(default_factory=list)
     timing_s: dict = field(default_factory=dict)
     quality: object | None = None  # adjustment.quality.QualityReport when run through adjust_with_quality
+    estimability: Estimability | None = None  # not-estimable and weak combinations of the globals (diagnosis)
+    # adjusted - given value of every minimal constraint and weak-direction prior (estimability.constraints),
+    # in sigma units: v^T P v = sum of the squares of every group's weighted residuals and these
+    v_constraint_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def redundancy(self) -> int:
@@ -85,6 +92,21 @@ class AdjustmentResult:
         """(value, sigma) of a global parameter by name."""
         i = self.global_names.index(name)
         return float(self.global_values[i]), float(self.global_sigmas[i])
+
+    def check_datum(self) -> dict | None:
+        """Check-point differences with the undetermined datum removed (adjustment.estimability.remove_datum):
+        the fitted effect of every not-estimable mode that moves the block, and the statistics without it."""
+        if self.estimability is None or not len(self.check_ids):
+            return None
+        ground = {p: k for k, p in enumerate(self.point_ids)}
+        xyz = self.points_m[[ground[c] for c in self.check_ids]]
+        out = remove_datum(self.estimability.modes, self.centers_m, xyz, self.check_delta_m)
+        if out is None:
+            return None
+        stats = check_statistics(out.pop("delta_m"))
+        out.update({f"check_rmse_{k}_m": stats[f"rmse_{k}_m"] for k in ("x", "y", "xy", "z")})
+        out.update({f"check_max_{k}_m": stats[f"max_{k}_m"] for k in ("x", "y", "xy", "z")})
+        return out
 
     def summary(self) -> dict:
         """JSON-serialisable figures: sigma0 (um), sizes, check-point RMSE and maxima (seed eq. 11, Table 2),
@@ -122,6 +144,8 @@ class AdjustmentResult:
                       "status": self.global_status[i]}
         out["parameters"] = pos
         out["diagnosis"] = [{k: v for k, v in d.items()} for d in self.diagnosis]
+        # with an undetermined datum (no GCP: the common GNSS shift) the check points show it: reported apart
+        out["check_datum_removed"] = self.check_datum()
         out["log"] = [{k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in e.items()}
                       for e in self.log]
         out["timing_s"] = {k: float(v) for k, v in self.timing_s.items()}
@@ -195,6 +219,7 @@ class _Problem:
     gcp_w: np.ndarray
     gcp_rows: np.ndarray  # their rows of block.ground
     prior_factor: np.ndarray  # (n_globals,) multiplier of every prior's weight (0: the prior is left out)
+    constraints: Constraints = field(default_factory=Constraints)  # minimal constraints, weak-direction priors
 
 
 @dataclass
@@ -287,9 +312,13 @@ def _linearize(P: _Problem, s: _State):
     prior = np.flatnonzero(L.free & np.isfinite(L.prior_sigma))
     prior_l = L.prior_value[prior] - s.g[prior]
     prior_w = P.prior_factor[prior] / L.prior_sigma[prior] ** 2
+    Cc, cv, cs = P.constraints.free_rows(L.free)
+    cons_l = cv - Cc @ s.g[L.free]
+    cons_w = 1.0 / cs**2
     ne = assemble(P.n_img, len(P.unknown_points), n_gf, image, rows, P.gcp_unknown, P.gcp_w, gcp_l,
-                  fpos[prior], prior_w, prior_l)
-    out.update(image_blocks=image, prior_index=prior, prior_cols=fpos[prior], prior_w=prior_w, prior=prior_l)
+                  fpos[prior], prior_w, prior_l, Cc, cons_w, cons_l)
+    out.update(image_blocks=image, prior_index=prior, prior_cols=fpos[prior], prior_w=prior_w, prior=prior_l,
+               constraint_coef=Cc, constraint_w=cons_w, constraint=cons_l)
     return ne, out, J
 
 
@@ -306,7 +335,7 @@ def _count_observations(P: _Problem) -> int:
     L = P.layout
     prior = L.free & np.isfinite(L.prior_sigma)
     return int(2 * np.sum(P.obs_w > 0) + np.sum(P.gnss_w > 0) + np.sum(P.imu_w > 0) + np.sum(P.gcp_w > 0)
-               + np.sum(P.prior_factor[prior] > 0))
+               + np.sum(P.prior_factor[prior] > 0) + len(P.constraints.free_rows(L.free)[0]))
 
 
 def _apply_step(P: _Problem, s: _State, dr: np.ndarray, dp: np.ndarray) -> _State:
@@ -345,6 +374,7 @@ class Reweighting:
     prior: dict = field(default_factory=dict)  # global name -> factor
     start: AdjustmentResult | None = None  # approximate values from a previous adjustment of the same block
     fixed: dict = field(default_factory=dict)  # global name -> status ("insignificant", "correlated")
+    estimability: Estimability | None = None  # reuse this analysis (and its constraints) instead of a new one
 
 
 @dataclass
@@ -360,6 +390,7 @@ class Internals:
     factor: Factor | None
     status: np.ndarray  # role of every block point
     ctrl_mask: np.ndarray  # block.ground rows used as control
+    estimability: Estimability | None = None
 
 
 def _adjust(block: Block, options: AdjustmentOptions) -> AdjustmentResult:
@@ -520,13 +551,11 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
         if pi.size and not np.all(sig[pi] > 0):
             raise AdjustmentInputError(f"the {kind.upper()} sigmas must be positive; set "
                                        f"AdjustmentOptions.{kind}_sigma_* or fix the POS table")
-    # geometric confounding (fixed or merged by rule), judged on the IMU attitudes where there are some
-    R_rule = R0.copy()
+    # headings of the exposures (IMU attitudes where there are some) for the named combinations
+    R_head = R0.copy()
     if im_rows.size:
-        R_rule[pos_img[im_rows]] = rotation_from_angles(*imu_obs[im_rows].T, conv=pos_conv)
-    diagnosis += geometric_confounding(layout, R_rule, pos_img, groups.get("gnss_shift") if gn.size else None,
-                                       groups.get("imu_shift") if im_rows.size else None,
-                                       options.nadir_tilt_deg)
+        R_head[pos_img[im_rows]] = rotation_from_angles(*imu_obs[im_rows].T, conv=pos_conv)
+    heading = np.arctan2(R_head[:, 1, 0], R_head[:, 0, 0])  # of the camera x axis (flight direction)
 
     gcp_sel = gi[[status[p] == "control" for p in gi]] if len(gi) else empty
     gk = np.array([np.flatnonzero(gi == p)[0] for p in gcp_sel], int)
@@ -559,27 +588,71 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
     state = _State(C0.copy(), A0.copy(), X0[unknown].copy(), layout.value.copy())
     t_setup = time.perf_counter()
 
-    # rank-defect diagnosis at the approximate values
+    # estimability of the globals at the approximate values: minimal constraints, weak directions
     ne, res, _ = _linearize(P, state)
     n_free = layout.n_free
-    found, red0, fac0 = _diagnose(P, ne, options)
-    diagnosis += found
-    if layout.n_free != n_free:
+    ctrl_kind = np.isin(status, ["control", "fixed"])
+    n_xy = int(np.sum(ctrl_kind[gi] & np.all(np.isfinite(ground_xyz[gi, :2]), axis=1))) if len(gi) else 0
+    n_z = int(np.sum(ctrl_kind[gi] & np.isfinite(ground_xyz[gi, 2]))) if len(gi) else 0
+    h_axis = 0.5 * float(np.angle(np.mean(np.exp(2j * (0.5 * np.pi - heading)))))  # azimuth of the flight axis
+    ctx = Context(n_control_xy=n_xy, n_control_z=n_z, n_geodetic=0, centers_m=C0, flight_heading_rad=h_axis,
+                  weak_mode=str(options.weak_parameters), null_sigma_ratio=options.null_sigma_ratio,
+                  weak_sigma_ratio=options.weak_sigma_ratio)
+    found, est, red0, fac0 = _diagnose(P, ne, options, ctx, heading, rw.estimability)
+    if layout.n_free != n_free or len(est.constraints):
+        P.constraints = est.constraints
         ne, res, _ = _linearize(P, state)
         red0 = fac0 = None
 
     # Gauss-Newton with Levenberg-Marquardt fallback
-    log: list[dict] = []
     n_obs = _count_observations(P)
     n_unk = 6 * n_img + 3 * unknown.size + layout.n_free
     redundancy = n_obs - n_unk
     if redundancy <= 0:
         raise RankDefectError(f"the block has {n_obs} observations for {n_unk} unknowns (redundancy "
                               f"{redundancy}); add tie points, control or POS")
+    log: list[dict] = []
+    plan = red0.plan if red0 is not None else None
+    state, ne, res, it, plan = _iterate(block, P, state, ne, res, red0, fac0, plan, options, redundancy, log)
+    if rw.estimability is None and any(m.klass == "weak" for m in est.modes):
+        # the weak directions depend on the linearisation: analysed again at the solution, and the adjustment
+        # continued with them when they moved (so that the result does not depend on the approximate values)
+        P.constraints = Constraints()
+        ne_raw, _, _ = _linearize(P, state)
+        found2, est2, _, _ = _diagnose(P, ne_raw, options, ctx, heading, None)
+        moved = not _same_constraints(est.constraints, est2.constraints)
+        est, found = est2, [d for d in found if d.get("dropped")] + found2
+        P.constraints = est.constraints
+        ne, res, _ = _linearize(P, state)
+        n_obs = _count_observations(P)
+        redundancy = n_obs - n_unk
+        if moved:
+            state, ne, res, it2, plan = _iterate(block, P, state, ne, res, None, None, plan, options, redundancy,
+                                                 log)
+            it += it2
+    diagnosis += found
+    converged = True
+    t_solve = time.perf_counter()
+    sigma0 = float(np.sqrt(ne.cost / redundancy))
+    s2 = sigma0**2 if options.posterior_scaling else 1.0
+    result, red, fac = _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0,
+                                s2, sigma_mm, n_obs, n_unk, it, converged, log, diagnosis, plan)
+    t_end = time.perf_counter()
+    result.timing_s = {"setup": t_setup - t_start, "iterations": t_solve - t_setup,
+                       "covariance": t_end - t_solve, "total": t_end - t_start}
+    result.estimability = est
+    return result, Internals(P, ne, res, plan, red, fac, status, ctrl_mask, est)
+
+
+def _iterate(block: Block, P: _Problem, state: _State, ne, res, red0, fac0, plan, options: AdjustmentOptions,
+             redundancy: int, log: list[dict]):
+    """Gauss-Newton with Levenberg-Marquardt damping as fallback until the corrections are below
+    tolerance_sigma (in conditional sigmas, or the whole step in the metric of N); appends to ``log``."""
+    n_img = P.n_img
     lam = 0.0
     converged = False
     it = 0
-    plan = red0.plan if red0 is not None else None
+    it0 = len(log)
     for it in range(1, options.max_iterations + 1):
         while True:
             if red0 is not None and fac0 is not None and lam == 0.0:
@@ -596,7 +669,12 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
             de, dpd, dgd = ne.diagonal()
             ratio = max(_max_ratio(dr[: 6 * n_img], de.ravel()), _max_ratio(dp.ravel(), dpd.ravel()),
                         _max_ratio(dr[6 * n_img:], dgd))
-            if ne_t.cost <= ne.cost * (1 + 1e-10) or ratio < options.tolerance_sigma:
+            # the step's length in the metric of N: no function of the unknowns moved by more than this many
+            # of its (marginal) sigmas (Cauchy-Schwarz), so weak directions wandering inside their sigma pass
+            decrement = float(dr @ np.concatenate([ne.be.ravel(), ne.bg]) + dp.ravel() @ ne.bp.ravel())
+            moved = float(np.sqrt(max(decrement, 0.0)))
+            done = ratio < options.tolerance_sigma or moved < options.tolerance_sigma
+            if ne_t.cost <= ne.cost * (1 + 1e-10) or done:
                 break
             lam = 1e-4 if lam == 0 else lam * 10.0
             if lam > 1e8:
@@ -604,30 +682,66 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
                                        f"(sigma0 {np.sqrt(ne.cost / redundancy):.3g}); check the approximate "
                                        f"values and gross errors in the observations")
         step_e = dr[: 6 * n_img].reshape(n_img, 6)
-        log.append({"iteration": it, "sigma0": float(np.sqrt(ne_t.cost / redundancy)),
-                    "max_correction_sigma": float(ratio),
+        log.append({"iteration": it0 + it, "sigma0": float(np.sqrt(ne_t.cost / redundancy)),
+                    "max_correction_sigma": float(ratio), "step_sigma": moved,
                     "max_d_center_m": float(np.abs(step_e[:, :3]).max()),
                     "max_d_angle_rad": float(np.abs(step_e[:, 3:]).max()),
                     "max_d_point_m": float(np.abs(dp).max()) if dp.size else 0.0,
                     "damping": float(lam)})
+        last = (dr, dp, de, dpd, dgd)
         state, ne, res = trial, ne_t, res_t
         lam = 0.0 if lam <= 1e-3 else lam / 10.0
-        if ratio < options.tolerance_sigma:
+        if done:
             converged = True
             break
     if not converged:
         raise ConvergenceError(f"no convergence in {options.max_iterations} iterations (last max correction "
-                               f"{log[-1]['max_correction_sigma']:.3g} sigma, sigma0 {log[-1]['sigma0']:.4g}); "
-                               f"raise max_iterations or check for gross errors")
-    t_solve = time.perf_counter()
-    sigma0 = float(np.sqrt(ne.cost / redundancy))
-    s2 = sigma0**2 if options.posterior_scaling else 1.0
-    result, red, fac = _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0,
-                                s2, sigma_mm, n_obs, n_unk, it, converged, log, diagnosis, plan)
-    t_end = time.perf_counter()
-    result.timing_s = {"setup": t_setup - t_start, "iterations": t_solve - t_setup,
-                       "covariance": t_end - t_solve, "total": t_end - t_start}
-    return result, Internals(P, ne, res, plan, red, fac, status, ctrl_mask)
+                               f"{log[-1]['max_correction_sigma']:.3g} sigma, step {log[-1]['step_sigma']:.3g} "
+                               f"sigma, sigma0 {log[-1]['sigma0']:.4g}); moved most in the last iteration: "
+                               f"{_moved_most(block, P, *last)}; check those for gross errors (or raise "
+                               f"max_iterations)")
+    return state, ne, res, it, plan
+
+
+def _same_constraints(a: Constraints, b: Constraints, tol: float = 1e-3) -> bool:
+    """Whether two constraint sets hold the same subspaces (fixed and prior rows compared apart)."""
+    if len(a) != len(b) or a.coef.shape != b.coef.shape:
+        return False
+    scale = np.maximum(np.abs(a.coef).max(axis=0, initial=0.0), np.abs(b.coef).max(axis=0, initial=0.0))
+    scale[scale == 0] = 1.0
+    for kind in (True, False):
+        A, B = a.coef[a.fixed == kind] / scale, b.coef[b.fixed == kind] / scale
+        if A.shape != B.shape:
+            return False
+        if not A.size:
+            continue
+        qa, _ = np.linalg.qr(A.T)
+        qb, _ = np.linalg.qr(B.T)
+        if np.linalg.norm(qa @ qa.T - qb @ qb.T) > tol:
+            return False
+    return True
+
+
+def _moved_most(block: Block, P: _Problem, dr, dp, de, dpd, dgd, k: int = 4) -> str:
+    """The unknowns with the largest corrections (in conditional sigmas) of an iteration, in words."""
+    n_img = P.n_img
+    items = []
+    r_e = np.abs(dr[: 6 * n_img]) * np.sqrt(np.maximum(de.ravel(), 0.0))
+    for j in np.argsort(-r_e)[:k]:
+        items.append((r_e[j], f"{('X_S', 'Y_S', 'Z_S', 'phi', 'omega', 'kappa')[j % 6]} of image "
+                               f"{block.image_ids[j // 6]}"))
+    if dp.size:
+        r_p = np.abs(dp) * np.sqrt(np.maximum(dpd, 0.0))
+        flat = r_p.ravel()
+        for j in np.argsort(-flat)[:k]:
+            items.append((flat[j], f"{'XYZ'[j % 3]} of point {block.point_ids[P.unknown_points[j // 3]]}"))
+    if dgd.size:
+        r_g = np.abs(dr[6 * n_img:]) * np.sqrt(np.maximum(dgd, 0.0))
+        names = [n for n, f in zip(P.layout.names, P.layout.free) if f]
+        for j in np.argsort(-r_g)[:k]:
+            items.append((r_g[j], names[j]))
+    items.sort(key=lambda t: -t[0])
+    return ", ".join(f"{what} ({v:.2g} sigma)" for v, what in items[:k])
 
 
 def _max_ratio(step: np.ndarray, diag: np.ndarray) -> float:
@@ -698,11 +812,51 @@ def _approximate_eo(block: Block, conv: AngleConvention, pos, lever0, bore0, cam
     return C0, A0
 
 
-def _diagnose(P: _Problem, ne, options: AdjustmentOptions):
-    """Numerical rank-defect diagnosis of the global parameters; drops (fixes) or raises per the options.
+NOMINAL_OPTION = {"gnss_shift": "nominal_gnss_shift_m", "gnss_drift": "nominal_gnss_drift_m_s",
+                  "imu_shift": "nominal_imu_shift_rad", "imu_drift": "nominal_imu_drift_rad_s",
+                  "boresight": "nominal_boresight_rad", "lever_arm": "nominal_lever_arm_m"}
 
-    Returns the diagnosis entries and the reduced system it analysed with its factor (reusable for the
-    first iteration when nothing was dropped).
+
+def nominal_magnitudes(layout: GlobalLayout, idx: np.ndarray, options: AdjustmentOptions) -> np.ndarray:
+    """Nominal magnitude of every global in idx: its a-priori sigma when it has one, else nominal_<kind>."""
+    out = np.empty(idx.size)
+    for k, i in enumerate(idx):
+        sig = layout.prior_sigma[i]
+        out[k] = sig if np.isfinite(sig) else float(getattr(options, NOMINAL_OPTION[layout.kinds[i]]))
+    return out
+
+
+def _group_headings(P: _Problem, heading: np.ndarray) -> dict[str, np.ndarray]:
+    """Mean heading (rad) of the exposures of every POS group, per POS kind."""
+    out = {}
+    for kind, groups in P.groups.items():
+        if groups.n == 0:
+            continue
+        h = heading[P.pos_img]
+        out[kind] = np.array([np.angle(np.mean(np.exp(1j * h[groups.index == g]))) for g in range(groups.n)])
+    return out
+
+
+def _still_regular(G: np.ndarray, L: GlobalLayout, free_idx: np.ndarray, nominal: np.ndarray,
+                   est: Estimability, options: AdjustmentOptions) -> bool:
+    """Whether an earlier analysis' constraints still make these normals regular (e.g. after rejections)."""
+    C = est.constraints
+    coef = C.coef[:, free_idx] * nominal[None, :] if len(C) and C.coef.shape[1] == len(L) else np.zeros((0, 0))
+    Gs = G * nominal[:, None] * nominal[None, :]
+    if coef.size:
+        Gs = Gs + (coef / C.sigma[:, None]).T @ (coef / C.sigma[:, None])
+    w = np.linalg.eigvalsh(0.5 * (Gs + Gs.T))
+    return bool(w.size == 0 or w[0] >= 1.0 / options.null_sigma_ratio**2)
+
+
+def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading: np.ndarray,
+              given: Estimability | None):
+    """Estimability analysis of the free globals (adjustment.estimability): parameters no observation is
+    sensitive to are fixed; not-estimable combinations get minimal constraints (or raise), weak ones what
+    ``weak_parameters`` says. With ``given`` (an earlier analysis of the same block) its constraints are reused.
+
+    Returns the diagnosis entries, the analysis, and the reduced system with its factor when it stays valid
+    for the first iteration (nothing fixed or constrained).
     """
     L = P.layout
     red = reduce(ne)
@@ -710,50 +864,73 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions):
         full = Factor(red.S)
     except RankDefectError:
         full = None
-    G, fac = global_schur(red.S, P.n_img, full)  # raises on an EO datum defect
-    if full is None or fac is not full:
+    # G from the factor of S_ee (regular unless the EO have a datum defect, which raises), never from the
+    # inverse of S: a nearly singular S passes a pivot test with rounding noise, and its inverse turns exact
+    # rank defects into spurious weak directions
+    G, fac = global_schur(red.S, P.n_img, None)
+    if full is not None and full.min_pivot <= 1e-10:
         full = None
     if L.n_free == 0:
-        return [], red, full
+        return [], Estimability(), red, full
     free_idx = np.flatnonzero(L.free)
-    drops = null_space_drops(G, np.diag(red.S[6 * P.n_img:, 6 * P.n_img:].toarray()), options.rank_tolerance,
-                             [L.kinds[i] for i in free_idx])
+    pos = L.free_position()  # columns of red.S's globals (before anything below is fixed)
+    diag_before = np.diag(red.S[6 * P.n_img:, 6 * P.n_img:].toarray())
     out = []
-    for sel, ev, part in drops:
-        idx = free_idx[sel]
+    lost = diag_before <= 0.0  # no observation (nor prior) involves it at all
+    if lost.any():
+        idx = free_idx[lost]
         names = [L.names[i] for i in idx]
-        kinds = sorted({L.kinds[i] for i in idx}, key=list(REMEDY).index)
-        others = [L.names[i] for i in free_idx[np.setdiff1d(part, sel)]]
-        remedy = "; ".join(f"{k}: {REMEDY[k]}" for k in kinds)
-        if ev == 0.0:
-            reason = "not determined by the observations (no observation is sensitive to it once the " \
-                     "orientations are free)"
-        elif others:
-            reason = (f"not determined by the observations: it and {describe(others)} can change together "
-                      f"with the orientations without changing any residual (eigenvalue {ev:.1e}); it is fixed "
-                      f"and they absorb its effect")
-        else:
-            reason = (f"not determined by the observations: it can change together with the block's "
-                      f"orientations without changing any residual (eigenvalue {ev:.1e})")
-        msg = f"rank defect in {describe(names)}: {reason}; remedy: {remedy}"
+        kinds = sorted({L.kinds[i] for i in idx})
+        reason = "no observation involves it (e.g. a drift of a strip whose exposures share one time)"
+        remedy = "; ".join(f"{k}: {REMEDY[k]}" for k in kinds if k in REMEDY)
+        msg = f"not estimable: {describe(names)}: {reason}; remedy: {remedy}"
         if options.on_rank_defect == OnRankDefect.RAISE:
             raise RankDefectError(msg)
         L.fix(idx, "dropped")
-        out.append({"parameters": names, "kind": "observations", "action": "fixed at its approximate value",
-                    "reason": reason, "remedy": remedy, "message": msg})
-    dropped = np.concatenate([sel for sel, _, _ in drops]) if drops else np.zeros(0, int)
-    keep = np.setdiff1d(np.arange(free_idx.size), dropped)
-    for sel, ev in weak_modes(G, keep, options.weak_tolerance):
-        idx = free_idx[sel]
-        names = [L.names[i] for i in idx]
-        kinds = sorted({L.kinds[i] for i in idx}, key=list(REMEDY).index)
-        out.append({"parameters": names, "kind": "weak", "action": "kept (estimated)",
-                    "reason": f"only weakly determined: eigenvalue {ev:.1e} of the unit-diagonal normal matrix "
-                              f"of the globals, so their sigmas are up to {1 / np.sqrt(ev):.0f} x those of "
-                              f"independent parameters",
-                    "remedy": "; ".join(f"{k}: {REMEDY[k]}" for k in kinds) + "; or give them a-priori sigmas",
-                    "message": f"weakly determined: {describe(names)} (eigenvalue {ev:.1e})"})
-    return out, red, full
+        out.append({"kind": "not estimable", "combination": describe(names), "parameters": names,
+                    "composition": [], "sigma_ratio": None, "effect": "", "reason": reason,
+                    "action": "fixed at its approximate value", "remedy": remedy, "message": msg,
+                    "dropped": True})
+        keep = ~lost
+        G = G[np.ix_(keep, keep)]
+        free_idx = free_idx[keep]
+    nominal = nominal_magnitudes(L, free_idx, options)
+    if given is not None and _still_regular(G, L, free_idx, nominal, given, options):
+        out += [m.entry() for m in given.modes]
+        return out, given, red, None
+    See = sp.csc_matrix(red.S)[: 6 * P.n_img, : 6 * P.n_img]
+    Seg = sp.csc_matrix(red.S)[: 6 * P.n_img, 6 * P.n_img:]
+    fe = {}
+    # parameters with an a-priori sigma of their own are held by it (G includes it): they are eliminated, and
+    # the analysis runs on the others, so that no second prior is laid over a stated one
+    own = np.isfinite(L.prior_sigma[free_idx])
+    ana = ~own
+    if own.any() and ana.any():
+        lift = -np.linalg.solve(G[np.ix_(own, own)], G[np.ix_(own, ana)])  # the held ones follow the others
+        G_ana = G[np.ix_(ana, ana)] + G[np.ix_(ana, own)] @ lift
+    else:
+        lift, G_ana = np.zeros((int(own.sum()), int(ana.sum()))), G[np.ix_(ana, ana)]
+
+    def centre_response(dg: np.ndarray) -> np.ndarray:
+        """Projection-centre response (n_img, 3) to a change dg of the analysed free globals."""
+        if "f" not in fe:  # global_schur's factor is that of S_ee
+            fe["f"] = fac if fac.n == See.shape[0] else Factor(See, "exterior-orientation normal matrix")
+        full_dg = np.zeros(Seg.shape[1])
+        full_dg[pos[free_idx[ana]]] = dg
+        full_dg[pos[free_idx[own]]] = lift @ dg
+        de = -fe["f"].solve(Seg @ full_dg)
+        return de.reshape(P.n_img, 6)[:, :3]
+
+    if not ana.any():
+        return out, Estimability(), red, full
+    est = analyse(G_ana, L, free_idx[ana], nominal[ana], _group_headings(P, heading), ctx, centre_response)
+    nulls = est.fixed_modes()
+    if nulls and options.on_rank_defect == OnRankDefect.RAISE:
+        m = nulls[0]
+        raise RankDefectError(f"not estimable: {m.label} ({describe(m.parameters)}): {m.reason}; remedy: "
+                              f"{m.remedy}")
+    out += [m.entry() for m in est.modes]
+    return out, est, red, full if not len(est.constraints) else None
 
 
 def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2, sigma_mm,
@@ -830,15 +1007,34 @@ def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_
         sigma_angles_rad=np.sqrt(np.einsum("nii->ni", eo_cov)[:, 3:]), eo_covariance=eo_cov,
         points_m=points, sigma_points_m=sig_pts, point_status=np.asarray(status, dtype=str),
         global_names=list(L.names), global_values=state.g.copy(), global_sigmas=g_sig,
-        global_status=list(L.status), global_correlation=corr,
+        global_status=_global_status(P), global_correlation=corr,
         global_free_names=[n for n, f in zip(L.names, L.free) if f],
         v_image_mm=v_img, v_gnss_m=v_gnss, v_imu_rad=v_imu, v_gcp_m=v_gcp,
+        v_constraint_sigma=_constraint_residuals(P, state),
         control_ids=[block.point_ids[p] for k, p in enumerate(gi) if ctrl_mask[k] and k not in gcp_off],
         check_ids=[block.point_ids[p] for p in chk], check_delta_m=points[chk] - ground_xyz[chk],
         check_sigma_m=chk_sig, check_survey_sigma_m=chk_survey,
         sigma0=sigma0, sigma_ref_um=float(np.median(1.0 / np.sqrt(P.obs_w[P.obs_w > 0])) * 1e3),
         n_observations=n_obs, n_unknowns=n_unk, iterations=iterations, converged=converged, log=log,
         diagnosis=diagnosis), red, fac
+
+
+def _constraint_residuals(P: _Problem, state: _State) -> np.ndarray:
+    """(c^T p - value) / sigma of every constraint row that enters the adjustment."""
+    C, v, sig = P.constraints.free_rows(P.layout.free)
+    return (C @ state.g[P.layout.free] - v) / sig if len(v) else np.zeros(0)
+
+
+def _global_status(P: _Problem) -> list[str]:
+    """Status of every global: the layout's, and "not estimable" for a parameter that a minimal constraint
+    fixes on its own (its combination is the parameter itself)."""
+    st = list(P.layout.status)
+    C = P.constraints
+    for k in np.flatnonzero(C.fixed) if len(C) else []:
+        nz = np.flatnonzero(C.coef[k])
+        if nz.size == 1 and P.layout.free[nz[0]]:
+            st[nz[0]] = "not estimable"
+    return st
 
 
 def _check_normals(P: _Problem, state: _State, chk_rows, block, sigma_mm, points, n_pts):

@@ -50,6 +50,14 @@ class OnRankDefect(StrEnum):
     RAISE = "raise"
 
 
+class WeakParameters(StrEnum):
+    """What happens to a weakly determined combination of global parameters (adjustment/estimability.py)."""
+
+    FIX = "fix"  # fixed at its approximate value (its sigma becomes 0: only where it is known to be small)
+    PRIOR = "prior"  # held by a prior of one nominal magnitude along it (honest sigmas; the default)
+    ESTIMATE = "estimate"  # estimated from the observations alone (sigmas of many nominal magnitudes)
+
+
 class SnoopingMode(StrEnum):
     """Which failing observations one re-adjustment of the data snooping rejects."""
 
@@ -105,10 +113,20 @@ class AdjustmentOptions:
     imu_drift_sigma_rad_s: float | None = None
     max_iterations: int = 30
     tolerance_sigma: float = 1e-2  # converged when every correction < this many of its conditional sigma
-    on_rank_defect: OnRankDefect = OnRankDefect.DROP
-    rank_tolerance: float = 1e-9  # smallest eigenvalue of the unit-diagonal global normal matrix
-    weak_tolerance: float = 1e-4  # eigenvalues below this are reported as weakly determined (kept)
-    nadir_tilt_deg: float = 10.0  # below this tilt a block is "nadir" for the geometric confounding rules
+    on_rank_defect: OnRankDefect = OnRankDefect.DROP  # not-estimable combinations: fixed ("drop") or an error
+    # estimability of the global parameters (adjustment/estimability.py): every free global in units of its
+    # nominal magnitude (its a-priori sigma when it has one, else nominal_*), a combination is not estimable
+    # when the observations determine it with a sigma above null_sigma_ratio nominal magnitudes, weak above
+    # weak_sigma_ratio
+    weak_parameters: WeakParameters = WeakParameters.PRIOR
+    weak_sigma_ratio: float = 1.0
+    null_sigma_ratio: float = 1e3
+    nominal_gnss_shift_m: float = 0.5  # size a GNSS shift a_X, a_Y, a_Z typically has (seed eq. 7), m
+    nominal_gnss_drift_m_s: float = 0.001  # a GNSS drift b_X, b_Y, b_Z (6 cm per minute), m/s
+    nominal_imu_shift_rad: float = 1.75e-4  # an IMU attitude shift (0.01 deg, seed eq. 8), rad
+    nominal_imu_drift_rad_s: float = 1.75e-6  # an IMU attitude drift (0.006 deg per minute), rad/s
+    nominal_boresight_rad: float = 8.7e-3  # a boresight misalignment (0.5 deg), rad
+    nominal_lever_arm_m: float = 0.1  # the error of an approximate lever arm, m
     covariance: bool = True  # compute Qxx blocks, point and check-point accuracies
     posterior_scaling: bool = True  # sigmas = sigma0 * sqrt(Qxx) (seed eq. 9); False: a-priori
     covariance_method: str = "banded"  # Qxx blocks: "banded" (Takahashi), "dense" or "solves" (for checks)
@@ -149,7 +167,7 @@ class AdjustmentOptions:
         for name, enum in (("angle_convention", AngleConvention), ("control_plan", ControlPlan),
                            ("gcp_mode", GcpMode), ("check_rays", CheckRays), ("pos_mode", PosMode),
                            ("gnss_shift", Grouping), ("gnss_drift", Grouping), ("imu_shift", Grouping),
-                           ("imu_drift", Grouping), ("on_rank_defect", OnRankDefect),
+                           ("imu_drift", Grouping), ("on_rank_defect", OnRankDefect), ("weak_parameters", WeakParameters),
                            ("snooping_mode", SnoopingMode), ("danish", DanishMode)):
             v = getattr(self, name)
             if v is None and name == "angle_convention":
@@ -167,7 +185,9 @@ class AdjustmentOptions:
         if len(set(aps)) != len(aps):
             raise AdjustmentInputError(f"AdjustmentOptions.additional_parameters lists a model twice: {aps}")
         object.__setattr__(self, "additional_parameters", aps)
-        for name in ("ap_sigma_um", "interior_sigma_um", "tolerance_sigma", "rank_tolerance", "weak_tolerance"):
+        for name in ("ap_sigma_um", "interior_sigma_um", "tolerance_sigma", "weak_sigma_ratio", "null_sigma_ratio",
+                     "nominal_gnss_shift_m", "nominal_gnss_drift_m_s", "nominal_imu_shift_rad",
+                     "nominal_imu_drift_rad_s", "nominal_boresight_rad", "nominal_lever_arm_m"):
             if not getattr(self, name) > 0:
                 raise AdjustmentInputError(f"AdjustmentOptions.{name} must be positive, got {getattr(self, name)}")
         for f in fields(self):
@@ -181,6 +201,9 @@ class AdjustmentOptions:
             if len(v) != 3:
                 raise AdjustmentInputError(f"AdjustmentOptions.{name} needs 3 values, got {v}")
             object.__setattr__(self, name, v)
+        if not self.null_sigma_ratio > self.weak_sigma_ratio:
+            raise AdjustmentInputError(f"AdjustmentOptions.null_sigma_ratio ({self.null_sigma_ratio:g}) must exceed "
+                                       f"weak_sigma_ratio ({self.weak_sigma_ratio:g})")
         if self.pos_mode == PosMode.CALIBRATED and self.pos_calibration is None:
             raise AdjustmentInputError("pos_mode='calibrated' needs pos_calibration=PosCalibration(...) with the "
                                        "known lever arm, boresight, shifts and drifts; or use 'uncalibrated'")

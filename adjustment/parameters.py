@@ -1,5 +1,5 @@
 """The global parameters of the adjustment (interior, APs, lever arm, boresight, GNSS/IMU shift and drift):
-names, units, values, a-priori sigmas and which are free, fixed, merged or dropped."""
+names, units, values, a-priori sigmas and which are free or fixed."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ class GlobalLayout:
     prior_value: np.ndarray = field(default_factory=lambda: np.zeros(0))
     prior_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))  # inf: no prior (free)
     free: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    status: list[str] = field(default_factory=list)  # estimated / known / merged / dropped
+    status: list[str] = field(default_factory=list)  # estimated / known / dropped / insignificant / correlated
     interior_idx: np.ndarray | None = None  # (3,)
     ap_idx: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     lever_idx: np.ndarray | None = None
@@ -61,7 +61,7 @@ class GlobalLayout:
         return pos
 
     def fix(self, idx, status: str) -> None:
-        """Fix parameters at their current value with a status ("merged", "dropped", ...)."""
+        """Fix parameters at their current value with a status ("dropped", "insignificant", ...)."""
         for i in np.atleast_1d(idx):
             self.free[i] = False
             self.status[i] = status

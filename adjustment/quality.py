@@ -99,6 +99,7 @@ class Influence:
     pair_b: np.ndarray  # ... and b != a of the same point
     pair_h: np.ndarray  # (n_pairs, 2, 2) a_a^T Q_xx a_b (the residual cofactor is its negative)
     blocks: dict = field(default_factory=dict)  # group -> (n, c, c) a_i^T Q_xx a_i blocks (both coordinates)
+    constraint_h: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) c^T Q_gg c of the constraints
 
 
 def _sym(M: np.ndarray) -> np.ndarray:
@@ -239,9 +240,12 @@ def compute_influence(internals: Internals, method: str = "banded", chunk: int =
     gcp_eff = np.linalg.norm(Qpp[gj], axis=1) if gj.size else np.zeros((0, 3))
     pc = np.asarray(lin["prior_cols"], int)
     prior_h = np.diag(Qgg)[pc] if pc.size else np.zeros(0)
+    Cc = lin.get("constraint_coef", np.zeros((0, n_g)))
+    constraint_h = np.einsum("kg,gh,kh->k", Cc, Qgg, Cc) if len(Cc) else np.zeros(0)
     return Influence(image_h, image_effect, gnss_h, gnss_eff, imu_h, imu_eff, gcp_h, gcp_eff, prior_h, Qgg,
                      ra_all[order], rb_all[order], X[order],
-                     {"image": H, "gnss": gnss_H, "imu": imu_H, "gcp": Qpp[gj] if gj.size else np.zeros((0, 3, 3))})
+                     {"image": H, "gnss": gnss_H, "imu": imu_H, "gcp": Qpp[gj] if gj.size else np.zeros((0, 3, 3))},
+                     constraint_h)
 
 
 # ------------------------------------------------------------------------------------------ groups
@@ -484,6 +488,7 @@ class _QC:
         self.vce_iterations = 0
         self.vce_converged = False
         self.danish_info: dict = {"ran": False}
+        self.estimability = None
 
     # ---- adjustments
     def _reweighting(self, start: AdjustmentResult | None) -> Reweighting:
@@ -496,7 +501,7 @@ class _QC:
                  if fac["prior"][i] != 1.0}
         return Reweighting(image=fac["image"], gnss=np.repeat(fac["gnss"][:, None], 3, 1),
                            imu=np.repeat(fac["imu"][:, None], 3, 1), gcp=np.repeat(fac["gcp"][:, None], 3, 1),
-                           prior=prior, start=start, fixed=dict(self.fixed))
+                           prior=prior, start=start, fixed=dict(self.fixed), estimability=self.estimability)
 
     def adjust(self, final: bool = False, influence: bool = True):
         """Re-adjust from the last solution with the current factors; computes the statistics (with the
@@ -518,6 +523,10 @@ class _QC:
         o = self.options
         self.result = None
         first, internals = adjust_internal(self.block, self.fast, Reweighting())
+        # the estimability analysis of the first adjustment holds for every re-adjustment (its constraints
+        # stay the same while observations are rejected and reweighted; bundle re-analyses if they no longer
+        # make the block regular)
+        self.estimability = internals.estimability
         self._init_rows(first, internals)
         self.result, self.internals = first, internals
         self.influence = compute_influence(internals, self.fast.covariance_method)
@@ -1134,6 +1143,9 @@ class _QC:
         for name in self.rows:
             s = self.stats[name]
             red_sum += float(np.nansum(np.where(s.p > 0, s.r, 0.0)))
+        # the minimal constraints and weak-direction priors (not tested: they define the datum)
+        cw = self.internals.lin.get("constraint_w", np.zeros(0))
+        red_sum += float(np.sum(1.0 - cw * self.influence.constraint_h)) if cw.size else 0.0
         o = self.options
         settings = {"snooping": o.snooping, "alpha": o.snooping_alpha, "mode": str(o.snooping_mode),
                     "groups": list(o.snooping_groups), "danish": str(o.danish), "danish_run": self.danish_info,

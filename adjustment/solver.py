@@ -97,8 +97,14 @@ class Normals:
 
 def assemble(n_img: int, n_pt: int, n_g: int, image: ImageBlocks, rows: list[RowBlocks],
              gcp_point: np.ndarray, gcp_weight: np.ndarray, gcp_l: np.ndarray,
-             prior_cols: np.ndarray, prior_weight: np.ndarray, prior_l: np.ndarray) -> Normals:
-    """Accumulate the normal equations from all observation groups (vectorised, no loop per observation)."""
+             prior_cols: np.ndarray, prior_weight: np.ndarray, prior_l: np.ndarray,
+             constraint_coef: np.ndarray | None = None, constraint_weight: np.ndarray | None = None,
+             constraint_l: np.ndarray | None = None) -> Normals:
+    """Accumulate the normal equations from all observation groups (vectorised, no loop per observation).
+
+    ``constraint_*``: pseudo-observations c^T dg = l of the free globals (rows of ``constraint_coef``,
+    (k, n_g)) with weights (k,): the minimal constraints and weak-direction priors of adjustment.estimability.
+    """
     w = image.weight
     Je, Jp, Jg = image.j_eo, image.j_point, image.j_glob
     wl = image.l * w[:, None]
@@ -153,6 +159,11 @@ def assemble(n_img: int, n_pt: int, n_g: int, image: ImageBlocks, rows: list[Row
         Ngg[pc, pc] += prior_weight
         bg[pc] += prior_weight * prior_l
         cost += float(np.sum(prior_weight * prior_l**2))
+    if constraint_coef is not None and len(constraint_coef):
+        Cw = constraint_coef * constraint_weight[:, None]
+        Ngg += Cw.T @ constraint_coef
+        bg += Cw.T @ constraint_l
+        cost += float(np.sum(constraint_weight * constraint_l**2))
     return Normals(n_img, n_pt, n_g, Nee, be, Npp, bp, obs_img, obs_pt, Nep, Neg, Ngg, bg, Npg, cols, cost)
 
 

@@ -52,6 +52,17 @@ def _assert_within_3_sigma(est, sig, truth, what):
     assert np.abs(z).max() < 3.0, (what, np.round(z, 2))
 
 
+def _cov(res, names):
+    """Covariance of the named (estimated) globals from the result's correlation and sigmas."""
+    free = [res.global_free_names.index(n) for n in names]
+    sig = np.array([res.parameter(n)[1] for n in names])
+    return res.global_correlation[np.ix_(free, free)] * np.outer(sig, sig)
+
+
+def _modes(res, kind):
+    return [d for d in res.diagnosis if d["kind"] == kind]
+
+
 def test_noise_only_per_strip_pos_model(sim_test1):
     """TEST1, 4 corner GCPs, GNSS and IMU shift + drift per strip, boresight: sigma0, POS parameters, checks."""
     sim = sim_test1
@@ -61,11 +72,13 @@ def test_noise_only_per_strip_pos_model(sim_test1):
     assert res.converged and s["iterations"] <= 8
     assert abs(s["sigma0_um"] / sim.params.image_sigma_um - 1) < 0.05
     assert s["n_check"] == 61 and s["n_control"] == 4
-    # the boresight is one rotation with the per-strip IMU shifts (every strip flies one direction): merged
-    merged = [d for d in res.diagnosis if d["kind"] == "geometry"]
-    assert {p for d in merged for p in d["parameters"]} == {"boresight_phi_rad", "boresight_omega_rad",
-                                                             "boresight_kappa_rad"}
-    assert all("IMU" in d["action"] and d["reason"] for d in merged)
+    # exactly one combination is not estimable: the boresight kappa and the common IMU kappa shift are one
+    # rotation about the vertical; the common shift is fixed, the boresight takes up its effect
+    null = _modes(res, "not estimable")
+    assert [d["combination"] for d in null] == ["common IMU kappa shift"]
+    assert "boresight kappa" in null[0]["action"] and "one rotation" in null[0]["reason"]
+    assert null[0]["effect"] == ""  # it moves no projection centre: no datum change
+    assert all(st in ("estimated", "known") for st in res.global_status)
     # GNSS shift and drift per strip against the truth
     for c, name in enumerate("xyz"):
         v, sg, st = _values(res, f"gnss_shift_{name}_m")
@@ -73,25 +86,40 @@ def test_noise_only_per_strip_pos_model(sim_test1):
         _assert_within_3_sigma(v, sg, t.gnss_shift_m[:, c], f"gnss shift {name}")
         v, sg, _ = _values(res, f"gnss_drift_{name}_m_s")
         _assert_within_3_sigma(v, sg, t.gnss_drift_m_s[:, c], f"gnss drift {name}")
-    # IMU shift and drift: the truth plus what the merged boresight adds to each strip's line
+    # IMU: what is estimable is the attitude correction of every strip (shift + drift + the boresight's part,
+    # linear in the boresight for these small angles): compared with the truth's in its own covariance
     groups = pos_groups(sim.block.pos, "strip")
     R = rotation_from_angles(*t.angles_rad.T)
-    delta = wrap_angle(imu_angles(R, t.boresight_rad) - imu_angles(R, np.zeros(3)))
-    da, db = _fit_groups(delta, groups)
-    for c, name in enumerate(("phi", "omega", "kappa")):
-        v, sg, _ = _values(res, f"imu_shift_{name}_rad")
-        _assert_within_3_sigma(v, sg, t.imu_shift_rad[:, c] + da[:, c], f"imu shift {name}")
-        v, sg, _ = _values(res, f"imu_drift_{name}_rad_s")
-        _assert_within_3_sigma(v, sg, t.imu_drift_rad_s[:, c] + db[:, c], f"imu drift {name}")
-    # check points: practical accuracy consistent with the theoretical one (survey sigma included)
+
+    def lines(b):
+        da, db = _fit_groups(wrap_angle(imu_angles(R, b) - imu_angles(R, np.zeros(3))), groups)
+        return np.concatenate([da.ravel(), db.ravel()])
+
+    b_est = np.array([res.parameter(f"boresight_{c}_rad")[0] for c in ("phi", "omega", "kappa")])
+    Jb = np.column_stack([(lines(b_est + 1e-6 * e) - lines(b_est - 1e-6 * e)) / 2e-6 for e in np.eye(3)])
+    n = groups.n
+    shift_names = [f"imu_shift_{c}_rad[strip {k}]" for k in range(n) for c in ("phi", "omega", "kappa")]
+    drift_names = [f"imu_drift_{c}_rad_s[strip {k}]" for k in range(n) for c in ("phi", "omega", "kappa")]
+    names = shift_names + drift_names + [f"boresight_{c}_rad" for c in ("phi", "omega", "kappa")]
+    est = np.array([res.parameter(m)[0] for m in names])
+    J = np.hstack([np.eye(6 * n), Jb])
+    total = est[: 6 * n] + lines(b_est)
+    truth = np.concatenate([t.imu_shift_rad.ravel(), t.imu_drift_rad_s.ravel()]) + lines(t.boresight_rad)
+    cov = J @ _cov(res, names) @ J.T
+    z = (total - truth) / np.sqrt(np.diag(cov))
+    assert np.abs(z).max() < 3.5, np.round(z, 2)
+    # check points: practical accuracy consistent with the theoretical one (survey sigma included); the check
+    # errors share the block's systematic parameters, so one block's ratio scatters widely (seeds 1-10: RMS
+    # of the ratios 1.00 / 1.03 / 0.96 in X / Y / Z, largest 1.49)
     for k in ("x", "y", "z"):
-        assert s[f"check_rmse_{k}_m"] <= 1.3 * s[f"check_expected_{k}_m"], k
+        assert 0.5 <= s[f"check_rmse_{k}_m"] / s[f"check_expected_{k}_m"] <= 1.6, k
     json.dumps(s, allow_nan=False)
 
 
 def test_noise_only_block_pos_model_estimates_lever_arm_and_boresight():
-    """Block-level POS errors, alternating strips: lever x/y and boresight phi/omega are estimable; the vertical
-    lever arm and the boresight kappa are merged into the GNSS Z / IMU kappa shifts, and named."""
+    """Block-level POS errors, alternating strips: lever u/v and the boresight are estimable; the vertical lever
+    arm is one with the block's GNSS Z shift (weak, held by a prior along it) and the block IMU kappa shift one
+    with the boresight kappa (not estimable, fixed); what is estimable agrees with the truth."""
     p = replace(SMALL, n_strips=4, images_per_strip=8, seed=5, gnss_shift_sigma_m=0.0, gnss_drift_sigma_m_s=0.0,
                 imu_shift_sigma_deg=0.0, imu_drift_sigma_deg_s=0.0)
     sim = simulate_block(p)
@@ -103,43 +131,49 @@ def test_noise_only_block_pos_model_estimates_lever_arm_and_boresight():
     s = res.summary()
     assert abs(s["sigma0_um"] / p.image_sigma_um - 1) < 0.05
     status = dict(zip(res.global_names, res.global_status))
-    assert status["lever_arm_w_m"] == "merged" and status["boresight_kappa_rad"] == "merged"
-    assert status["lever_arm_u_m"] == status["boresight_phi_rad"] == "estimated"
-    reasons = " ".join(d["reason"] for d in res.diagnosis if d["kind"] == "geometry")
-    assert "vertical lever arm" in reasons and "boresight kappa" in reasons
+    assert status["imu_shift_kappa_rad[block]"] == "not estimable"
+    assert status["lever_arm_u_m"] == status["boresight_kappa_rad"] == status["lever_arm_w_m"] == "estimated"
+    null = _modes(res, "not estimable")
+    assert [d["combination"] for d in null] == ["IMU kappa shift (block)"]
+    assert "boresight kappa" in null[0]["action"]
+    weak = [d for d in _modes(res, "weak") if "lever arm W" in d["combination"]]
+    assert weak and "GNSS Z shift (block)" in weak[0]["combination"] and "prior" in weak[0]["action"]
+    assert "vertical lever arm" in weak[0]["reason"]
     for name, c in (("u", 0), ("v", 1)):
         v, sg = res.parameter(f"lever_arm_{name}_m")
         _assert_within_3_sigma(np.array([v]), np.array([sg]), t.lever_arm_m[c], f"lever {name}")
-    for name, c in (("phi", 0), ("omega", 1)):
+    for name, c in (("phi", 0), ("omega", 1), ("kappa", 2)):
         v, sg = res.parameter(f"boresight_{name}_rad")
         _assert_within_3_sigma(np.array([v]), np.array([sg]), t.boresight_rad[c], f"boresight {name}")
-    # what the merged parameters put into the shifts: R (L_true - L_fixed) and the boresight kappa rotation
-    groups = pos_groups(sim.block.pos, "block")
-    R = rotation_from_angles(*t.angles_rad.T)
-    L_fixed = np.array([res.parameter(f"lever_arm_{c}_m")[0] for c in "uvw"])
-    da, db = _fit_groups(R @ (t.lever_arm_m - L_fixed), groups)
-    b_fixed = np.array([res.parameter(f"boresight_{c}_rad")[0] for c in ("phi", "omega", "kappa")])
-    di, dib = _fit_groups(wrap_angle(imu_angles(R, t.boresight_rad) - imu_angles(R, b_fixed)), groups)
-    for c, name in enumerate("xyz"):
-        v, sg, _ = _values(res, f"gnss_shift_{name}_m")
-        _assert_within_3_sigma(v, sg, da[:, c], f"gnss shift {name}")
-    v, sg, _ = _values(res, "imu_shift_kappa_rad")
-    _assert_within_3_sigma(v, sg, di[:, 2], "imu kappa shift")
+    # the antenna height the block sees: the GNSS Z shift plus the vertical lever arm (nearly vertical images)
+    names = ["gnss_shift_z_m[block]", "lever_arm_w_m"]
+    height = sum(res.parameter(m)[0] for m in names)
+    sig = np.sqrt(np.ones(2) @ _cov(res, names) @ np.ones(2))
+    assert abs(height - t.lever_arm_m[2]) < 3 * sig, (height, t.lever_arm_m[2], sig)
     for k in ("x", "y", "z"):
         assert s[f"check_rmse_{k}_m"] <= 1.3 * s[f"check_expected_{k}_m"], k
 
 
-def test_no_ground_control_drops_the_gnss_shift_and_says_why(sim_test1):
+def test_no_ground_control_fixes_the_common_gnss_shift_and_says_why(sim_test1):
     sim = sim_test1
     opts = dict(control_plan="none", lever_arm_m=tuple(sim.truth.lever_arm_m))
     res = adjust(sim.block, AdjustmentOptions(**opts))
-    dropped = [d for d in res.diagnosis if d["kind"] == "observations"]
-    assert len(dropped) == 1
-    names = set(dropped[0]["parameters"])
-    assert names == {f"gnss_shift_{c}_m[strip {k}]" for c in "xyz" for k in range(9)}
-    assert "add ground control" in dropped[0]["remedy"]
-    assert all(st == "dropped" for n, st in zip(res.global_names, res.global_status) if n in names)
-    with pytest.raises(RankDefectError, match=r"gnss_shift_x_m\[strip 0-8\].*add ground control"):
+    null = {d["combination"]: d for d in _modes(res, "not estimable")}
+    # only the block-common GNSS shift has no datum (and the IMU kappa one, as with control): the per-strip
+    # remainders stay estimated
+    assert set(null) == {"common GNSS X shift", "common GNSS Y shift", "common GNSS Z shift",
+                         "common IMU kappa shift"}
+    for c, axis in (("X", "X"), ("Y", "Y"), ("Z", "Z")):
+        d = null[f"common GNSS {c} shift"]
+        assert d["effect"] == f"a shift of the whole block in {axis}"
+        assert ("no height control" if c == "Z" else "no planimetric control") in d["reason"]
+        assert "add ground control" in d["remedy"] and d["action"].startswith("fixed")
+    assert all(st == "estimated" for n, st in zip(res.global_names, res.global_status) if n.startswith("gnss"))
+    # the fixed combination is the mean over the strips: it stays at its approximate value (0)
+    for c in "xyz":
+        v, _, _ = _values(res, f"gnss_shift_{c}_m")
+        assert abs(v.mean()) < 1e-6
+    with pytest.raises(RankDefectError, match=r"not estimable: common GNSS X shift.*add ground control"):
         adjust(sim.block, AdjustmentOptions(on_rank_defect="raise", **opts))
     # without any POS and without control there is no datum at all
     with pytest.raises(RankDefectError, match="datum defect"):
@@ -147,7 +181,7 @@ def test_no_ground_control_drops_the_gnss_shift_and_says_why(sim_test1):
 
 
 def test_strip_without_ties_to_control_is_diagnosed():
-    """Cut every tie between the middle strip and the others: its POS parameters cannot be determined."""
+    """Cut every tie between the middle strip and the others: its GNSS shifts cannot be determined."""
     sim = simulate_block(SMALL)
     b = sim.block
     obs = b.observations
@@ -161,10 +195,13 @@ def test_strip_without_ties_to_control_is_diagnosed():
                       xy_film_mm=obs.xy_film_mm[keep], sigma_mm=obs.sigma_mm[keep])
     blk = replace(b, observations=new_obs)
     res = adjust(blk, AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(sim.truth.lever_arm_m)))
-    dropped = {p for d in res.diagnosis if d["kind"] == "observations" for p in d["parameters"]}
-    assert dropped, "a strip without ties must be diagnosed"
-    assert all(p.endswith("[strip 1]") for p in dropped), dropped
-    assert any(p.startswith("gnss_shift") for p in dropped)
+    null = {d["combination"]: d for d in _modes(res, "not estimable")}
+    for c in "XYZ":
+        assert f"GNSS {c} shift of strip 1" in null, sorted(null)
+    assert "strip 1: nothing ties it" in null["GNSS Z shift of strip 1"]["reason"]
+    status = dict(zip(res.global_names, res.global_status))
+    assert {n for n, st in status.items() if st == "not estimable"} == {
+        f"gnss_shift_{c}_m[strip 1]" for c in "xyz"}
     # the block still adjusts: sigma0 near the simulated noise
     assert abs(res.summary()["sigma0_um"] / SMALL.image_sigma_um - 1) < 0.06
 
@@ -299,12 +336,16 @@ def test_summary_has_the_table_2_figures_and_pos_parameters(sim_test1):
     assert s["redundancy"] == s["n_observations"] - s["n_unknowns"] > 0
     p = s["parameters"]["gnss_drift_z_m_s[strip 3]"]
     assert p["status"] == "estimated" and p["sigma"] > 0 and isinstance(p["value"], float)
-    assert s["parameters"]["boresight_kappa_rad"]["status"] == "merged"
+    assert s["parameters"]["boresight_kappa_rad"]["status"] == "estimated"
+    assert s["check_datum_removed"] is None  # the control fixes the datum: nothing to remove
     assert [e["iteration"] for e in s["log"]] == list(range(1, s["iterations"] + 1))
-    assert s["log"][-1]["max_correction_sigma"] < res.options.tolerance_sigma
+    last = s["log"][-1]
+    assert min(last["max_correction_sigma"], last["step_sigma"]) < res.options.tolerance_sigma
     # residuals of every observation group
     n_img_obs = int(np.isfinite(res.v_image_mm[:, 0]).sum())  # no AP / POS priors in this run
-    assert 2 * n_img_obs + 6 * len(res.image_ids) + 3 * len(res.control_ids) == res.n_observations
+    n_cons = len(res.estimability.constraints)  # the minimal constraints and the priors along weak directions
+    assert n_cons >= 1
+    assert 2 * n_img_obs + 6 * len(res.image_ids) + 3 * len(res.control_ids) + n_cons == res.n_observations
     assert np.all(np.isfinite(res.v_gnss_m)) and np.all(np.isfinite(res.v_imu_rad))
     # eq. 9: sigma0^2 = v^T P v / r with every group's a-priori sigma
     b = sim_test1.block
@@ -312,7 +353,9 @@ def test_summary_has_the_table_2_figures_and_pos_parameters(sim_test1):
     w_pos = np.sum(res.v_gnss_m**2 / b.pos.sigma_xyz_m**2) + np.sum(res.v_imu_rad**2 / b.pos.sigma_angles_rad**2)
     gi = [list(b.ground.point_index).index(b.point_ids.index(c)) for c in res.control_ids]
     w_gcp = np.sum(res.v_gcp_m[gi] ** 2 / b.ground.sigma_xyz_m[gi] ** 2)
-    assert abs(np.sqrt((w_img + w_pos + w_gcp) / res.redundancy) / res.sigma0 - 1) < 1e-6
+    w_cons = np.sum(res.v_constraint_sigma**2)
+    assert res.v_constraint_sigma.size == n_cons
+    assert abs(np.sqrt((w_img + w_pos + w_gcp + w_cons) / res.redundancy) / res.sigma0 - 1) < 1e-6
 
 
 def test_control_plans_pick_the_candidates_nearest_the_corners_and_centre(sim_test1):

@@ -178,9 +178,12 @@ def test_radial_self_calibration_absorbs_the_curvature(runs, sim, tmp_path):
     the ground, R the earth radius), which is Brown's radial k1 term. Self-calibrating Brown's APs, the naive
     run's radial curve minus the flat run's equals dr within 20 % of its value at the edge of the measured
     format, and the naive height error collapses. (Control fixed: the weighted-GCP adjustment with APs does
-    not converge yet.)"""
+    not converge yet.) The weakly determined POS combinations are estimated as they are: the map plane bends
+    the block by tens of metres, far beyond the nominal sizes that the default priors along them assume, and
+    they must be free to take up what the radial terms do not."""
     options = AdjustmentOptions(control_plan="corners4", gcp_mode="fixed", additional_parameters=("brown",),
-                                lever_arm_m=tuple(float(v) for v in sim.truth.lever_arm_m))
+                                lever_arm_m=tuple(float(v) for v in sim.truth.lever_arm_m),
+                                weak_parameters="estimate")
     ap = compare_frames(sim, tmp_path, options, PLACEMENT, runs=("flat", "projected"))
     p = sim.params
     s_mm = 0.5 * p.format_mm  # Brown's normalising length (adjustment/additional.py)
