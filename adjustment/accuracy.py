@@ -56,28 +56,23 @@ def point_covariances(ne: Normals, red: Reduced, fac: Factor, chk: tuple[np.ndar
 def theoretical_accuracy(sigma_xyz_m: np.ndarray) -> dict:
     """Block theoretical accuracy (seed eq. 10) from per-point sigmas (n, 3) m: x, y, xy, z (None if empty)."""
     s = np.asarray(sigma_xyz_m, float).reshape(-1, 3)
-    s = s[np.all(np.isfinite(s), axis=1)]
-    if s.shape[0] == 0:
-        return {"x": None, "y": None, "xy": None, "z": None}
-    m2 = np.mean(s**2, axis=0)
-    return {"x": float(np.sqrt(m2[0])), "y": float(np.sqrt(m2[1])), "xy": float(np.sqrt(m2[0] + m2[1])),
-            "z": float(np.sqrt(m2[2]))}
+    ok = np.isfinite(s)  # per axis: points checked in planimetry or height only count where they are
+    rms = [float(np.sqrt(np.mean(s[ok[:, c], c] ** 2))) if ok[:, c].any() else None for c in range(3)]
+    xy = ok[:, 0] & ok[:, 1]
+    return {"x": rms[0], "y": rms[1], "z": rms[2],
+            "xy": float(np.sqrt(np.mean(s[xy, 0] ** 2 + s[xy, 1] ** 2))) if xy.any() else None}
 
 
 def check_statistics(delta_m: np.ndarray) -> dict:
     """Practical accuracy at check points (seed eq. 11) and the signed maximal residuals (seed Table 2)."""
     d = np.asarray(delta_m, float).reshape(-1, 3)
-    d = d[np.all(np.isfinite(d), axis=1)]
-    out: dict = {"n": int(d.shape[0])}
-    if d.shape[0] == 0:
-        for k in ("x", "y", "xy", "z"):
-            out[f"rmse_{k}_m"] = None
-            out[f"max_{k}_m"] = None
-        return out
-    ms = np.mean(d**2, axis=0)
-    out["rmse_x_m"], out["rmse_y_m"], out["rmse_z_m"] = (float(np.sqrt(v)) for v in ms)
-    out["rmse_xy_m"] = float(np.sqrt(ms[0] + ms[1]))
+    ok = np.isfinite(d)  # per axis: a point checked in planimetry or height only counts where it is
+    out: dict = {"n": int(np.sum(ok.any(axis=1)))}
     for k, c in (("x", 0), ("y", 1), ("z", 2)):
-        out[f"max_{k}_m"] = float(d[np.argmax(np.abs(d[:, c])), c])
-    out["max_xy_m"] = float(np.hypot(d[:, 0], d[:, 1]).max())
+        v = d[ok[:, c], c]
+        out[f"rmse_{k}_m"] = float(np.sqrt(np.mean(v**2))) if v.size else None
+        out[f"max_{k}_m"] = float(v[np.argmax(np.abs(v))]) if v.size else None
+    xy = ok[:, 0] & ok[:, 1]
+    out["rmse_xy_m"] = float(np.sqrt(np.mean(d[xy, 0] ** 2 + d[xy, 1] ** 2))) if xy.any() else None
+    out["max_xy_m"] = float(np.hypot(d[xy, 0], d[xy, 1]).max()) if xy.any() else None
     return out

@@ -156,33 +156,81 @@ class AdjustmentResult:
 
 # ----------------------------------------------------------------------------------------------- control
 def select_control(block: Block, plan: ControlPlan | str, centers_m: np.ndarray) -> np.ndarray:
-    """Mask over block.ground rows of the points used as control under a plan (seed Table 2).
+    """Mask over block.ground rows of the points used as control (in any coordinate) under a plan."""
+    return control_components(block, plan, centers_m).any(axis=1)
 
-    The candidates are the ground points not marked as check; "corners4" / "diagonal2" / "centre1" take the
-    candidates nearest the corners (SW and NE for the diagonal) / the centre of the bounding box of the
-    projection centres; the other candidates become check points.
+
+def control_components(block: Block, plan: ControlPlan | str, centers_m: np.ndarray) -> np.ndarray:
+    """(n_ground, 3) mask of the surveyed coordinates used as control under a plan (seed Table 2).
+
+    The candidates are the ground points not marked as check; only their surveyed (finite) coordinates can be
+    used. "corners4" / "diagonal2" / "centre1" take the candidates with surveyed planimetry nearest the corners
+    (SW and NE for the diagonal) / the centre of the bounding box of the projection centres, with every
+    coordinate they have; the "_chains" plans add a height point at both ends of every strip (the candidate
+    with a surveyed height nearest the strip's first and last projection centres, by POS time), with the
+    corner points full ("corners4_chains") or planimetric only ("xy4_chains"). The other ground points
+    become check points.
     """
     plan = ControlPlan(plan)
     g = block.ground
+    xyz = np.asarray(g.xyz_m, float).reshape(-1, 3)
+    surveyed = np.isfinite(xyz)
     cand = ~np.asarray(g.is_check, bool)
-    mask = np.zeros(len(cand), bool)
+    out = np.zeros(xyz.shape, bool)
     if plan == ControlPlan.ALL:
-        return cand
+        return surveyed & cand[:, None]
     if plan == ControlPlan.NONE or not cand.any():
-        return mask
+        return out
     c = np.asarray(centers_m, float)[:, :2]
     c = c[np.all(np.isfinite(c), axis=1)]
     (x0, y0), (x1, y1) = c.min(axis=0), c.max(axis=0)
+    corners = ControlPlan.CORNERS4 if plan in (ControlPlan.CORNERS4_CHAINS, ControlPlan.XY4_CHAINS) else plan
     targets = {ControlPlan.CORNERS4: [(x0, y1), (x1, y1), (x0, y0), (x1, y0)],
                ControlPlan.DIAGONAL2: [(x0, y0), (x1, y1)],
-               ControlPlan.CENTRE1: [(0.5 * (x0 + x1), 0.5 * (y0 + y1))]}[plan]
-    idx = np.flatnonzero(cand)
-    xy = np.asarray(g.xyz_m, float)[idx, :2]
+               ControlPlan.CENTRE1: [(0.5 * (x0 + x1), 0.5 * (y0 + y1))]}[corners]
+    taken = np.zeros(len(cand), bool)
+    # where every point is: its surveyed planimetry, else (height points) the mean of the projection centres
+    # of the images that see it
+    loc = xyz[:, :2].copy()
+    obs = block.observations
+    gi = np.asarray(g.point_index, int)
+    C2 = np.asarray(centers_m, float)[:, :2]
+    n_pts = len(block.point_ids)
+    seen = np.bincount(np.asarray(obs.point_index, int), minlength=n_pts).astype(float)
+    for a in range(2):
+        mean = np.bincount(np.asarray(obs.point_index, int), weights=C2[np.asarray(obs.image_index, int), a],
+                           minlength=n_pts) / np.maximum(seen, 1)
+        loc[:, a] = np.where(np.isfinite(loc[:, a]), loc[:, a], np.where(seen[gi] > 0, mean[gi], np.nan))
+    located = np.all(np.isfinite(loc), axis=1)
+
+    def nearest(t, usable) -> int | None:
+        idx = np.flatnonzero(usable & located & ~taken)
+        if not idx.size:
+            return None
+        return int(idx[np.argmin(np.hypot(loc[idx, 0] - t[0], loc[idx, 1] - t[1]))])
+
+    plan_xy = cand & surveyed[:, 0] & surveyed[:, 1]
     for t in targets:
-        d = np.hypot(xy[:, 0] - t[0], xy[:, 1] - t[1])
-        d[mask[idx]] = np.inf
-        mask[idx[int(np.argmin(d))]] = True
-    return mask
+        k = nearest(t, plan_xy)
+        if k is not None:
+            taken[k] = True
+            out[k] = surveyed[k] if plan != ControlPlan.XY4_CHAINS else [True, True, False]
+    if plan in (ControlPlan.CORNERS4_CHAINS, ControlPlan.XY4_CHAINS):
+        if block.pos is None:
+            raise AdjustmentInputError(f"control_plan {plan.value!r} places height chains at the ends of the "
+                                       f"strips, which come from the POS; the block has none")
+        pos = block.pos
+        img = np.asarray(pos.image_index, int)
+        t_s = np.asarray(pos.time_s, float)
+        C = np.asarray(centers_m, float)
+        for strip in np.unique(np.asarray(pos.strip)):
+            rows = np.flatnonzero(np.asarray(pos.strip) == strip)
+            for end in (rows[np.argmin(t_s[rows])], rows[np.argmax(t_s[rows])]):
+                k = nearest(C[img[end], :2], cand & surveyed[:, 2])
+                if k is not None:
+                    taken[k] = True
+                    out[k, 2] = True
+    return out
 
 
 # ----------------------------------------------------------------------------------------------- problem
@@ -307,7 +355,9 @@ def _linearize(P: _Problem, s: _State):
         rows.append(RowBlocks(im, P.imu_w, l, M.eo, jglob))
         out["imu"] = l
         out["imu_blocks"] = rows[-1]
-    gcp_l = P.gcp_xyz - s.X[P.gcp_unknown] if P.gcp_unknown.size else np.zeros((0, 3))
+    # coordinates that do not control (planimetry of height points, ...) are NaN: residual 0 at weight 0
+    gcp_l = np.where(np.isfinite(P.gcp_xyz), P.gcp_xyz - s.X[P.gcp_unknown], 0.0) if P.gcp_unknown.size \
+        else np.zeros((0, 3))
     out["gcp"] = gcp_l
     prior = np.flatnonzero(L.free & np.isfinite(L.prior_sigma))
     prior_l = L.prior_value[prior] - s.g[prior]
@@ -445,7 +495,8 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
     # control plan and the role of every point
     g = block.ground
     gi = np.asarray(g.point_index, int)
-    ctrl_mask = select_control(block, options.control_plan, C0) if len(gi) else np.zeros(0, bool)
+    ctrl_comp = control_components(block, options.control_plan, C0) if len(gi) else np.zeros((0, 3), bool)
+    ctrl_mask = ctrl_comp.any(axis=1)
     status = np.full(n_pts, "tie", dtype=object)
     sig_g = np.array(g.sigma_xyz_m, float) if len(gi) else np.zeros((0, 3))
     if options.gcp_sigma_xy_m is not None:
@@ -455,15 +506,26 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
     f_img = _factors(rw.image, (len(obs),))
     m_pos = len(block.pos.image_index) if block.pos is not None else 0
     f_gnss, f_imu = _factors(rw.gnss, (m_pos, 3)), _factors(rw.imu, (m_pos, 3))
-    f_gcp = _factors(rw.gcp, (len(gi), 3))
+    f_gcp = _factors(rw.gcp, (len(gi), 3)) * ctrl_comp  # coordinates not used as control carry no weight
     for k, p in enumerate(gi):
         if ctrl_mask[k]:
-            fixed = options.gcp_mode == GcpMode.FIXED or np.any(sig_g[k] <= 0)
-            status[p] = "fixed" if fixed else "control"
+            hold = options.gcp_mode == GcpMode.FIXED or np.any(sig_g[k][ctrl_comp[k]] <= 0)
+            if hold and ctrl_comp[k].all():
+                status[p] = "fixed"
+            else:
+                # partial control (XY or height points) stays an unknown point; its fixed coordinates are
+                # held by a survey sigma far below any real one
+                status[p] = "control"
+                held = ctrl_comp[k] & ((options.gcp_mode == GcpMode.FIXED) | (sig_g[k] <= 0))
+                sig_g[k, held] = PARTIAL_FIXED_SIGMA_M
         else:
             status[p] = "check"
+    sig_g = np.where(ctrl_comp | ~ctrl_mask[:, None], sig_g, np.inf)  # unused coordinates of control points
     ground_xyz = np.full((n_pts, 3), np.nan)
     ground_xyz[gi] = np.asarray(g.xyz_m, float)
+    ctrl_xyz = ground_xyz.copy()  # the coordinates that control (NaN for those that do not)
+    if len(gi):
+        ctrl_xyz[gi] = np.where(ctrl_comp, ground_xyz[gi], np.nan)
 
     # image observations: weights, and which enter the adjustment
     sigma_mm = (np.full(len(obs), options.image_sigma_um * 1e-3) if options.image_sigma_um is not None
@@ -487,13 +549,15 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
     else:
         X0, _ = intersect_points(oi, op, xy, sigma_mm, n_pts, C0, A0, conv, cam)
     ctrl_pts = (status == "control") | (status == "fixed")
-    X0[ctrl_pts] = ground_xyz[ctrl_pts]
+    X0[ctrl_pts] = np.where(np.isfinite(ctrl_xyz[ctrl_pts]), ctrl_xyz[ctrl_pts], X0[ctrl_pts])
     rays = np.bincount(op[f_img > 0], minlength=n_pts)  # rays that carry weight
     undetermined = (as_tie == "tie") & ((rays < 2) | ~np.all(np.isfinite(X0), axis=1))
-    # a control point whose survey is left out (weight 0) needs two weighted rays like a tie point
+    # a control point whose survey is left out (weight 0), or only partly surveyed (XY or height points),
+    # needs two weighted rays like a tie point
     gcp_off = np.zeros(n_pts, bool)
     if len(gi):
-        gcp_off[gi[np.all(f_gcp == 0, axis=1)]] = True
+        gcp_off[gi[np.all(f_gcp == 0, axis=1) | (ctrl_mask & ~ctrl_comp.all(axis=1))]] = True
+    undetermined |= (status == "control") & ~np.all(np.isfinite(X0), axis=1)
     undetermined |= (status == "control") & gcp_off & (rays < 2)
     status[undetermined & np.isin(status, ["tie", "control"])] = "undetermined"
     as_tie[undetermined] = "undetermined"
@@ -582,7 +646,7 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
         gnss_rows=gn, imu_rows=im_rows, pos_img=pos_img,
         gnss_obs=gnss_obs[gn], gnss_w=f_gnss[gn] / sx[gn] ** 2, imu_obs=imu_obs[im_rows],
         imu_w=f_imu[im_rows] / sa[im_rows] ** 2,
-        groups=groups, gcp_unknown=unk_pos[gcp_sel], gcp_xyz=ground_xyz[gcp_sel],
+        groups=groups, gcp_unknown=unk_pos[gcp_sel], gcp_xyz=ctrl_xyz[gcp_sel],
         gcp_w=f_gcp[gk] / sig_g[gk] ** 2 if gk.size else np.zeros((0, 3)), gcp_rows=gk,
         prior_factor=prior_factor)
     state = _State(C0.copy(), A0.copy(), X0[unknown].copy(), layout.value.copy())
@@ -592,8 +656,9 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
     ne, res, _ = _linearize(P, state)
     n_free = layout.n_free
     ctrl_kind = np.isin(status, ["control", "fixed"])
-    n_xy = int(np.sum(ctrl_kind[gi] & np.all(np.isfinite(ground_xyz[gi, :2]), axis=1))) if len(gi) else 0
-    n_z = int(np.sum(ctrl_kind[gi] & np.isfinite(ground_xyz[gi, 2]))) if len(gi) else 0
+    ctl = ctrl_kind[gi][:, None] & (f_gcp > 0) if len(gi) else np.zeros((0, 3), bool)  # control that counts
+    n_xy = int(np.sum(ctl[:, 0] & ctl[:, 1]))
+    n_z = int(np.sum(ctl[:, 2]))
     h_axis = 0.5 * float(np.angle(np.mean(np.exp(2j * (0.5 * np.pi - heading)))))  # azimuth of the flight axis
     ctx = Context(n_control_xy=n_xy, n_control_z=n_z, n_geodetic=0, centers_m=C0, flight_heading_rad=h_axis,
                   weak_mode=str(options.weak_parameters), null_sigma_ratio=options.null_sigma_ratio,
@@ -812,6 +877,7 @@ def _approximate_eo(block: Block, conv: AngleConvention, pos, lever0, bore0, cam
     return C0, A0
 
 
+PARTIAL_FIXED_SIGMA_M = 1e-4  # survey sigma that holds a fixed coordinate of an XY or height control point, m
 NOMINAL_OPTION = {"gnss_shift": "nominal_gnss_shift_m", "gnss_drift": "nominal_gnss_drift_m_s",
                   "imu_shift": "nominal_imu_shift_rad", "imu_drift": "nominal_imu_drift_rad_s",
                   "boresight": "nominal_boresight_rad", "lever_arm": "nominal_lever_arm_m"}
@@ -966,7 +1032,7 @@ def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_
     v_gcp = np.full((len(gi), 3), np.nan)
     used = ctrl_mask.copy() if len(gi) else np.zeros(0, bool)
     if len(gi):
-        v_gcp[used] = points[gi[used]] - ground_xyz[gi[used]]
+        v_gcp[used] = np.where(np.isfinite(sig_g[used]), points[gi[used]] - ground_xyz[gi[used]], np.nan)
     # covariances
     sig_pts = np.full((n_pts, 3), np.nan)
     sig_pts[fixed] = 0.0

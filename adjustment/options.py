@@ -19,6 +19,10 @@ class ControlPlan(StrEnum):
     DIAGONAL2 = "diagonal2"  # nearest the south-west and north-east corners
     CENTRE1 = "centre1"  # nearest the block centre
     NONE = "none"  # no ground control
+    # height control chains: a height point at both ends of every strip (the candidates nearest its first
+    # and last projection centres), with full points at the 4 corners or planimetric (XY) points there
+    CORNERS4_CHAINS = "corners4_chains"
+    XY4_CHAINS = "xy4_chains"
 
 
 class PosMode(StrEnum):

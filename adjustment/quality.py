@@ -645,7 +645,7 @@ class _QC:
                 assign(R, nm)
         R = self.rows["gcp"]
         if "gcp" in o.vce_groups and R.n:
-            assign(R, np.where(R.base[:, 0] > 0, "gcp", "").astype(object))
+            assign(R, np.where(np.any(R.base > 0, axis=1), "gcp", "").astype(object))
         R = self.rows["prior"]
         if R.n:
             kinds = np.array(self.global_kinds, dtype=object)

@@ -1,8 +1,9 @@
 """`filmtri experiment control-plans PROJECT`: the seed's section 4 on the user's own block.
 
-The adjustment is run for GCPs at the 4 corners / 2 diagonal corners / 1 centre / none, each with the
-calibrated POS (when the project gives a calibration) and the uncalibrated POS with self-calibration, and
-the seed's Table 2 is written for this block, with the recommendation the seed draws: how many GCPs the block
+The adjustment (the stage's options, data snooping and variance components included) is run for GCPs at the
+4 corners / 2 diagonal corners / 1 centre / none, each with the calibrated POS (when the project gives a
+calibration) and the uncalibrated POS with self-calibration, and the seed's Table 2 is written for this
+block, with the combinations each run constrained (not estimable: fixed; weak: weak_parameters), with the recommendation the seed draws: how many GCPs the block
 needs to meet a map-scale tolerance from an editable table of specifications."""
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import tomllib
 import uuid
 from pathlib import Path
 
-from adjustment.bundle import adjust
 from adjustment.errors import AdjustmentError as MathAdjustmentError
+from adjustment.quality import adjust_with_quality
 
 from .atomic import write_json_atomic, write_text_atomic
 from .errors import InputError
@@ -82,8 +83,26 @@ def recommend(table: list[dict], tolerances: list[dict]) -> list[dict]:
     return out
 
 
+def constrained(diagnosis: list[dict]) -> list[dict]:
+    """The combinations a run constrained (not estimable: fixed; weak: per weak_parameters), from its diagnosis."""
+    return [{"kind": d["kind"], "combination": d.get("combination") or ", ".join(d.get("parameters", [])),
+             "action": d.get("action", ""), "reason": d.get("reason", ""), "sigma_ratio": d.get("sigma_ratio")}
+            for d in diagnosis if d.get("kind") in ("not estimable", "weak")]
+
+
+def _constraint_words(rows: list[dict], k: int = 4) -> str:
+    null = [r["combination"] for r in rows if r["kind"] == "not estimable"]
+    weak = [r for r in rows if r["kind"] == "weak"]
+    parts = [f"fixed (not estimable): {', '.join(null)}"] if null else []
+    if weak:
+        acts = sorted({r["action"].split(" along")[0].split(" of one")[0] for r in weak})
+        names = ", ".join(r["combination"].split(" with ")[0] for r in weak[:k])
+        parts.append(f"{len(weak)} weak ({'; '.join(acts)}): {names}" + (", ..." if len(weak) > k else ""))
+    return "; ".join(parts) or "nothing constrained"
+
+
 def format_table(table: list[dict]) -> str:
-    """The seed's Table 2 layout as plain text."""
+    """The seed's Table 2 layout as plain text, each run followed by what it constrained."""
     head = ("GCPs", "POS", "s0 um", "chk", "max X", "max Y", "max XY", "max H", "RMS X", "RMS Y", "RMS XY",
             "RMS H", "th X", "th Y", "th XY", "th H")
     lines = [" ".join(f"{h:>8}" for h in head)]
@@ -92,6 +111,14 @@ def format_table(table: list[dict]) -> str:
             "-" if r[c] is None else (f"{r[c]:.1f}" if c == "sigma0_um" else str(r[c]) if c == "n_check"
                                       else f"{r[c]:.3f}") for c in COLUMNS[2:]]
         lines.append(" ".join(f"{v:>8}" for v in vals))
+        if r.get("error"):
+            lines.append(f"{'':>17} failed: {r['error']}")
+            continue
+        lines.append(f"{'':>17} {_constraint_words(r.get('constrained', []))}")
+        dr = r.get("check_datum_removed")
+        if dr:
+            lines.append(f"{'':>17} with the undetermined datum removed: RMS X {dr['check_rmse_x_m']:.3f}, "
+                         f"Y {dr['check_rmse_y_m']:.3f}, H {dr['check_rmse_z_m']:.3f} m")
     return "\n".join(lines)
 
 
@@ -113,14 +140,15 @@ def control_plans(runner: Runner, tolerances_path: Path | None = None) -> dict:
     for plan, n in PLANS:
         for mode in modes:
             c = dataclasses.replace(conf, control_plan=plan, pos_mode=mode)
-            try:
-                s = adjust(block, options_from_conf(c, cal)).summary()
+            try:  # the stage's options, data snooping and variance components included
+                s = adjust_with_quality(block, options_from_conf(c, cal)).summary()
             except MathAdjustmentError as e:
                 table.append({"gcps": n, "pos": mode, "plan": plan, "error": str(e),
                               **{k: None for k in COLUMNS[2:]}})
                 continue
             table.append({"gcps": n, "pos": mode, "plan": plan, **{k: s.get(k) for k in COLUMNS[2:]},
-                          "diagnosis": [d.get("parameters") for d in s.get("diagnosis", [])]})
+                          "constrained": constrained(s.get("diagnosis", [])),
+                          "check_datum_removed": s.get("check_datum_removed")})
     rec = recommend(table, tolerances)
     summary = {"table": table, "recommendation": rec, "tolerances": tolerances,
                "calibration": conf.calibration or None}

@@ -66,8 +66,12 @@ def write_normalized(ctx, data: dict, conf) -> dict:
                     time_of.get(im, ""), strip_of.get(im, "")] for im in images])
     if gcps is not None:
         local = local_xyz["gcp_xyz"]
+        # coordinates not surveyed (planimetry of height points, height of planimetric ones): nan, sigma inf
+        sv = gcps.surveyed if gcps.surveyed is not None else np.ones((len(gcps.ids), 3), bool)
+        xyz_out = np.where(sv, local, np.nan)
+        sig_out = np.where(sv, gcps.sigma_xyz_m, np.inf)
         ctx.write_csv("gcps.csv", ["id", "x_m", "y_m", "z_m", "sigma_x_m", "sigma_y_m", "sigma_z_m", "role"],
-                      [[pid, *map(float, local[i]), *map(float, gcps.sigma_xyz_m[i]),
+                      [[pid, *map(float, xyz_out[i]), *map(float, sig_out[i]),
                         "check" if gcps.is_check[i] else "control"] for i, pid in enumerate(gcps.ids)])
     if data["film_points"] is not None:
         t = data["film_points"]

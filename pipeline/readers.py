@@ -473,17 +473,41 @@ class GcpTable:
     path: Path
     lines: list[int]
     ids: list[str]
-    xyz: np.ndarray
+    xyz: np.ndarray  # complete: approximate planimetry / height where a coordinate is not surveyed
     sigma_xyz_m: np.ndarray
     is_check: np.ndarray
+    surveyed: np.ndarray = None  # (n, 3) bool: the coordinates that control (or are checked)
+
+
+GCP_CLASSES = {"full": (True, True, True), "xy": (True, True, False), "z": (False, False, True)}
 
 
 def read_gcps(path: Path) -> GcpTable:
-    """Read ground control and check points: id, x, y, z, sigmas, role (control | check)."""
+    """Read ground control and check points: id, x, y, z, sigmas, role (control | check) and the optional class
+    (full | xy | z: which coordinates are surveyed; an xy point may leave z empty, a z point gives approximate
+    x, y to place it)."""
     t = read_table(path, ["id", "x_m", "y_m", "z_m", "role"])
     ids = t.text("id")
     _unique(t, ids, "point id")
-    xyz = np.column_stack([t.numbers("x_m"), t.numbers("y_m"), t.numbers("z_m")])
+    classes = list(t.columns["class"]) if t.has("class") else ["full"] * len(t)  # empty: full
+    for i, c in enumerate(classes):
+        if (c or "full") not in GCP_CLASSES:
+            raise InputError(f"class must be full, xy or z, got {c!r}", t.path, t.line_of(i))
+    surveyed = np.array([GCP_CLASSES[c or "full"] for c in classes], bool).reshape(-1, 3)
+    x, y = t.numbers("x_m", math.nan), t.numbers("y_m", math.nan)
+    z = t.numbers("z_m", math.nan)
+    xyz = np.column_stack([x, y, z])
+    for i in range(len(t)):
+        if not np.all(np.isfinite(xyz[i, :2])):
+            raise InputError("x_m and y_m are needed for every point (approximate ones for a height point of "
+                             "class z: they place it)", t.path, t.line_of(i))
+        if surveyed[i, 2] and not np.isfinite(xyz[i, 2]):
+            raise InputError("z_m is empty: give the height, or class = xy for a planimetric point", t.path,
+                             t.line_of(i))
+    if np.any(~np.isfinite(z)):
+        # planimetric points: an approximate height (the median of the others) places them in the local frame
+        known = z[np.isfinite(z)]
+        xyz[~np.isfinite(z), 2] = float(np.median(known)) if known.size else 0.0
     sig = np.column_stack([t.numbers("sigma_x_m", 0.0), t.numbers("sigma_y_m", 0.0), t.numbers("sigma_z_m", 0.0)])
     if np.any(sig < 0):
         i = int(np.flatnonzero(np.any(sig < 0, axis=1))[0])
@@ -493,7 +517,7 @@ def read_gcps(path: Path) -> GcpTable:
         if r not in ("control", "check"):
             raise InputError(f"role must be 'control' or 'check', got {r!r}", t.path, t.line_of(i))
     return GcpTable(path=t.path, lines=t.lines, ids=ids, xyz=xyz, sigma_xyz_m=sig,
-                    is_check=np.array([r == "check" for r in roles]))
+                    is_check=np.array([r == "check" for r in roles]), surveyed=surveyed)
 
 
 @dataclass

@@ -207,7 +207,8 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
         gxyz = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in g]).reshape(-1, 3)
         is_chk = np.array([r["role"] == "check" for r in g], bool)
         if centers is not None:
-            h = float(np.mean(gxyz[:, 2])) if len(gxyz) else float(np.mean(centers[:, 2]) - 1000.0)
+            zs = gxyz[np.isfinite(gxyz[:, 2]), 2]  # planimetric points have no height
+            h = float(np.mean(zs)) if len(zs) else float(np.mean(centers[:, 2]) - 1000.0)
             fp = footprints(norm, centers, angles, conv, h)
             parts.append(_img(plot_coverage(fp, [strips.get(n, "") for n in names], gxyz[~is_chk, :2],
                                             gxyz[is_chk, :2], names), "Image coverage by strip; control "

@@ -32,3 +32,31 @@ def test_orientation_intervals_cover_the_truth_95_percent():
     assert np.all((per_element >= 0.88) & (per_element <= 0.995)), per_element
     # sigma0 scatters about 1 with the sd of a chi distribution of this redundancy
     assert abs(np.mean(sigma0) - 1.0) < 0.02
+
+
+ONE_GCP = BlockParams(n_strips=4, images_per_strip=8, n_check=30)
+
+
+def test_one_gcp_self_calibration_check_point_intervals_cover_the_truth():
+    """1 centre GCP, uncalibrated POS with free per-strip shift + drift and the boresight, data snooping and
+    variance components at their defaults: every seed converges, and the 95 % intervals of the check points
+    (adjusted by intersection, against the simulated truth) cover it 91-99 % of the time, per axis too. With
+    one GCP the per-strip tilts and heights are weak combinations held by priors of their nominal size
+    (weak_parameters = "prior"): these intervals are what says that their sigmas are honest."""
+    from adjustment.quality import adjust_with_quality
+
+    inside = []
+    for k in range(30):
+        sim = simulate_block(replace(ONE_GCP, seed=2000 + k))
+        t = sim.truth
+        res = adjust_with_quality(sim.block, AdjustmentOptions(control_plan="centre1",
+                                                               lever_arm_m=tuple(t.lever_arm_m)))
+        assert res.converged, k
+        assert res.summary()["n_control"] == 1
+        rows = {p: i for i, p in enumerate(res.point_ids)}
+        X = res.points_m[[rows[c] for c in res.check_ids]]
+        truth = t.points_m[[sim.block.point_ids.index(c) for c in res.check_ids]]
+        inside.append(np.abs(X - truth) / res.check_sigma_m <= 1.959964)
+    inside = np.concatenate(inside)  # (check points of every run, 3)
+    assert 0.91 <= inside.mean() <= 0.99, inside.mean()
+    assert np.all((inside.mean(axis=0) >= 0.90) & (inside.mean(axis=0) <= 0.995)), inside.mean(axis=0)

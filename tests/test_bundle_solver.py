@@ -162,9 +162,13 @@ def test_accuracy_formulas_seed_eqs_10_and_11():
     assert st["rmse_z_m"] == pytest.approx(np.sqrt((0.09 + 0.01) / 2))
     assert st["max_x_m"] == -0.3 and st["max_z_m"] == 0.3
     assert st["max_xy_m"] == pytest.approx(np.hypot(0.3, 0.1))
-    th = theoretical_accuracy(np.array([[0.1, 0.2, 0.3], [0.3, 0.2, 0.1], [np.nan, 1, 1]]))
+    # per axis: a point without a planimetric sigma (a height check point) counts in the height only
+    th = theoretical_accuracy(np.array([[0.1, 0.2, 0.3], [0.3, 0.2, 0.1], [np.nan, np.inf, 1]]))
     assert th["xy"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.09 + 0.04) / 2))
-    assert th["z"] == pytest.approx(np.sqrt((0.09 + 0.01) / 2))
+    assert th["z"] == pytest.approx(np.sqrt((0.09 + 0.01 + 1.0) / 3))
+    st = check_statistics(np.array([[0.1, -0.2, np.nan], [-0.3, 0.1, -0.1], [np.nan, np.nan, 0.5]]))
+    assert st["n"] == 3 and st["rmse_z_m"] == pytest.approx(np.sqrt((0.01 + 0.25) / 2))
+    assert st["rmse_xy_m"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.09 + 0.01) / 2)) and st["max_z_m"] == 0.5
 
 
 def test_blas_threads_are_limited_inside_and_restored_after():

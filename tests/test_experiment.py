@@ -44,6 +44,17 @@ def test_control_plans_reproduce_the_seed_pattern(tmp_path):
             assert unc[c] <= 2.0 * cal[c] + 0.01, (n, c, unc[c], cal[c])
     # without GCPs the uncalibrated height error is clearly larger (the GNSS datum offset stays in it)
     assert table[(0, "uncalibrated")]["check_rmse_z_m"] > 3 * table[(0, "calibrated")]["check_rmse_z_m"]
+    # the table says what each run constrained: without GCPs the block GNSS shift has no datum and is fixed,
+    # which the check points show; with it removed the block's shape is as good as with control
+    null0 = {c["combination"] for c in table[(0, "uncalibrated")]["constrained"] if c["kind"] == "not estimable"}
+    assert {"GNSS X shift (block)", "GNSS Y shift (block)", "GNSS Z shift (block)"} <= null0
+    assert not any(c["combination"].startswith("GNSS") and c["kind"] == "not estimable"
+                   for c in table[(4, "uncalibrated")]["constrained"])
+    dr = table[(0, "uncalibrated")]["check_datum_removed"]
+    assert dr is not None and dr["check_rmse_z_m"] < 0.5 * table[(0, "uncalibrated")]["check_rmse_z_m"]
     folder = Path(out["folder"])
+    text = (folder / "table.txt").read_text()
+    assert "fixed (not estimable): " in text and "GNSS Z shift (block)" in text
+    assert "with the undetermined datum removed" in text
     assert (folder / "table.txt").is_file() and (folder / "tolerances.toml").is_file()
     assert len(out["recommendation"]) == 2

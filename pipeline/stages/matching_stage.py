@@ -207,7 +207,8 @@ def run(ctx: StageContext) -> dict:
 
     # pairs from the POS (footprints on the mean terrain height), else spatial / exhaustive
     pos = {r["image"]: r for r in (norm.pos or [])}
-    z_mean = float(np.mean([float(g["z_m"]) for g in norm.gcps])) if norm.gcps else 0.0
+    zs = [float(g["z_m"]) for g in (norm.gcps or []) if np.isfinite(float(g["z_m"]))]  # xy points: no height
+    z_mean = float(np.mean(zs)) if zs else 0.0
     if pos:
         C = np.array([[float(pos[i][k]) for k in ("x_m", "y_m", "z_m")] for i in ids])
         A = np.array([[float(pos[i][k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for i in ids])
