@@ -877,6 +877,8 @@ def _approximate_eo(block: Block, conv: AngleConvention, pos, lever0, bore0, cam
     return C0, A0
 
 
+NOMINAL_LEVER_ARM_M = 0.1  # error of a measured lever arm (nominal_lever_arm_m = None), m
+NOMINAL_UNKNOWN_LEVER_ARM_M = 3.0  # a lever arm that is not given at all: an antenna offset of up to metres
 PARTIAL_FIXED_SIGMA_M = 1e-4  # survey sigma that holds a fixed coordinate of an XY or height control point, m
 NOMINAL_OPTION = {"gnss_shift": "nominal_gnss_shift_m", "gnss_drift": "nominal_gnss_drift_m_s",
                   "imu_shift": "nominal_imu_shift_rad", "imu_drift": "nominal_imu_drift_rad_s",
@@ -888,7 +890,13 @@ def nominal_magnitudes(layout: GlobalLayout, idx: np.ndarray, options: Adjustmen
     out = np.empty(idx.size)
     for k, i in enumerate(idx):
         sig = layout.prior_sigma[i]
-        out[k] = sig if np.isfinite(sig) else float(getattr(options, NOMINAL_OPTION[layout.kinds[i]]))
+        if np.isfinite(sig):
+            out[k] = sig
+        elif layout.kinds[i] == "lever_arm" and options.nominal_lever_arm_m is None:
+            given = any(v != 0 for v in options.lever_arm_m)
+            out[k] = NOMINAL_LEVER_ARM_M if given else NOMINAL_UNKNOWN_LEVER_ARM_M
+        else:
+            out[k] = float(getattr(options, NOMINAL_OPTION[layout.kinds[i]]))
     return out
 
 

@@ -130,7 +130,9 @@ class AdjustmentOptions:
     nominal_imu_shift_rad: float = 1.75e-4  # an IMU attitude shift (0.01 deg, seed eq. 8), rad
     nominal_imu_drift_rad_s: float = 1.75e-6  # an IMU attitude drift (0.006 deg per minute), rad/s
     nominal_boresight_rad: float = 8.7e-3  # a boresight misalignment (0.5 deg), rad
-    nominal_lever_arm_m: float = 0.1  # the error of an approximate lever arm, m
+    # the error of the approximate lever arm, m; None: 0.1 m for a measured lever_arm_m, 3 m when none is given
+    # (0, 0, 0: an antenna offset of up to metres)
+    nominal_lever_arm_m: float | None = None
     covariance: bool = True  # compute Qxx blocks, point and check-point accuracies
     posterior_scaling: bool = True  # sigmas = sigma0 * sqrt(Qxx) (seed eq. 9); False: a-priori
     covariance_method: str = "banded"  # Qxx blocks: "banded" (Takahashi), "dense" or "solves" (for checks)
@@ -192,6 +194,8 @@ class AdjustmentOptions:
         for name in ("ap_sigma_um", "interior_sigma_um", "tolerance_sigma", "weak_sigma_ratio", "null_sigma_ratio",
                      "nominal_gnss_shift_m", "nominal_gnss_drift_m_s", "nominal_imu_shift_rad",
                      "nominal_imu_drift_rad_s", "nominal_boresight_rad", "nominal_lever_arm_m"):
+            if getattr(self, name) is None and name == "nominal_lever_arm_m":
+                continue
             if not getattr(self, name) > 0:
                 raise AdjustmentInputError(f"AdjustmentOptions.{name} must be positive, got {getattr(self, name)}")
         for f in fields(self):
@@ -240,6 +244,8 @@ class AdjustmentOptions:
             raise AdjustmentInputError(f"AdjustmentOptions.ap_max_correlation must lie in (0, 1], got "
                                        f"{self.ap_max_correlation}")
         for name in ("danish_c", "vce_tolerance", "danish_auto_fraction"):
+            if getattr(self, name) is None and name == "nominal_lever_arm_m":
+                continue
             if not getattr(self, name) > 0:
                 raise AdjustmentInputError(f"AdjustmentOptions.{name} must be positive, got {getattr(self, name)}")
         for name in ("max_rejection_rounds", "danish_max_iterations", "vce_max_iterations", "danish_auto_min"):

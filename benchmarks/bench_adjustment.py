@@ -18,6 +18,7 @@ from adjustment.block import Block, GroundPoints, ImageObservations, PosObservat
 from adjustment.bundle import AdjustmentOptions, adjust
 from adjustment.camera import ideal_from_film, project
 from adjustment.posmodel import PosCalibration, apply_pos_calibration, eo_from_pos
+from adjustment.quality import adjust_with_quality
 from adjustment.rotation import rotation_from_angles
 from adjustment.threads import blas_threads
 from sample_data.block import (TEST1, TEST2, BlockParams, Terrain, flight_layout, imu_angles, make_camera, multi_ray,
@@ -224,21 +225,78 @@ def _row(name, s):
 
 
 def table2(sim, name: str, variants: dict) -> dict:
-    """The seed's Table 2 for every control plan and POS variant; returns the summaries."""
-    print(f"\n{name}: seed Table 2 (sigma0 um, check points, maximal residuals X Y XY Z | practical X Y XY Z | "
-          f"theoretical X Y XY Z, m)")
+    """The seed's Table 2 for every control plan and POS variant, with the defaults (data snooping and
+    variance components on, weak combinations held by priors); returns the summaries. Each row is followed by
+    practical / theoretical per axis (honest between 0.5 and 2), the ratio to the same variant's 4-GCP RMSE
+    and, without GCPs, the RMSE with the undetermined datum removed."""
+    print(f"\n{name}: seed Table 2, QC defaults (sigma0 um, check points, maximal residuals X Y XY Z | practical "
+          f"X Y XY Z | theoretical X Y XY Z, m)")
     out = {}
     for plan in ("corners4", "diagonal2", "centre1", "none"):
         print(f" GCPs: {plan}")
         for vname, (blk, kw) in variants.items():
+            t0 = time.perf_counter()
             try:
-                s = adjust(blk, AdjustmentOptions(control_plan=plan, **kw)).summary()
+                s = adjust_with_quality(blk, AdjustmentOptions(control_plan=plan, **kw)).summary()
             except ValueError as e:  # a diagnosed rank defect with on_rank_defect="raise", or no datum
                 print(f"  {vname:34s} {str(e)[:90]}")
                 continue
             out[(plan, vname)] = s
-            print(_row(vname, s))
+            print(_row(vname, s) + f"  ({time.perf_counter() - t0:.1f} s)")
+            ratio = " ".join(f"{s[f'check_rmse_{k}_m'] / s[f'check_expected_{k}_m']:.2f}" for k in "xyz")
+            line = f"  {'':34s} practical / theoretical X Y Z {ratio}"
+            c4 = out.get(("corners4", vname))
+            if c4 is not None and plan != "corners4":
+                line += "; / 4-GCP RMSE X Y Z " + " ".join(
+                    f"{s[f'check_rmse_{k}_m'] / c4[f'check_rmse_{k}_m']:.2f}" for k in "xyz")
+            dr = s.get("check_datum_removed")
+            if dr:
+                line += "; datum removed RMSE X Y Z " + " ".join(f"{dr[f'check_rmse_{k}_m']:.3f}" for k in "xyz")
+            print(line)
     return out
+
+
+def seed_table2(sim=None) -> None:
+    """Section 3: the seed's Table 2 on the Test 1 and Test 2 layouts with the defaults (data snooping, VCE)."""
+    sim = simulate_block(TEST1) if sim is None else sim
+    lever = tuple(sim.truth.lever_arm_m)
+    corrected = replace(sim.block, pos=apply_pos_calibration(sim.block.pos, replace(
+        truth_calibration(sim), lever_arm_m=(0, 0, 0), boresight_rad=(0, 0, 0))))
+    v1 = {
+        "calibrated (truth, no POS APs)": (sim.block, dict(pos_mode="calibrated",
+                                                           pos_calibration=truth_calibration(sim))),
+        "calibrated (truth) + self-cal": (corrected, dict(lever_arm_m=lever,
+                                                          boresight_rad=tuple(sim.truth.boresight_rad))),
+        "uncalibrated + self-cal": (sim.block, dict(lever_arm_m=lever)),
+        "uncal, lever arm unknown": (sim.block, dict(estimate_lever_arm=True)),
+        "uncal, IMU per block": (sim.block, dict(lever_arm_m=lever, imu_shift="block", imu_drift="block")),
+        "uncal, IMU block, no drift/boresight": (sim.block, dict(lever_arm_m=lever, imu_shift="block",
+                                                                  imu_drift="none", gnss_drift="none",
+                                                                  estimate_boresight=False)),
+    }
+    t1 = table2(sim, "Test 1 (1:2500, flat)", v1)
+    cal, unc = t1[("corners4", "calibrated (truth, no POS APs)")], t1[("corners4", "uncalibrated + self-cal")]
+    same = t1[("corners4", "calibrated (truth) + self-cal")]
+    print(f"  4 corner GCPs, uncalibrated / calibrated with the same model: XY {unc['check_rmse_xy_m'] / same['check_rmse_xy_m']:.2f}, "
+          f"Z {unc['check_rmse_z_m'] / same['check_rmse_z_m']:.2f}; uncalibrated / truth-calibrated without POS "
+          f"APs: XY {unc['check_rmse_xy_m'] / cal['check_rmse_xy_m']:.2f}, Z {unc['check_rmse_z_m'] / cal['check_rmse_z_m']:.2f}")
+    sim2 = simulate_block(TEST2)
+    p2 = sim2.params
+    pri = dict(gnss_shift_sigma_m=p2.gnss_shift_sigma_m, gnss_drift_sigma_m_s=p2.gnss_drift_sigma_m_s,
+               imu_shift_sigma_rad=p2.imu_shift_sigma_deg * DEG, imu_drift_sigma_rad_s=p2.imu_drift_sigma_deg_s * DEG)
+    lever2 = tuple(sim2.truth.lever_arm_m)
+    v2 = {
+        "calibrated (truth, no POS APs)": (sim2.block, dict(pos_mode="calibrated",
+                                                            pos_calibration=truth_calibration(sim2))),
+        "uncalibrated, weighted POS APs": (sim2.block, dict(lever_arm_m=lever2, **pri)),
+        "uncalibrated, free POS APs": (sim2.block, dict(lever_arm_m=lever2)),
+    }
+    t2 = table2(sim2, "Test 2 (1:32,000, 723 m relief)", v2)
+    for plan in ("corners4", "centre1", "none"):
+        c, w = t2[(plan, "calibrated (truth, no POS APs)")], t2[(plan, "uncalibrated, weighted POS APs")]
+        print(f"  {plan}: height RMSE weighted / calibrated {w['check_rmse_z_m'] / c['check_rmse_z_m']:.2f} "
+              f"({w['check_rmse_z_m']:.3f} vs {c['check_rmse_z_m']:.3f} m)")
+
 
 
 def main() -> None:
@@ -286,42 +344,7 @@ def _main() -> None:
           f"without covariances {w_nc:.3f} s = {w_nc / cw:.2f} x pycolmap")
 
     # 3. seed Table 2 on the Test 1 and Test 2 layouts
-    corrected = replace(sim.block, pos=apply_pos_calibration(sim.block.pos, replace(
-        truth_calibration(sim), lever_arm_m=(0, 0, 0), boresight_rad=(0, 0, 0))))
-    v1 = {
-        "calibrated (truth, no POS APs)": (sim.block, dict(pos_mode="calibrated",
-                                                           pos_calibration=truth_calibration(sim))),
-        "calibrated (truth) + self-cal": (corrected, dict(lever_arm_m=lever, estimate_boresight=False,
-                                                          boresight_rad=tuple(sim.truth.boresight_rad))),
-        "uncalibrated + self-cal": (sim.block, dict(lever_arm_m=lever)),
-        "uncal, lever arm unknown": (sim.block, dict(estimate_lever_arm=True)),
-        "uncal, IMU per block": (sim.block, dict(lever_arm_m=lever, imu_shift="block", imu_drift="block")),
-        "uncal, IMU block, no drift/boresight": (sim.block, dict(lever_arm_m=lever, imu_shift="block",
-                                                                  imu_drift="none", gnss_drift="none",
-                                                                  estimate_boresight=False)),
-    }
-    t1 = table2(sim, "Test 1 (1:2500, flat)", v1)
-    cal, unc = t1[("corners4", "calibrated (truth, no POS APs)")], t1[("corners4", "uncalibrated + self-cal")]
-    same = t1[("corners4", "calibrated (truth) + self-cal")]
-    print(f"  4 corner GCPs, uncalibrated / calibrated with the same model: XY {unc['check_rmse_xy_m'] / same['check_rmse_xy_m']:.2f}, "
-          f"Z {unc['check_rmse_z_m'] / same['check_rmse_z_m']:.2f}; uncalibrated / truth-calibrated without POS "
-          f"APs: XY {unc['check_rmse_xy_m'] / cal['check_rmse_xy_m']:.2f}, Z {unc['check_rmse_z_m'] / cal['check_rmse_z_m']:.2f}")
-    sim2 = simulate_block(TEST2)
-    p2 = sim2.params
-    pri = dict(gnss_shift_sigma_m=p2.gnss_shift_sigma_m, gnss_drift_sigma_m_s=p2.gnss_drift_sigma_m_s,
-               imu_shift_sigma_rad=p2.imu_shift_sigma_deg * DEG, imu_drift_sigma_rad_s=p2.imu_drift_sigma_deg_s * DEG)
-    lever2 = tuple(sim2.truth.lever_arm_m)
-    v2 = {
-        "calibrated (truth, no POS APs)": (sim2.block, dict(pos_mode="calibrated",
-                                                            pos_calibration=truth_calibration(sim2))),
-        "uncalibrated, weighted POS APs": (sim2.block, dict(lever_arm_m=lever2, **pri)),
-        "uncalibrated, free POS APs": (sim2.block, dict(lever_arm_m=lever2)),
-    }
-    t2 = table2(sim2, "Test 2 (1:32,000, 723 m relief)", v2)
-    for plan in ("corners4", "centre1", "none"):
-        c, w = t2[(plan, "calibrated (truth, no POS APs)")], t2[(plan, "uncalibrated, weighted POS APs")]
-        print(f"  {plan}: height RMSE weighted / calibrated {w['check_rmse_z_m'] / c['check_rmse_z_m']:.2f} "
-              f"({w['check_rmse_z_m']:.3f} vs {c['check_rmse_z_m']:.3f} m)")
+    seed_table2(sim)
 
     # 4. scaling to ~2,000 images and ~100,000 points
     t0 = time.perf_counter()

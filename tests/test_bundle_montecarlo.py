@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from adjustment.bundle import AdjustmentOptions, adjust
 from adjustment.jacobians import wrap_angle
@@ -37,6 +38,7 @@ def test_orientation_intervals_cover_the_truth_95_percent():
 ONE_GCP = BlockParams(n_strips=4, images_per_strip=8, n_check=30)
 
 
+@pytest.mark.slow
 def test_one_gcp_self_calibration_check_point_intervals_cover_the_truth():
     """1 centre GCP, uncalibrated POS with free per-strip shift + drift and the boresight, data snooping and
     variance components at their defaults: every seed converges, and the 95 % intervals of the check points

@@ -8,11 +8,14 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import pytest
+
 from sample_data.block import TEST1, simulate_block
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_control_plans_reproduce_the_seed_pattern(tmp_path):
     from conftest import write_calibration, write_project
 

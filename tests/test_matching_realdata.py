@@ -161,6 +161,7 @@ def _rms3(delta_m: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(delta_m**2, axis=1))))
 
 
+@pytest.mark.slow
 def test_sxb_tie_points_cover_every_image_with_multi_ray_points(sxb_tie_points):
     s = sxb_tie_points
     tie = s["tie"]
@@ -282,6 +283,7 @@ def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return dst - (scale * src @ R.T + (md - scale * R @ ms))
 
 
+@pytest.mark.slow
 def test_toledo_drone_frames_form_one_connected_block(tmp_path):
     folder = shared_data("odm-toledo-dji")
     files = sorted((folder / "images").glob("DJI_*.JPG"))

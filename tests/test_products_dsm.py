@@ -53,6 +53,7 @@ def _tie_sigma_z(work: Path) -> float:
     return float(np.sqrt(np.mean(s ** 2)))
 
 
+@pytest.mark.slow
 def test_dense_dsm_within_twice_the_tie_point_height_sigma(sample_project):
     """The dense DSM of the sample (its project: surface = "dense") against the simulated terrain.
 

@@ -235,6 +235,7 @@ def _blunder_run(params: BlockParams) -> dict:
 MULTI_RAY = replace(TEST1, side_overlap=0.6, min_tie_rays=3)
 
 
+@pytest.mark.slow
 def test_blunders_in_every_group_are_found_on_a_multi_ray_block():
     """The issue's criterion on a block whose geometry lets a w-test see the blunders: pooled over three seeds,
     >= 95 % of the injected image blunders are flagged (and in every run <= 1 % of the good observations, the

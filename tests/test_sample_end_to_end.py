@@ -93,6 +93,7 @@ def test_sample_runs_then_reuses_everything(sample_project):
     assert adj["check_rmse_z_m"] < 1.3 * adj["check_expected_z_m"]
 
 
+@pytest.mark.slow
 def test_sample_matching_at_the_measured_resolution(sample_project, tmp_path):
     """[matching] lsm_resolution = "measured" on the sample (a copy of the project): each scan's effective pixel
     is measured (the renders are blurred to ~1.9 px), the LSM sizes are scaled by the block's median, and the
