@@ -17,6 +17,8 @@ from adjustment.rotation import AngleConvention, rotation_from_angles
 
 from .normalized import load_normalized
 
+WEAK_SHOWN = 10  # weak combinations listed in the report (all are in summary.json)
+
 
 def _rows(path: Path) -> list[dict]:
     if not path.is_file():
@@ -272,10 +274,27 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
                                 [[n, p["value"], p["sigma"],
                                   abs(p["value"]) / p["sigma"] if p["sigma"] > 0 else None, p["status"]]
                                  for n, p in prm.items()]))
-        for d in adj.get("diagnosis", []):
+        diag = adj.get("diagnosis", [])
+        modes = [d for d in diag if d.get("kind") in ("not estimable", "weak")]
+        for d in diag:
+            if d in modes:
+                continue
             parts.append(f'<p class="warn">{html.escape(", ".join(d.get("parameters", [])))}: '
                          f'{html.escape(d.get("reason", d.get("message", "")))} &rarr; '
                          f'{html.escape(d.get("action", ""))}</p>')
+        if modes:
+            # every not-estimable combination, and the weakest weak ones (many are routine per-strip remainders)
+            null = [d for d in modes if d["kind"] == "not estimable"]
+            weak = sorted((d for d in modes if d["kind"] == "weak"), key=lambda d: -(d.get("sigma_ratio") or 0))
+            shown = null + weak[:WEAK_SHOWN]
+            parts.append("<h3>Constrained combinations (estimability, docs/adjustment.md)</h3>")
+            parts.append(_table(["kind", "combination", "sigma / nominal", "effect on the block", "reason",
+                                 "action", "remedy"],
+                                [[d["kind"], d.get("combination", ""), d.get("sigma_ratio"), d.get("effect", ""),
+                                  d.get("reason", ""), d.get("action", ""), d.get("remedy", "")] for d in shown]))
+            if len(weak) > WEAK_SHOWN:
+                parts.append(f"<p>and {len(weak) - WEAK_SHOWN} more weak combinations with smaller sigma ratios "
+                             f"(all in summary.json, \"diagnosis\").</p>")
         q = adj.get("quality") or {}
         if q.get("variance_components"):
             parts.append("<h3>Variance components</h3>")

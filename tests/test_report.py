@@ -36,6 +36,8 @@ def test_report_renders_offline_with_every_plot(sim_project, tmp_path):
     assert n_img >= 3  # coverage chart and the two residual sketches at least
     for section in ("Block overview", "Bundle block adjustment", "Table 2", "Stages"):
         assert section in text
+    # the uncalibrated POS leaves the common IMU kappa shift to the boresight: the report says what was done
+    assert "Constrained combinations" in text and "IMU kappa shift" in text and "not estimable" in text
     exe = _chromium()
     profile = tmp_path / "profile"
     dom = subprocess.run([exe, *FLAGS, f"--user-data-dir={profile}", "--virtual-time-budget=5000", "--dump-dom",
