@@ -122,3 +122,38 @@ def test_test2_weighted_pos_parameters_keep_the_height_near_the_calibrated_case(
     for k in ("x", "y", "z"):
         assert 0.5 <= fs[f"check_rmse_{k}_m"] / fs[f"check_expected_{k}_m"] <= 2.0, k
     assert fs["check_rmse_z_m"] < 2.0 * out["corners4"][0]["check_rmse_z_m"]
+
+
+@pytest.mark.slow
+def test_test1_self_calibration_holds_with_2_1_and_0_gcps():
+    """Test 1, uncalibrated POS, free per-strip shift + drift, lever arm known, data snooping and VCE at their
+    defaults: 2 diagonal and 1 centre GCP stay within 1.6 x the 4-GCP check RMSE per axis, every run predicts
+    its practical accuracy (0.5-2 x the theoretical); without GCPs sigma0 equals the calibrated run's within
+    2 %, no good GNSS fix is rejected beyond the alpha rate, the height is within 2 x the 4-GCP figure and the
+    planimetry, shifted by the undetermined common GNSS shift, is reported with that shift removed."""
+    from adjustment.quality import adjust_with_quality
+
+    sim = simulate_block(TEST1)
+    lever = tuple(sim.truth.lever_arm_m)
+    runs = {plan: adjust_with_quality(sim.block, AdjustmentOptions(control_plan=plan, lever_arm_m=lever))
+            for plan in ("corners4", "diagonal2", "centre1", "none")}
+    s = {k: r.summary() for k, r in runs.items()}
+    for plan in ("diagonal2", "centre1"):
+        for k in ("x", "y", "z"):
+            assert s[plan][f"check_rmse_{k}_m"] <= 1.6 * s["corners4"][f"check_rmse_{k}_m"], (plan, k)
+    for plan in ("corners4", "diagonal2", "centre1"):
+        for k in ("x", "y", "z"):
+            assert 0.5 <= s[plan][f"check_rmse_{k}_m"] / s[plan][f"check_expected_{k}_m"] <= 2.0, (plan, k)
+    cal = adjust_with_quality(sim.block, AdjustmentOptions(control_plan="none", pos_mode="calibrated",
+                                                           pos_calibration=truth_calibration(sim))).summary()
+    none = s["none"]
+    assert abs(none["sigma0_um"] / cal["sigma0_um"] - 1) < 0.02
+    gnss = runs["none"].quality.groups["gnss"]
+    n_gnss = int(np.sum(np.isfinite(runs["none"].v_gnss_m)))
+    assert int(np.sum(gnss.status == "rejected")) <= max(2, 3 * 0.001 * n_gnss)
+    assert none["check_rmse_z_m"] <= 2.0 * s["corners4"]["check_rmse_z_m"]
+    dr = none["check_datum_removed"]
+    assert dr is not None and {m["combination"] for m in dr["modes"]} >= {"common GNSS X shift",
+                                                                        "common GNSS Y shift"}
+    for k in ("x", "y", "z"):
+        assert 0.5 <= dr[f"check_rmse_{k}_m"] / none[f"check_expected_{k}_m"] <= 2.0, k
