@@ -934,18 +934,19 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading
     """
     L = P.layout
     red = reduce(ne)
-    try:
-        full = Factor(red.S)
-    except RankDefectError:
-        full = None
-    # G from the factor of S_ee (regular unless the EO have a datum defect, which raises), never from the
-    # inverse of S: a nearly singular S passes a pivot test with rounding noise, and its inverse turns exact
-    # rank defects into spurious weak directions
-    G, fac = global_schur(red.S, P.n_img, None)
-    if full is not None and full.min_pivot <= 1e-10:
-        full = None
+    S = sp.csc_matrix(red.S)
+    G, fac = global_schur(S, P.n_img)  # fac: of S_ee (a datum defect of the orientations raises)
+
+    def reusable():
+        """The factor of the whole reduced system for the first iteration (only when nothing is fixed)."""
+        try:
+            full = Factor(S)
+        except RankDefectError:
+            return None
+        return full if full.min_pivot > 1e-10 else None
+
     if L.n_free == 0:
-        return [], Estimability(), red, full
+        return [], Estimability(), red, reusable()
     free_idx = np.flatnonzero(L.free)
     pos = L.free_position()  # columns of red.S's globals (before anything below is fixed)
     diag_before = np.diag(red.S[6 * P.n_img:, 6 * P.n_img:].toarray())
@@ -972,9 +973,7 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading
     if given is not None and _still_regular(G, L, free_idx, nominal, given, options):
         out += [m.entry() for m in given.modes]
         return out, given, red, None
-    See = sp.csc_matrix(red.S)[: 6 * P.n_img, : 6 * P.n_img]
-    Seg = sp.csc_matrix(red.S)[: 6 * P.n_img, 6 * P.n_img:]
-    fe = {}
+    Seg = S[: 6 * P.n_img, 6 * P.n_img:]
     # parameters with an a-priori sigma of their own are held by it (G includes it): they are eliminated, and
     # the analysis runs on the others, so that no second prior is laid over a stated one
     own = np.isfinite(L.prior_sigma[free_idx])
@@ -987,16 +986,14 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading
 
     def centre_response(dg: np.ndarray) -> np.ndarray:
         """Projection-centre response (n_img, 3) to a change dg of the analysed free globals."""
-        if "f" not in fe:  # global_schur's factor is that of S_ee
-            fe["f"] = fac if fac.n == See.shape[0] else Factor(See, "exterior-orientation normal matrix")
         full_dg = np.zeros(Seg.shape[1])
         full_dg[pos[free_idx[ana]]] = dg
         full_dg[pos[free_idx[own]]] = lift @ dg
-        de = -fe["f"].solve(Seg @ full_dg)
+        de = -fac.solve(Seg @ full_dg)
         return de.reshape(P.n_img, 6)[:, :3]
 
     if not ana.any():
-        return out, Estimability(), red, full
+        return out, Estimability(), red, None if lost.any() else reusable()
     est = analyse(G_ana, L, free_idx[ana], nominal[ana], _group_headings(P, heading), ctx, centre_response)
     nulls = est.fixed_modes()
     if nulls and options.on_rank_defect == OnRankDefect.RAISE:
@@ -1004,7 +1001,7 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading
         raise RankDefectError(f"not estimable: {m.label} ({describe(m.parameters)}): {m.reason}; remedy: "
                               f"{m.remedy}")
     out += [m.entry() for m in est.modes]
-    return out, est, red, full if not len(est.constraints) else None
+    return out, est, red, reusable() if not len(est.constraints) and not lost.any() else None
 
 
 def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2, sigma_mm,

@@ -49,23 +49,13 @@ def _runs(nums: list[str]) -> str:
     return ", ".join(out)
 
 
-def global_schur(S: sp.csc_matrix, n_img: int, full: Factor | None = None) -> tuple[np.ndarray, Factor]:
-    """Normal matrix of the globals with EO and points eliminated: G = S_gg - S_ge S_ee^-1 S_eg.
-
-    When the factor of the whole S is given and regular, G = (S^-1)_gg^-1 from n_g solves; otherwise (S
-    singular: a rank defect) G comes from a factorisation of S_ee alone.
+def global_schur(S: sp.csc_matrix, n_img: int) -> tuple[np.ndarray, Factor]:
+    """Normal matrix of the globals with EO and points eliminated, G = S_gg - S_ge S_ee^-1 S_eg, and the factor
+    of S_ee. Always from S_ee, never from the inverse of S: a nearly singular S passes a pivot test with
+    rounding noise, and its inverse turns exact rank defects into spurious weak directions.
     """
     n_e = 6 * n_img
     S = sp.csc_matrix(S)
-    n_g = S.shape[0] - n_e
-    if full is not None and full.min_pivot > 1e-10:
-        if n_g == 0:
-            return np.zeros((0, 0)), full
-        E = np.zeros((S.shape[0], n_g))
-        E[n_e + np.arange(n_g), np.arange(n_g)] = 1.0
-        Qgg = full.solve(E)[n_e:]
-        G = np.linalg.inv(0.5 * (Qgg + Qgg.T))
-        return 0.5 * (G + G.T), full
     See = S[:n_e, :n_e]
     fe = Factor(See, "exterior-orientation normal matrix")
     if fe.min_pivot < 1e-12:
