@@ -25,7 +25,10 @@ def point_covariances(ne: Normals, red: Reduced, fac: Factor, chk: tuple[np.ndar
     if chk is not None:
         pts, cne = chk
         Pinv_c = np.linalg.inv(cne.Npp)
-        PgY_c = Pinv_c @ cne.Npg if cols.size else np.zeros((pts.size, 3, 0))
+        Npg_c = cne.Npg
+        if Npg_c.shape[2] < cols.size:  # the links of geodetic points come last; check points have none
+            Npg_c = np.concatenate([Npg_c, np.zeros((pts.size, 3, cols.size - Npg_c.shape[2]))], axis=2)
+        PgY_c = Pinv_c @ Npg_c if cols.size else np.zeros((pts.size, 3, 0))
         sets.append((cne.obs_img, cne.obs_pt, cne.Nep, Pinv_c, PgY_c, pts.size))
     terms = []
     keys = []

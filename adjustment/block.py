@@ -64,4 +64,9 @@ class Block:
     approx_centers_m: np.ndarray | None = None  # (n_images, 3)
     approx_angles_rad: np.ndarray | None = None  # (n_images, 3) (phi, omega, kappa)
     approx_points_m: np.ndarray | None = None  # (n_points, 3)
+    # ground measurements between object points (adjustment.geodetic.GeodeticObservations)
+    geodetic: object | None = None
+    # the local frame of the coordinates (adjustment.frames.LocalFrame): the earth curvature of the geodetic
+    # observations; None: Z is the height and the Z axis the vertical everywhere
+    frame: object | None = None
     meta: dict = field(default_factory=dict)

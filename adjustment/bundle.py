@@ -21,6 +21,7 @@ from .accuracy import check_statistics, point_covariances, theoretical_accuracy
 from .additional import ap_set
 from .block import Block
 from .diagnosis import describe, global_schur
+from .geodetic import check_geodetic, geodetic_model
 from .estimability import REMEDY, Constraints, Context, Estimability, analyse, remove_datum
 from .errors import AdjustmentInputError, ConvergenceError, RankDefectError
 from .intersection import intersect_points, resect_vertical
@@ -31,6 +32,12 @@ from .posmodel import Grouping, PosGroups, apply_pos_calibration, eo_from_pos, p
 from .rotation import AngleConvention, angles_from_rotation, rotation_derivatives, rotation_from_angles
 from .solver import Factor, ImageBlocks, RowBlocks, assemble, back_substitute, reduce
 from .threads import blas_threads
+
+# a point of a geodetic observation is linked to its copy among the globals by the pseudo-observation
+# X - X_copy = 0 with this sigma (m): far below any survey or photogrammetric sigma (its variance adds 1e-8 m^2
+# to the point's), far enough above 0 for the elimination of the point to keep 11 significant digits
+LINK_SIGMA_M = 1e-4
+LINK_STATUS = "point link"  # layout status of the copies (left out of the parameter tables)
 
 __all__ = ["AdjustmentOptions", "AdjustmentResult", "Reweighting", "adjust", "adjust_internal", "select_control"]
 
@@ -82,6 +89,10 @@ class AdjustmentResult:
     # adjusted - given value of every minimal constraint and weak-direction prior (estimability.constraints),
     # in sigma units: v^T P v = sum of the squares of every group's weighted residuals and these
     v_constraint_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # geodetic observations (block.geodetic rows): adjusted - observed (m, NaN when not used) and their role:
+    # used / check point / undetermined point / fixed control / rejected (by the quality control)
+    v_geodetic_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    geodetic_status: list[str] = field(default_factory=list)
 
     @property
     def redundancy(self) -> int:
@@ -127,6 +138,7 @@ class AdjustmentResult:
             "n_unknowns": int(self.n_unknowns),
             "redundancy": int(self.redundancy),
             "n_check": int(chk["n"]),
+            "n_geodetic": int(sum(s == "used" for s in self.geodetic_status)),
         }
         for k in ("x", "y", "xy", "z"):
             out[f"check_rmse_{k}_m"] = chk[f"rmse_{k}_m"]
@@ -140,6 +152,8 @@ class AdjustmentResult:
             out[f"check_expected_{k}_m"] = exp[k]
         pos = {}
         for i, n in enumerate(self.global_names):
+            if self.global_status[i] == LINK_STATUS:
+                continue  # the coordinates of the points of geodetic observations: in the points
             pos[n] = {"value": float(self.global_values[i]), "sigma": float(self.global_sigmas[i]),
                       "status": self.global_status[i]}
         out["parameters"] = pos
@@ -268,6 +282,21 @@ class _Problem:
     gcp_rows: np.ndarray  # their rows of block.ground
     prior_factor: np.ndarray  # (n_globals,) multiplier of every prior's weight (0: the prior is left out)
     constraints: Constraints = field(default_factory=Constraints)  # minimal constraints, weak-direction priors
+    # geodetic observations used (adjustment.geodetic): their block rows, kinds, end points (link index into
+    # link_*, -1 for a fixed point, whose coordinates are in geo_*_xyz), values and weights (m^-2)
+    geo_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    geo_kind: np.ndarray = field(default_factory=lambda: np.zeros(0, object))
+    geo_a: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    geo_b: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    geo_a_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    geo_b_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    geo_obs: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    geo_w: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # the unknown points of geodetic observations are linked to copies among the globals (layout indices
+    # link_idx, (n_link, 3)), which the geodetic observations see: the points stay eliminated one by one
+    link_unknown: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    link_idx: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), int))
+    frame: object | None = None
 
 
 @dataclass
@@ -355,6 +384,30 @@ def _linearize(P: _Problem, s: _State):
         rows.append(RowBlocks(im, P.imu_w, l, M.eo, jglob))
         out["imu"] = l
         out["imu_blocks"] = rows[-1]
+    if P.geo_rows.size:
+        m = P.geo_rows.size
+
+        def ends(link, xyz):
+            X_ = np.where(link[:, None] >= 0, s.g[P.link_idx[np.maximum(link, 0)]], xyz) if P.link_idx.size \
+                else xyz
+            cols_ = np.where(link[:, None] >= 0, fpos[P.link_idx[np.maximum(link, 0)]], -1) if P.link_idx.size \
+                else -np.ones((m, 3), int)
+            return X_, cols_
+
+        XA, ca = ends(P.geo_a, P.geo_a_xyz)
+        XB, cb = ends(P.geo_b, P.geo_b_xyz)
+        pred, ja, jb = geodetic_model(P.geo_kind, XA, XB, P.frame)
+        l = (P.geo_obs - pred)[:, None]
+        jglob = np.zeros((m, 1, n_gf))
+        _place(jglob, ca, ja[:, None, :])
+        _place(jglob, cb, jb[:, None, :])
+        rows.append(RowBlocks(np.zeros(m, int), P.geo_w[:, None], l, np.zeros((m, 1, 6)), jglob))
+        out["geodetic"] = l
+        out["geodetic_blocks"] = rows[-1]
+    link = None
+    if P.link_unknown.size:
+        # observation 0 = X - X_copy: l = X_copy - X
+        link = (P.link_unknown, fpos[P.link_idx], 1.0 / LINK_SIGMA_M**2, s.g[P.link_idx] - s.X[P.link_unknown])
     # coordinates that do not control (planimetry of height points, ...) are NaN: residual 0 at weight 0
     gcp_l = np.where(np.isfinite(P.gcp_xyz), P.gcp_xyz - s.X[P.gcp_unknown], 0.0) if P.gcp_unknown.size \
         else np.zeros((0, 3))
@@ -366,10 +419,56 @@ def _linearize(P: _Problem, s: _State):
     cons_l = cv - Cc @ s.g[L.free]
     cons_w = 1.0 / cs**2
     ne = assemble(P.n_img, len(P.unknown_points), n_gf, image, rows, P.gcp_unknown, P.gcp_w, gcp_l,
-                  fpos[prior], prior_w, prior_l, Cc, cons_w, cons_l)
+                  fpos[prior], prior_w, prior_l, Cc, cons_w, cons_l, link)
     out.update(image_blocks=image, prior_index=prior, prior_cols=fpos[prior], prior_w=prior_w, prior=prior_l,
                constraint_coef=Cc, constraint_w=cons_w, constraint=cons_l)
     return ne, out, J
+
+
+def _geodetic_setup(block: Block, status: np.ndarray, unk_pos: np.ndarray, ground_xyz: np.ndarray,
+                    X0: np.ndarray, layout: GlobalLayout, factors) -> tuple[dict, list[str]]:
+    """The geodetic observations that enter (both points in the adjustment, not both fixed) and the global
+    copies of their unknown points (appended to ``layout``); the role of every block.geodetic row."""
+    geo = block.geodetic
+    if geo is None or len(geo) == 0:
+        return {}, []
+    n = len(geo)
+    try:
+        check_geodetic(geo, len(block.point_ids))
+    except ValueError as e:
+        raise AdjustmentInputError(str(e)) from None
+    f = _factors(factors, (n,))
+    a, b = np.asarray(geo.point_a, int), np.asarray(geo.point_b, int)
+    st = np.full(n, "used", dtype=object)
+    for end in (a, b):
+        st[(st == "used") & (status[end] == "check")] = "check point"
+        st[(st == "used") & (status[end] == "undetermined")] = "undetermined point"
+    st[(st == "used") & (status[a] == "fixed") & (status[b] == "fixed")] = "fixed control"
+    rows = np.flatnonzero(st == "used")
+    st[rows[f[rows] == 0]] = "rejected"
+    ua, ub = unk_pos[a[rows]], unk_pos[b[rows]]
+    linked = np.unique(np.r_[ua[ua >= 0], ub[ub >= 0]])
+    link_of = -np.ones(unk_pos.max() + 1 if unk_pos.size else 0, int)
+    link_of[linked] = np.arange(linked.size)
+    unknown_points = np.flatnonzero(unk_pos >= 0)
+    link_idx = np.zeros((linked.size, 3), int)
+    for j, u in enumerate(linked):
+        p = unknown_points[u]
+        pid = block.point_ids[p]
+        idx = np.concatenate([layout._add([f"geodetic_point_{c}_m[{pid}]"], "geodetic_point", pid, X0[p, i], None,
+                                          True) for i, c in enumerate("xyz")])
+        for i in idx:
+            layout.status[i] = LINK_STATUS
+        link_idx[j] = idx
+    fixed_xyz = lambda end, u: np.where((u < 0)[:, None], ground_xyz[end[rows]], np.nan)  # noqa: E731
+    sig = np.asarray(geo.sigma_m, float)[rows]
+    out = dict(geo_rows=rows, geo_kind=np.asarray(geo.kind, dtype=object)[rows],
+               geo_a=np.where(ua >= 0, link_of[np.maximum(ua, 0)], -1) if rows.size else np.zeros(0, int),
+               geo_b=np.where(ub >= 0, link_of[np.maximum(ub, 0)], -1) if rows.size else np.zeros(0, int),
+               geo_a_xyz=fixed_xyz(a, ua), geo_b_xyz=fixed_xyz(b, ub),
+               geo_obs=np.asarray(geo.value_m, float)[rows], geo_w=f[rows] / sig**2,
+               link_unknown=linked.astype(int), link_idx=link_idx)
+    return out, [str(x) for x in st]
 
 
 def _place(jglob: np.ndarray, cols: np.ndarray, blocks: np.ndarray) -> None:
@@ -385,7 +484,8 @@ def _count_observations(P: _Problem) -> int:
     L = P.layout
     prior = L.free & np.isfinite(L.prior_sigma)
     return int(2 * np.sum(P.obs_w > 0) + np.sum(P.gnss_w > 0) + np.sum(P.imu_w > 0) + np.sum(P.gcp_w > 0)
-               + np.sum(P.prior_factor[prior] > 0) + len(P.constraints.free_rows(L.free)[0]))
+               + np.sum(P.prior_factor[prior] > 0) + len(P.constraints.free_rows(L.free)[0])
+               + np.sum(P.geo_w > 0) + 3 * P.link_unknown.size)
 
 
 def _apply_step(P: _Problem, s: _State, dr: np.ndarray, dp: np.ndarray) -> _State:
@@ -421,6 +521,7 @@ class Reweighting:
     gnss: np.ndarray | None = None  # (m, 3)
     imu: np.ndarray | None = None  # (m, 3)
     gcp: np.ndarray | None = None  # (k, 3)
+    geodetic: np.ndarray | None = None  # (n_geodetic,) block.geodetic rows
     prior: dict = field(default_factory=dict)  # global name -> factor
     start: AdjustmentResult | None = None  # approximate values from a previous adjustment of the same block
     fixed: dict = field(default_factory=dict)  # global name -> status ("insignificant", "correlated")
@@ -615,6 +716,7 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
         if pi.size and not np.all(sig[pi] > 0):
             raise AdjustmentInputError(f"the {kind.upper()} sigmas must be positive; set "
                                        f"AdjustmentOptions.{kind}_sigma_* or fix the POS table")
+    geo, geo_status = _geodetic_setup(block, status, unk_pos, ground_xyz, X0, layout, rw.geodetic)
     # headings of the exposures (IMU attitudes where there are some) for the named combinations
     R_head = R0.copy()
     if im_rows.size:
@@ -648,7 +750,7 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
         imu_w=f_imu[im_rows] / sa[im_rows] ** 2,
         groups=groups, gcp_unknown=unk_pos[gcp_sel], gcp_xyz=ctrl_xyz[gcp_sel],
         gcp_w=f_gcp[gk] / sig_g[gk] ** 2 if gk.size else np.zeros((0, 3)), gcp_rows=gk,
-        prior_factor=prior_factor)
+        prior_factor=prior_factor, frame=block.frame, **geo)
     state = _State(C0.copy(), A0.copy(), X0[unknown].copy(), layout.value.copy())
     t_setup = time.perf_counter()
 
@@ -660,7 +762,8 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
     n_xy = int(np.sum(ctl[:, 0] & ctl[:, 1]))
     n_z = int(np.sum(ctl[:, 2]))
     h_axis = 0.5 * float(np.angle(np.mean(np.exp(2j * (0.5 * np.pi - heading)))))  # azimuth of the flight axis
-    ctx = Context(n_control_xy=n_xy, n_control_z=n_z, n_geodetic=0, centers_m=C0, flight_heading_rad=h_axis,
+    ctx = Context(n_control_xy=n_xy, n_control_z=n_z, n_geodetic=int(np.sum(P.geo_w > 0)), centers_m=C0,
+                  flight_heading_rad=h_axis,
                   weak_mode=str(options.weak_parameters), null_sigma_ratio=options.null_sigma_ratio,
                   weak_sigma_ratio=options.weak_sigma_ratio)
     found, est, red0, fac0 = _diagnose(P, ne, options, ctx, heading, rw.estimability)
@@ -706,6 +809,11 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
     result.timing_s = {"setup": t_setup - t_start, "iterations": t_solve - t_setup,
                        "covariance": t_end - t_solve, "total": t_end - t_start}
     result.estimability = est
+    if geo_status:
+        v = np.full(len(geo_status), np.nan)
+        if "geodetic" in res:
+            v[P.geo_rows] = -res["geodetic"][:, 0]
+        result.v_geodetic_m, result.geodetic_status = v, geo_status
     return result, Internals(P, ne, res, plan, red, fac, status, ctrl_mask, est)
 
 
@@ -892,6 +1000,8 @@ def nominal_magnitudes(layout: GlobalLayout, idx: np.ndarray, options: Adjustmen
         sig = layout.prior_sigma[i]
         if np.isfinite(sig):
             out[k] = sig
+        elif layout.kinds[i] == "geodetic_point":
+            out[k] = 1.0  # (eliminated before the analysis)
         elif layout.kinds[i] == "lever_arm" and options.nominal_lever_arm_m is None:
             given = any(v != 0 for v in options.lever_arm_m)
             out[k] = NOMINAL_LEVER_ARM_M if given else NOMINAL_UNKNOWN_LEVER_ARM_M
@@ -976,7 +1086,8 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading
     Seg = S[: 6 * P.n_img, 6 * P.n_img:]
     # parameters with an a-priori sigma of their own are held by it (G includes it): they are eliminated, and
     # the analysis runs on the others, so that no second prior is laid over a stated one
-    own = np.isfinite(L.prior_sigma[free_idx])
+    # (so are the copies of the points of geodetic observations: they are points, not parameters)
+    own = np.isfinite(L.prior_sigma[free_idx]) | (np.asarray(L.kinds, dtype=object)[free_idx] == "geodetic_point")
     ana = ~own
     if own.any() and ana.any():
         lift = -np.linalg.solve(G[np.ix_(own, own)], G[np.ix_(own, ana)])  # the held ones follow the others

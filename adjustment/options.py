@@ -77,8 +77,8 @@ class DanishMode(StrEnum):
     OFF = "off"
 
 
-QC_GROUPS = ("image", "gnss", "imu", "gcp")  # observation groups that are snooped
-VCE_GROUPS = ("image", "gnss", "imu", "gcp", "ap", "pos_prior")  # groups that can get a variance component
+QC_GROUPS = ("image", "gnss", "imu", "gcp", "geodetic")  # observation groups that are snooped
+VCE_GROUPS = ("image", "gnss", "imu", "gcp", "geodetic", "ap", "pos_prior")  # groups that can get a variance component
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -142,7 +142,8 @@ class AdjustmentOptions:
     snooping_alpha: float = 0.001  # significance level of each (two-sided) w-test: critical |w| = 3.29
     snooping_mode: SnoopingMode = SnoopingMode.LOCAL  # "worst": one rejection per re-adjustment; "local": the
     #   worst of each neighbourhood (observations sharing no image or point cannot mask each other)
-    snooping_groups: tuple[str, ...] = QC_GROUPS  # any of image, gnss, imu, gcp (fiducials: inner_orientation)
+    # any of image, gnss, imu, gcp, geodetic (fiducials: inner_orientation)
+    snooping_groups: tuple[str, ...] = QC_GROUPS
     snooping_max_correlation: float = 0.95  # two rays of one point whose w-tests correlate above this cannot be
     #   told apart (e.g. the x of a 3-ray point in one strip): the worst is rejected together with the other
     max_rejection_rounds: int = 60  # re-adjustments of the snooping at most (then the report says so)
@@ -154,7 +155,8 @@ class AdjustmentOptions:
     danish_groups: tuple[str, ...] = ("image", "gnss")  # reweighted groups (seed: image points, GNSS stations);
     #   GCPs and IMU are left to the snooping: few and datum-defining, reweighting them all at once is unsafe
     vce: bool = True  # variance component estimation (Foerstner, iterated): the estimated sigmas become weights
-    vce_groups: tuple[str, ...] = QC_GROUPS  # any of image, gnss, imu, gcp, ap (AP/interior priors), pos_prior
+    # any of image, gnss, imu, gcp, geodetic, ap (AP/interior priors), pos_prior
+    vce_groups: tuple[str, ...] = QC_GROUPS
     vce_per_strip: bool = False  # one component per strip for the image points, GNSS and IMU
     vce_image_by_sigma: bool = False  # one image component per a-priori sigma class (e.g. manual vs automatic)
     vce_image_control: bool = True  # the image rays of control points (measured by hand) form one component of

@@ -74,7 +74,8 @@ AP_KINDS = ("ap", "interior")
 DANISH_STABLE = 0.05  # the reweighting has settled when at most a fraction DANISH_SETTLED of the weight
 DANISH_SETTLED = 0.001  # factors changes by more than DANISH_STABLE in an iteration
 DANISH_REJECT = 0.01  # the reweighting rejects what ends below this weight factor (|w_D| > 2.36 danish_c)
-GLOBAL_KEY = {"gnss": "gnss", "imu": "imu", "gcp": "control"}  # far-reaching groups: one rejection per round
+# far-reaching groups: one rejection per round
+GLOBAL_KEY = {"gnss": "gnss", "imu": "imu", "gcp": "control", "geodetic": "geodetic"}
 DEG = 180.0 / np.pi
 
 
@@ -100,6 +101,8 @@ class Influence:
     pair_h: np.ndarray  # (n_pairs, 2, 2) a_a^T Q_xx a_b (the residual cofactor is its negative)
     blocks: dict = field(default_factory=dict)  # group -> (n, c, c) a_i^T Q_xx a_i blocks (both coordinates)
     constraint_h: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) c^T Q_gg c of the constraints
+    geodetic_h: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))  # (n_geo, 1) problem rows
+    geodetic_effect: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))  # on the larger of its points
 
 
 def _sym(M: np.ndarray) -> np.ndarray:
@@ -152,21 +155,23 @@ def compute_influence(internals: Internals, method: str = "banded", chunk: int =
     Qpp = Pinv - Sp @ Pinv
     Qpp = 0.5 * (Qpp + Qpp.transpose(0, 2, 1))
 
-    # image observations
+    # image observations (their global columns: the first ka of pg_cols; the links of geodetic points follow)
     ib = lin["image_blocks"]
     Ae, Ap, Ag, kk = ib.j_eo, ib.j_point, ib.j_glob, ib.image
     AeT, ApT, AgT = Ae.transpose(0, 2, 1), Ap.transpose(0, 2, 1), Ag.transpose(0, 2, 1)
+    ka = Ag.shape[2]
+    Qeg_a, Qgg_aa = Qeg_c[:, :, :ka], Qgg_cc[:ka, :ka]
     H = Ae @ Qdiag[kk] @ AeT
-    if k:
-        H += _sym(Ae @ Qeg_c[kk] @ AgT) + Ag @ Qgg_cc @ AgT
+    if ka:
+        H += _sym(Ae @ Qeg_a[kk] @ AgT) + Ag @ Qgg_aa @ AgT
     has = ib.point >= 0
     hr = np.flatnonzero(has)
     j = ib.point[has]
     Aph = Ap[hr]
     H[hr] += Aph @ Qpp[j] @ ApT[hr] + _sym(Aph @ Qpe @ AeT[hr])
     E = Qpp[j] @ ApT[hr] + Qpe @ AeT[hr]  # (n_o, 3, 2) effect on the own point of a unit p v
-    if k:
-        QpgA = Qpg_c[j] @ AgT[hr]
+    if ka:
+        QpgA = Qpg_c[j][:, :, :ka] @ AgT[hr]
         H[hr] += _sym(Aph @ QpgA)
         E = E + QpgA
     image_h = np.einsum("nii->ni", H)
@@ -182,10 +187,10 @@ def compute_influence(internals: Internals, method: str = "banded", chunk: int =
         ra, rb_ = hr[a], hr[b_]
         x = Ap[ra] @ Qpp[ne.obs_pt[a]] @ ApT[rb_] + Ap[ra] @ Qpe[b_] @ AeT[rb_] \
             + (Ap[rb_] @ Qpe[a] @ AeT[ra]).transpose(0, 2, 1) + Ae[ra] @ Qee_u[inv[o]] @ AeT[rb_]
-        if k:
-            Qj = Qpg_c[ne.obs_pt[a]]
-            x += Ag[ra] @ Qgg_cc @ AgT[rb_] + Ae[ra] @ Qeg_c[kk[ra]] @ AgT[rb_] \
-                + (Ae[rb_] @ Qeg_c[kk[rb_]] @ AgT[ra]).transpose(0, 2, 1) + Ap[ra] @ Qj @ AgT[rb_] \
+        if ka:
+            Qj = Qpg_c[ne.obs_pt[a]][:, :, :ka]
+            x += Ag[ra] @ Qgg_aa @ AgT[rb_] + Ae[ra] @ Qeg_a[kk[ra]] @ AgT[rb_] \
+                + (Ae[rb_] @ Qeg_a[kk[rb_]] @ AgT[ra]).transpose(0, 2, 1) + Ap[ra] @ Qj @ AgT[rb_] \
                 + (Ap[rb_] @ Qj @ AgT[ra]).transpose(0, 2, 1)
         X[s] = x
     ra_all, rb_all = hr[pa[off]], hr[pb[off]]
@@ -242,10 +247,26 @@ def compute_influence(internals: Internals, method: str = "banded", chunk: int =
     prior_h = np.diag(Qgg)[pc] if pc.size else np.zeros(0)
     Cc = lin.get("constraint_coef", np.zeros((0, n_g)))
     constraint_h = np.einsum("kg,gh,kh->k", Cc, Qgg, Cc) if len(Cc) else np.zeros(0)
+    # geodetic observations: functions of the copies of their points among the globals
+    geo_h, geo_eff = np.zeros((0, 1)), np.zeros((0, 1))
+    rb = lin.get("geodetic_blocks")
+    if rb is not None:
+        Ag_ = rb.j_glob[:, 0, :]
+        QA = Ag_ @ Qgg
+        geo_h = np.einsum("mg,mg->m", QA, Ag_)[:, None]
+        geo_eff = np.zeros((Ag_.shape[0], 1))
+        Pb = I.problem
+        fpos = Pb.layout.free_position()
+        for end in (Pb.geo_a, Pb.geo_b):  # the larger effect on its two points
+            ok = np.flatnonzero(end >= 0)
+            if ok.size:
+                e = np.linalg.norm(np.take_along_axis(QA[ok], fpos[Pb.link_idx[end[ok]]], axis=1), axis=1)
+                geo_eff[ok, 0] = np.maximum(geo_eff[ok, 0], e)
     return Influence(image_h, image_effect, gnss_h, gnss_eff, imu_h, imu_eff, gcp_h, gcp_eff, prior_h, Qgg,
                      ra_all[order], rb_all[order], X[order],
-                     {"image": H, "gnss": gnss_H, "imu": imu_H, "gcp": Qpp[gj] if gj.size else np.zeros((0, 3, 3))},
-                     constraint_h)
+                     {"image": H, "gnss": gnss_H, "imu": imu_H, "gcp": Qpp[gj] if gj.size else np.zeros((0, 3, 3)),
+                      "geodetic": geo_h[:, :, None]},
+                     constraint_h, geo_h, geo_eff)
 
 
 # ------------------------------------------------------------------------------------------ groups
@@ -254,7 +275,7 @@ class GroupQuality:
     """Quality figures of one observation group: one row per block-table row, one column per coordinate.
     Values in the report unit ``unit`` (um for image points, m, deg for the IMU, the parameter's unit)."""
 
-    name: str  # image, gnss, imu, gcp, prior
+    name: str  # image, gnss, imu, gcp, geodetic, prior
     unit: str
     components: tuple[str, ...]
     labels: list[str]  # "point @ image", image id, point id or parameter name
@@ -501,7 +522,8 @@ class _QC:
                  if fac["prior"][i] != 1.0}
         return Reweighting(image=fac["image"], gnss=np.repeat(fac["gnss"][:, None], 3, 1),
                            imu=np.repeat(fac["imu"][:, None], 3, 1), gcp=np.repeat(fac["gcp"][:, None], 3, 1),
-                           prior=prior, start=start, fixed=dict(self.fixed), estimability=self.estimability)
+                           geodetic=fac["geodetic"] if g["geodetic"].n else None, prior=prior, start=start,
+                           fixed=dict(self.fixed), estimability=self.estimability)
 
     def adjust(self, final: bool = False, influence: bool = True):
         """Re-adjust from the last solution with the current factors; computes the statistics (with the
@@ -584,6 +606,10 @@ class _QC:
 
         lin = I.lin
         pos_img = np.asarray(b.pos.image_index, int) if b.pos is not None else np.zeros(0, int)
+        geo = b.geodetic
+        n_geo = len(geo) if geo is not None else 0
+        geo_labels = [geo.label(i, b.point_ids) for i in range(n_geo)]
+        geo_point = np.asarray(geo.point_a, int) if n_geo else np.zeros(0, int)  # its neighbourhood: the station
         self.rows = {
             "image": _Rows("image", ("x", "y"), "um", 1e3,
                            [f"{b.point_ids[p]} @ {b.image_ids[i]}" for p, i in zip(op, oi)], op, oi,
@@ -597,6 +623,9 @@ class _QC:
             "gcp": _Rows("gcp", ("x", "y", "z"), "m", 1.0, [b.point_ids[p] for p in gi], gi, -np.ones(gi.size, int),
                          base(gi.size, 3, P.gcp_rows, P.gcp_w), -np.ones(gi.size, int), np.ones(gi.size, bool),
                          np.ones(gi.size)),
+            "geodetic": _Rows("geodetic", ("value",), "m", 1.0, geo_labels, geo_point, -np.ones(n_geo, int),
+                              base(n_geo, 1, P.geo_rows, P.geo_w), -np.ones(n_geo, int), np.ones(n_geo, bool),
+                              np.ones(n_geo)),
             "prior": _Rows("prior", ("value",), "parameter unit", 1.0, list(L.names), -np.ones(len(L), int),
                            -np.ones(len(L), int), base(len(L), 1, lin["prior_index"], lin["prior_w"]),
                            -np.ones(len(L), int), np.ones(len(L), bool), np.ones(len(L))),
@@ -646,6 +675,9 @@ class _QC:
         R = self.rows["gcp"]
         if "gcp" in o.vce_groups and R.n:
             assign(R, np.where(np.any(R.base > 0, axis=1), "gcp", "").astype(object))
+        R = self.rows["geodetic"]
+        if "geodetic" in o.vce_groups and R.n:
+            assign(R, np.where(R.base[:, 0] > 0, "geodetic", "").astype(object))
         R = self.rows["prior"]
         if R.n:
             kinds = np.array(self.global_kinds, dtype=object)
@@ -676,6 +708,8 @@ class _QC:
             "imu": (P.imu_rows, -lin["imu"] if "imu" in lin else np.zeros((0, 3)), P.imu_w, infl.imu_h,
                     infl.imu_effect),
             "gcp": (P.gcp_rows, -lin["gcp"], P.gcp_w, infl.gcp_h, infl.gcp_effect),
+            "geodetic": (P.geo_rows, -lin["geodetic"] if "geodetic" in lin else np.zeros((0, 1)), P.geo_w[:, None],
+                         infl.geodetic_h, infl.geodetic_effect),
             "prior": (np.asarray(lin["prior_index"], int), -lin["prior"][:, None], lin["prior_w"][:, None],
                       infl.prior_h[:, None], np.zeros((infl.prior_h.size, 1))),
         }
@@ -708,7 +742,8 @@ class _QC:
         """Only the residuals of the last adjustment into the statistics (rows must not have changed)."""
         P, lin = self.internals.problem, self.internals.lin
         for name, rows, v in (("image", P.obs_rows, -lin["image"]), ("gnss", P.gnss_rows, -lin.get("gnss", 0)),
-                              ("imu", P.imu_rows, -lin.get("imu", 0)), ("gcp", P.gcp_rows, -lin["gcp"])):
+                              ("imu", P.imu_rows, -lin.get("imu", 0)), ("gcp", P.gcp_rows, -lin["gcp"]),
+                              ("geodetic", P.geo_rows, -lin.get("geodetic", 0))):
             st = self.stats[name]
             inp = np.zeros(st.in_problem.size, bool)
             inp[rows] = True
@@ -1090,6 +1125,10 @@ class _QC:
                 role = ps[R.point]
                 status[(role == "check") & (status == "not used")] = "check point"
                 status[(role == "fixed") & (status == "not used")] = "fixed control"
+            if name == "geodetic" and R.n:
+                role = np.asarray(self.result.geodetic_status, dtype=object)
+                off = (status == "not used") & ~np.isin(role, ["used", "rejected"])
+                status[off] = role[off]
             for i in np.flatnonzero(lost):
                 dropped_now.append({"group": name, "row": int(i), "observation": R.labels[i],
                                     "point": b.point_ids[R.point[i]] if R.point[i] >= 0 else "",

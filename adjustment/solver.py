@@ -99,11 +99,14 @@ def assemble(n_img: int, n_pt: int, n_g: int, image: ImageBlocks, rows: list[Row
              gcp_point: np.ndarray, gcp_weight: np.ndarray, gcp_l: np.ndarray,
              prior_cols: np.ndarray, prior_weight: np.ndarray, prior_l: np.ndarray,
              constraint_coef: np.ndarray | None = None, constraint_weight: np.ndarray | None = None,
-             constraint_l: np.ndarray | None = None) -> Normals:
+             constraint_l: np.ndarray | None = None, link: tuple | None = None) -> Normals:
     """Accumulate the normal equations from all observation groups (vectorised, no loop per observation).
 
     ``constraint_*``: pseudo-observations c^T dg = l of the free globals (rows of ``constraint_coef``,
     (k, n_g)) with weights (k,): the minimal constraints and weak-direction priors of adjustment.estimability.
+    ``link``: (points (n_l,), columns (n_l, 3), weight, l (n_l, 3)): pseudo-observations 0 = X_point - g_cols
+    that tie unknown points to copies among the globals (the points of geodetic observations); their columns
+    are appended to the point-global coupling (``Npg``, ``pg_cols``) after the image-related globals.
     """
     w = image.weight
     Je, Jp, Jg = image.j_eo, image.j_point, image.j_glob
@@ -164,6 +167,19 @@ def assemble(n_img: int, n_pt: int, n_g: int, image: ImageBlocks, rows: list[Row
         Ngg += Cw.T @ constraint_coef
         bg += Cw.T @ constraint_l
         cost += float(np.sum(constraint_weight * constraint_l**2))
+    if link is not None and len(link[0]):
+        lp, lc, lw, ll = np.asarray(link[0], int), np.asarray(link[1], int), float(link[2]), link[3]
+        n_l = lp.size
+        idx = np.arange(3)
+        Npp[lp[:, None], idx, idx] += lw
+        bp[lp] += lw * ll
+        Ngg[lc.ravel(), lc.ravel()] += lw
+        bg[lc.ravel()] -= lw * ll.ravel()
+        cost += float(lw * np.sum(ll**2))
+        wide = np.zeros((n_pt, 3, k + 3 * n_l))
+        wide[:, :, :k] = Npg
+        wide[lp[:, None], idx[None, :], k + 3 * np.arange(n_l)[:, None] + idx[None, :]] = -lw
+        Npg, cols = wide, np.r_[cols, lc.ravel()].astype(int)
     return Normals(n_img, n_pt, n_g, Nee, be, Npp, bp, obs_img, obs_pt, Nep, Neg, Ngg, bg, Npg, cols, cost)
 
 

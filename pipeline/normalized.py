@@ -73,6 +73,11 @@ def write_normalized(ctx, data: dict, conf) -> dict:
         ctx.write_csv("gcps.csv", ["id", "x_m", "y_m", "z_m", "sigma_x_m", "sigma_y_m", "sigma_z_m", "role"],
                       [[pid, *map(float, xyz_out[i]), *map(float, sig_out[i]),
                         "check" if gcps.is_check[i] else "control"] for i, pid in enumerate(gcps.ids)])
+    if data.get("geodetic") is not None:
+        t = data["geodetic"]
+        ctx.write_csv("geodetic.csv", ["kind", "from", "to", "value_m", "sigma_m"],
+                      [[k, pa, pb, float(v), float(sg)]
+                       for k, pa, pb, v, sg in zip(t.kinds, t.from_ids, t.to_ids, t.value_m, t.sigma_m)])
     if data["film_points"] is not None:
         t = data["film_points"]
         ctx.write_csv("film_points.csv", ["point", "image", "x_mm", "y_mm", "sigma_mm"],
@@ -97,6 +102,7 @@ def write_normalized(ctx, data: dict, conf) -> dict:
         "geoid": conversion.geoid.description,
         "n_control": 0 if gcps is None else int((~gcps.is_check).sum()),
         "n_check": 0 if gcps is None else int(gcps.is_check.sum()),
+        "n_geodetic": 0 if data.get("geodetic") is None else len(data["geodetic"].kinds),
         "n_film_observations": 0 if data["film_points"] is None else len(data["film_points"].point_ids),
         "n_image_observations_px": 0 if data["image_points"] is None else len(data["image_points"].point_ids),
         "frame": frame,
@@ -125,6 +131,7 @@ class Normalized:
     film_points: list[dict] | None
     image_points_px: list[dict] | None
     fiducials_manual: list[dict] | None
+    geodetic: list[dict] | None = None
 
 
 def camera_from_json(d: dict) -> Camera:
@@ -147,7 +154,8 @@ def load_normalized(folder: Path) -> Normalized:
     return Normalized(folder=folder, frame=json.loads((folder / "frame.json").read_text()),
                       camera=camera_from_json(cam), camera_info=cam, images=_read_csv(folder / "images.csv"),
                       pos=opt("pos.csv"), gcps=opt("gcps.csv"), film_points=opt("film_points.csv"),
-                      image_points_px=opt("image_points_px.csv"), fiducials_manual=opt("fiducials_manual.csv"))
+                      image_points_px=opt("image_points_px.csv"), fiducials_manual=opt("fiducials_manual.csv"),
+                      geodetic=opt("geodetic.csv"))
 
 
 def load_geoid(norm: Normalized):
@@ -196,5 +204,23 @@ def block_from_film_points(norm: Normalized, extra_observations: list[dict] | No
             angles_rad=f(["phi_rad", "omega_rad", "kappa_rad"]),
             sigma_xyz_m=f(["sigma_x_m", "sigma_y_m", "sigma_z_m"]),
             sigma_angles_rad=f(["sigma_phi_rad", "sigma_omega_rad", "sigma_kappa_rad"]), convention=conv)
+    geodetic = None
+    if norm.geodetic:
+        from adjustment.geodetic import GeodeticObservations
+
+        # a point named in geodetic.csv but never measured stays out of the point list: its rows are skipped
+        # (the adjustment reports the rows it used in the adjustment summary)
+        use = [r for r in norm.geodetic if r["from"] in pt_index and r["to"] in pt_index]
+        geodetic = GeodeticObservations(
+            kind=np.array([r["kind"] for r in use], dtype=object),
+            point_a=np.array([pt_index[r["from"]] for r in use], int),
+            point_b=np.array([pt_index[r["to"]] for r in use], int),
+            value_m=np.array([float(r["value_m"]) for r in use], float),
+            sigma_m=np.array([float(r["sigma_m"]) for r in use], float))
+    frame = None
+    if norm.frame.get("kind") == "topocentric":
+        from adjustment.frames import LocalFrame
+
+        frame = LocalFrame.from_dict(norm.frame["local_frame"])
     return Block(camera=norm.camera, image_ids=image_ids, point_ids=point_ids, observations=obs, ground=ground,
-                 pos=pos, convention=conv, meta={"frame": norm.frame})
+                 pos=pos, convention=conv, geodetic=geodetic, frame=frame, meta={"frame": norm.frame})

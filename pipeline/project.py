@@ -40,17 +40,18 @@ class Inputs:
     film_points: Path | None
     fiducials: Path | None
     geoid: Path | None
+    geodetic: Path | None = None
 
     def files(self) -> dict[str, Path]:
         """Every named input file (scans as scan:<name>)."""
         out = {k: getattr(self, k) for k in ("camera", "pos", "gcps", "image_points", "film_points",
-                                              "fiducials", "geoid")}
+                                              "fiducials", "geoid", "geodetic")}
         out = {k: v for k, v in out.items() if v is not None}
         out.update({f"scan:{p.name}": p for p in self.scans})
         return out
 
 
-INPUT_KEYS = ("camera", "scans", "pos", "gcps", "image_points", "film_points", "fiducials", "geoid")
+INPUT_KEYS = ("camera", "scans", "pos", "gcps", "image_points", "film_points", "fiducials", "geoid", "geodetic")
 
 
 @dataclass
@@ -169,7 +170,7 @@ def load_project(path: str | Path, stage_configs: dict[str, type]) -> Project:
         raise ConfigError("[inputs] give scans (a folder or list) or film_points (measurements in film mm)",
                           path, line_of_key(text, "inputs", None))
     opt = {k: (_path(base, inp[k], k, path, text) if k in inp else None)
-           for k in ("pos", "gcps", "image_points", "film_points", "fiducials", "geoid")}
+           for k in ("pos", "gcps", "image_points", "film_points", "fiducials", "geoid", "geodetic")}
     inputs = Inputs(camera=_path(base, inp["camera"], "camera", path, text),
                     scans=_scan_list(base, inp["scans"], path, text) if "scans" in inp else (), **opt)
     executor = parse_config(ExecutorConf, d.get("executor"), path, "executor", text)

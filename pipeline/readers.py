@@ -520,6 +520,43 @@ def read_gcps(path: Path) -> GcpTable:
                     is_check=np.array([r == "check" for r in roles]), surveyed=surveyed)
 
 
+GEODETIC_KINDS = ("slope_distance", "horizontal_distance", "height_difference")
+
+
+@dataclass
+class GeodeticTable:
+    """Ground measurements between points as read (geodetic.csv)."""
+
+    path: Path
+    lines: list[int]
+    kinds: list[str]
+    from_ids: list[str]
+    to_ids: list[str]
+    value_m: np.ndarray  # (n,) m (height difference: h_to - h_from)
+    sigma_m: np.ndarray  # (n,) m
+
+
+def read_geodetic(path: Path) -> GeodeticTable:
+    """Read geodetic observations between object points: kind (slope_distance | horizontal_distance |
+    height_difference), from, to (point ids), value_m, sigma_m."""
+    t = read_table(path, ["kind", "from", "to", "value_m", "sigma_m"])
+    kinds, a, b = t.text("kind"), t.text("from"), t.text("to")
+    value, sigma = t.numbers("value_m"), t.numbers("sigma_m")
+    for i in range(len(t)):
+        if kinds[i] not in GEODETIC_KINDS:
+            raise InputError(f"kind must be one of {', '.join(GEODETIC_KINDS)}, got {kinds[i]!r}", t.path,
+                             t.line_of(i))
+        if not a[i] or not b[i] or a[i] == b[i]:
+            raise InputError(f"from and to must name two different points, got {a[i]!r} and {b[i]!r}", t.path,
+                             t.line_of(i))
+        if not (np.isfinite(sigma[i]) and sigma[i] > 0):
+            raise InputError(f"sigma_m must be a positive number of metres, got {sigma[i]!r}", t.path, t.line_of(i))
+        if kinds[i] != "height_difference" and not value[i] > 0:
+            raise InputError(f"a {kinds[i]} must be positive (m), got {value[i]!r}", t.path, t.line_of(i))
+    return GeodeticTable(path=t.path, lines=t.lines, kinds=kinds, from_ids=a, to_ids=b, value_m=value,
+                         sigma_m=sigma)
+
+
 @dataclass
 class MeasurementTable:
     """Image measurements as read: in scan pixels (col, row) or film mm (x, y)."""

@@ -173,7 +173,8 @@ def test_no_ground_control_fixes_the_common_gnss_shift_and_says_why(sim_test1):
     for c in "xyz":
         v, _, _ = _values(res, f"gnss_shift_{c}_m")
         assert abs(v.mean()) < 1e-6
-    with pytest.raises(RankDefectError, match=r"not estimable: common GNSS X shift.*add ground control"):
+    # (the three shifts are equally undetermined: which the error names first is the eigen-solver's choice)
+    with pytest.raises(RankDefectError, match=r"not estimable: common GNSS [XYZ] shift.*add ground control"):
         adjust(sim.block, AdjustmentOptions(on_rank_defect="raise", **opts))
     # without any POS and without control there is no datum at all
     with pytest.raises(RankDefectError, match="datum defect"):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adjustment.bundle import AdjustmentResult
+from adjustment.bundle import LINK_STATUS, AdjustmentResult
 from adjustment.errors import AdjustmentError as MathAdjustmentError
 from adjustment.options import AdjustmentOptions, PosMode
 from adjustment.posmodel import PosCalibration
@@ -147,7 +147,8 @@ def write_result(ctx: StageContext, r: AdjustmentResult, norm, block) -> None:
                    for i, p in enumerate(r.check_ids)])
     ctx.write_csv("parameters.csv", ["parameter", "value", "sigma", "status"],
                   [[n, float(v), float(s), st] for n, v, s, st in zip(r.global_names, r.global_values,
-                                                                       r.global_sigmas, r.global_status)])
+                                                                       r.global_sigmas, r.global_status)
+                   if st != LINK_STATUS])  # (the copies of the geodetic points are in points.csv)
     o = block.observations
     ctx.write_csv("residuals.csv", ["point", "image", "vx_um", "vy_um", "sigma_um"],
                   [[block.point_ids[o.point_index[k]], block.image_ids[o.image_index[k]],
@@ -156,6 +157,12 @@ def write_result(ctx: StageContext, r: AdjustmentResult, norm, block) -> None:
         ctx.write_csv("pos_residuals.csv", ["image", "vx_m", "vy_m", "vz_m", "vphi_deg", "vomega_deg", "vkappa_deg"],
                       [[block.image_ids[block.pos.image_index[k]], *map(float, r.v_gnss_m[k]),
                         *map(float, np.degrees(r.v_imu_rad[k]))] for k in range(len(block.pos.image_index))])
+    geo = block.geodetic
+    if geo is not None and len(geo):
+        ctx.write_csv("geodetic_residuals.csv", ["kind", "from", "to", "value_m", "sigma_m", "v_m", "status"],
+                      [[str(geo.kind[k]), block.point_ids[geo.point_a[k]], block.point_ids[geo.point_b[k]],
+                        float(geo.value_m[k]), float(geo.sigma_m[k]), float(r.v_geodetic_m[k]),
+                        r.geodetic_status[k]] for k in range(len(geo))])
     ctx.write_json("correlation.json", {"parameters": list(r.global_free_names),
                                         "correlation": np.round(r.global_correlation, 6).tolist()})
     if r.quality is not None:
@@ -191,4 +198,4 @@ def _num(v):
 
 
 STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation", "matching"), run=run, inputs=_inputs,
-              version="3", description="POS-supported self-calibrating bundle block adjustment with quality control")
+              version="4", description="POS-supported self-calibrating bundle block adjustment with quality control")

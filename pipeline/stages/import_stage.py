@@ -14,8 +14,8 @@ from ..config import config_to_dict, option
 from ..errors import InputError
 from ..normalized import write_normalized
 from ..project import Project
-from ..readers import (read_camera, read_film_points, read_gcps, read_image_points_px, read_manual_fiducials,
-                       read_pos, read_pos_eo_export)
+from ..readers import (read_camera, read_film_points, read_gcps, read_geodetic, read_image_points_px,
+                       read_manual_fiducials, read_pos, read_pos_eo_export)
 from ..runner import Stage, StageContext
 from ..localframe import convert_inputs
 from ..scans import probe_scan
@@ -115,6 +115,17 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
                 if not (-0.5 <= xy[0] <= w - 0.5 and -0.5 <= xy[1] <= h - 0.5):
                     raise InputError(f"({xy[0]:.1f}, {xy[1]:.1f}) px lies outside scan {im!r} ({w} x {h} px)",
                                      img_px.path, img_px.lines[i])
+    geodetic = read_geodetic(project.inputs.geodetic) if project.inputs.geodetic else None
+    if geodetic is not None:
+        # its points must be measured (manually) or surveyed: automatic tie points get their ids later
+        named = set(gcps.ids if gcps else []) | set(film.point_ids if film else []) | \
+            set(img_px.point_ids if img_px else [])
+        for i, (pa, pb) in enumerate(zip(geodetic.from_ids, geodetic.to_ids)):
+            for pid in (pa, pb):
+                if pid not in named:
+                    raise InputError(f"point {pid!r} is neither in the gcps nor measured in image_points / "
+                                     f"film_points; measure it in at least two images or remove the row",
+                                     geodetic.path, geodetic.lines[i])
     conversion, local = convert_inputs(project.crs, conf, pos, gcps, project.inputs.geoid)
     strips, strip_report = None, None
     if pos is not None:
@@ -131,7 +142,7 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
             strip_report = {"from": "time gaps and course changes", **strip_report}
     return {"conversion": conversion, "local": local, "strips": strips, "strip_report": strip_report,
             "camera": cam, "scans": scans, "images": images, "pos": pos, "gcps": gcps, "image_points": img_px,
-            "film_points": film, "fiducials": fids}
+            "film_points": film, "fiducials": fids, "geodetic": geodetic}
 
 
 def run(ctx: StageContext) -> dict:
