@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 SAMPLE := sample_data/sample
 SAMPLE_PROJECT := $(SAMPLE)/project.toml
 
-.PHONY: setup run test bench sample clean browser
+.PHONY: setup run test test-fast bench sample clean browser
 
 setup: $(STAMP)
 
@@ -34,6 +34,10 @@ browser:
 # one BLAS thread per process: the suite and the executor's workers share 2 cores (7x faster than oversubscribed)
 test: $(STAMP) browser
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q
+
+# the tests not marked slow (about 2 minutes on 2 cores): for the edit-test loop; `make test` runs them all
+test-fast: $(STAMP) browser
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -m "not slow"
 
 # orthority is a reference tool for the orthophoto benchmark only, in a venv of its own (it pulls opencv-python)
 bench: $(STAMP)

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import AdjustmentInputError
+
 
 @dataclass(frozen=True, kw_only=True)
 class Camera:
@@ -51,7 +53,7 @@ def radial_k_from_table(radius_mm, distortion_um) -> tuple[float, float, float]:
     r = np.asarray(radius_mm, float)
     dr = np.asarray(distortion_um, float) * 1e-3
     if r.size < 3:
-        raise ValueError(f"a radial distortion table needs at least 3 rows to fit k1..k3, got {r.size}")
+        raise AdjustmentInputError(f"a radial distortion table needs at least 3 rows to fit k1..k3, got {r.size}")
     # scale the columns so the normal equations are well conditioned
     s = max(float(np.abs(r).max()), 1.0)
     a = np.stack([(r / s) ** 3, (r / s) ** 5, (r / s) ** 7], axis=1)

@@ -1,10 +1,12 @@
-"""Errors of the adjustment maths. All are ValueError subclasses; every message names the input and the fix."""
+"""Errors of the adjustment package. `AdjustmentError` is the root of every error the package raises on purpose
+(strips, frames, inner orientation, stereo models, the bundle); all are ValueError subclasses, and every
+message names the input and the fix."""
 
 from __future__ import annotations
 
 
 class AdjustmentError(ValueError):
-    """The adjustment cannot produce a meaningful result from these inputs."""
+    """Root of the adjustment package's errors: it cannot produce a meaningful result from these inputs."""
 
 
 class AdjustmentInputError(AdjustmentError):

@@ -27,10 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyproj
 
+from .errors import AdjustmentError
 from .rotation import AngleConvention, angles_from_rotation, rotation_from_angles
 
 
-class FrameError(ValueError):
+class FrameError(AdjustmentError):
     """A position, height or attitude that cannot be converted as given."""
 
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import AdjustmentInputError
 from .frames import LocalFrame, rotation_enu_from_ecef
 
 KINDS = ("slope_distance", "horizontal_distance", "height_difference")
@@ -56,25 +57,25 @@ def check_geodetic(geo: GeodeticObservations, n_points: int) -> None:
     for name in ("point_a", "point_b", "value_m", "sigma_m"):
         a = np.asarray(getattr(geo, name))
         if a.shape != (n,):
-            raise ValueError(f"GeodeticObservations.{name} must have shape ({n},), got {a.shape}")
+            raise AdjustmentInputError(f"GeodeticObservations.{name} must have shape ({n},), got {a.shape}")
     kinds = np.asarray(geo.kind, dtype=object)
     bad = np.flatnonzero(~np.isin(kinds, KINDS))
     if bad.size:
-        raise ValueError(f"geodetic observation {bad[0]}: unknown kind {kinds[bad[0]]!r}; use one of {KINDS}")
+        raise AdjustmentInputError(f"geodetic observation {bad[0]}: unknown kind {kinds[bad[0]]!r}; use one of {KINDS}")
     a, b = np.asarray(geo.point_a, int), np.asarray(geo.point_b, int)
     bad = np.flatnonzero((a < 0) | (a >= n_points) | (b < 0) | (b >= n_points) | (a == b))
     if bad.size:
-        raise ValueError(f"geodetic observation {bad[0]}: points {a[bad[0]]}, {b[bad[0]]} must be two different "
+        raise AdjustmentInputError(f"geodetic observation {bad[0]}: points {a[bad[0]]}, {b[bad[0]]} must be two different "
                          f"points of the block")
     v, s = np.asarray(geo.value_m, float), np.asarray(geo.sigma_m, float)
     bad = np.flatnonzero(~np.isfinite(v) | ~np.isfinite(s) | (s <= 0))
     if bad.size:
-        raise ValueError(f"geodetic observation {bad[0]}: value {v[bad[0]]!r} m and sigma {s[bad[0]]!r} m must be "
+        raise AdjustmentInputError(f"geodetic observation {bad[0]}: value {v[bad[0]]!r} m and sigma {s[bad[0]]!r} m must be "
                          f"finite, the sigma positive")
     dist = np.isin(kinds, KINDS[:2])
     bad = np.flatnonzero(dist & (v <= 0))
     if bad.size:
-        raise ValueError(f"geodetic observation {bad[0]}: a distance must be positive, got {v[bad[0]]!r} m")
+        raise AdjustmentInputError(f"geodetic observation {bad[0]}: a distance must be positive, got {v[bad[0]]!r} m")
 
 
 def _up_and_height(X: np.ndarray, frame: LocalFrame | None) -> tuple[np.ndarray, np.ndarray]:

@@ -27,8 +27,10 @@ from enum import StrEnum
 import numpy as np
 from scipy import stats
 
+from .errors import AdjustmentError
 
-class InteriorOrientationError(ValueError):
+
+class InteriorOrientationError(AdjustmentError):
     """The inner orientation of an image cannot be computed from the fiducials given."""
 
 

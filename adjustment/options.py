@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from enum import StrEnum
 
 from .additional import AP_MODELS
@@ -69,12 +69,25 @@ class SnoopingMode(StrEnum):
     LOCAL = "local"  # the largest |w| of each neighbourhood: no larger failing |w| shares its image or point
 
 
+class CovarianceMethod(StrEnum):
+    """How the covariance blocks are computed."""
+
+    BANDED = "banded"  # Takahashi recursion on the sparse factor
+    DENSE = "dense"  # the whole inverse (small blocks, checks)
+    SOLVES = "solves"  # one solve per column (checks)
+
+
 class DanishMode(StrEnum):
     """Whether the iterative reweighting (Danish method) runs before the data snooping."""
 
     AUTO = "auto"  # when the first w-test fails more than danish_auto_fraction of the observations
     ON = "on"
     OFF = "off"
+
+
+def _opt(default, help: str, **meta):
+    """A field with its default and a one-line help text (unit included), shown by `filmtri options`."""
+    return field(default=default, metadata={"help": help, **meta})
 
 
 QC_GROUPS = ("image", "gnss", "imu", "gcp", "geodetic")  # observation groups that are snooped
@@ -85,98 +98,137 @@ VCE_GROUPS = ("image", "gnss", "imu", "gcp", "geodetic", "ap", "pos_prior")  # g
 class AdjustmentOptions:
     """Every choice of the adjustment; units in the names, None means "take it from the block"."""
 
-    angle_convention: AngleConvention | None = None  # EO angles; None: the block's convention
-    additional_parameters: tuple[str, ...] = ()  # any of "bauer", "ebner", "brown", "interior"
-    ap_sigma_um: float = 5.0  # a-priori sigma of every polynomial AP (virtual observation 0 +- sigma), um
-    interior_sigma_um: float = 20.0  # a-priori sigma of the f, x0, y0 corrections, um
-    image_sigma_um: float | None = None  # overrides the block's per-observation sigmas
-    control_plan: ControlPlan = ControlPlan.ALL
-    gcp_mode: GcpMode = GcpMode.WEIGHTED
-    gcp_sigma_xy_m: float | None = None  # overrides the ground points' sigmas
-    gcp_sigma_z_m: float | None = None
-    check_rays: CheckRays = CheckRays.INTERSECT
-    pos_mode: PosMode = PosMode.UNCALIBRATED
-    pos_calibration: PosCalibration | None = None  # required for pos_mode="calibrated"
-    use_gnss: bool = True
-    use_imu: bool = True
-    gnss_sigma_m: float | None = None  # overrides the POS sigmas
-    imu_sigma_rad: float | None = None
-    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # known (or approximate) antenna offset (u, v, w)
-    estimate_lever_arm: bool = False
-    lever_arm_sigma_m: float | None = None  # None: free when estimated; else weighted about lever_arm_m
-    boresight_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)  # known (or approximate) boresight
-    estimate_boresight: bool = True
-    boresight_sigma_rad: float | None = None
-    gnss_shift: Grouping = Grouping.STRIP  # seed eq. 7 a_X, a_Y, a_Z per strip / block / none
-    gnss_shift_sigma_m: float | None = None  # None: free; else a weighted virtual observation 0 +- sigma
-    gnss_drift: Grouping = Grouping.STRIP  # seed eq. 7 b_X, b_Y, b_Z
-    gnss_drift_sigma_m_s: float | None = None
-    imu_shift: Grouping = Grouping.STRIP  # seed eq. 8 a_phi, a_omega, a_kappa
-    imu_shift_sigma_rad: float | None = None
-    imu_drift: Grouping = Grouping.STRIP  # seed eq. 8 b_phi, b_omega, b_kappa
-    imu_drift_sigma_rad_s: float | None = None
-    max_iterations: int = 30
-    tolerance_sigma: float = 1e-2  # converged when every correction < this many of its conditional sigma
-    on_rank_defect: OnRankDefect = OnRankDefect.DROP  # not-estimable combinations: fixed ("drop") or an error
+    angle_convention: AngleConvention | None = _opt(None, "angle convention of the adjusted orientations: "
+                                                          "phi_omega_kappa or omega_phi_kappa; empty: the POS's "
+                                                          "(frame.json)")
+    additional_parameters: tuple[str, ...] = _opt((), "self-calibration additional parameters, any of bauer, ebner, "
+                                                      "brown, interior (f, x0, y0)")
+    ap_sigma_um: float = _opt(5.0, "a-priori sigma of every polynomial additional parameter (virtual observation 0 +- "
+                                   "sigma), film um")
+    interior_sigma_um: float = _opt(20.0, "a-priori sigma of the focal length and principal point corrections, film "
+                                          "um")
+    image_sigma_um: float | None = _opt(None, "sigma of every image coordinate (film um), overriding the "
+                                              "observations' own; empty: theirs")
+    control_plan: ControlPlan = _opt(ControlPlan.ALL, "which control candidates are GCPs (the others become check "
+                                                      "points): all, corners4, diagonal2, centre1, none, "
+                                                      "corners4_chains, xy4_chains")
+    gcp_mode: GcpMode = _opt(GcpMode.WEIGHTED, "control points as weighted observations (their sigmas) or fixed "
+                                               "(error-free): weighted or fixed")
+    gcp_sigma_xy_m: float | None = _opt(None, "planimetric sigma of every control point (m), overriding gcps.csv; "
+                                              "empty: the file's")
+    gcp_sigma_z_m: float | None = _opt(None, "height sigma of every control point (m), overriding gcps.csv; empty: "
+                                             "the file's")
+    check_rays: CheckRays = _opt(CheckRays.INTERSECT, "image rays of check points: intersect (kept out, intersected "
+                                                      "afterwards) or tie (used as tie points)")
+    pos_mode: PosMode = _opt(PosMode.UNCALIBRATED, "how the POS enters: uncalibrated (lever arm, boresight, shifts "
+                                                   "and drifts estimated), calibrated (corrected with the known "
+                                                   "calibration file) or none")
+    pos_calibration: PosCalibration | None = _opt(None, "(set from the calibration file, not in the project file)")
+    use_gnss: bool = _opt(True, "GNSS antenna positions enter as observations")
+    use_imu: bool = _opt(True, "IMU attitudes enter as observations")
+    gnss_sigma_m: float | None = _opt(None, "sigma of every GNSS coordinate (m), overriding pos.csv; empty: the "
+                                            "file's")
+    imu_sigma_rad: float | None = _opt(None, "sigma of every IMU angle (rad), overriding pos.csv; empty: the file's")
+    lever_arm_m: tuple[float, float, float] = _opt((0.0, 0.0, 0.0), "known or approximate antenna offset from the "
+                                                                    "projection centre in the camera frame (u, v, w), "
+                                                                    "m")
+    estimate_lever_arm: bool = _opt(False, "estimate the lever arm in the adjustment (seed eq. 3)")
+    lever_arm_sigma_m: float | None = _opt(None, "with estimate_lever_arm: sigma (m) of a prior about lever_arm_m; "
+                                                 "empty: free")
+    boresight_rad: tuple[float, float, float] = _opt((0.0, 0.0, 0.0), "known or approximate boresight misalignment "
+                                                                      "(phi, omega, kappa), rad")
+    estimate_boresight: bool = _opt(True, "estimate the boresight misalignment in the adjustment (seed eq. 4)")
+    boresight_sigma_rad: float | None = _opt(None, "with estimate_boresight: sigma (rad) of a prior about "
+                                                   "boresight_rad; empty: free")
+    gnss_shift: Grouping = _opt(Grouping.STRIP, "GNSS shift a_X, a_Y, a_Z (seed eq. 7): one per strip, one for the "
+                                                "block, or none")
+    gnss_shift_sigma_m: float | None = _opt(None, "sigma (m) of a prior 0 +- sigma on every GNSS shift; empty: free")
+    gnss_drift: Grouping = _opt(Grouping.STRIP, "GNSS linear drift b_X, b_Y, b_Z (seed eq. 7): strip, block or none")
+    gnss_drift_sigma_m_s: float | None = _opt(None, "sigma (m/s) of a prior 0 +- sigma on every GNSS drift; empty: "
+                                                    "free")
+    imu_shift: Grouping = _opt(Grouping.STRIP, "IMU attitude shift a_phi, a_omega, a_kappa (seed eq. 8): strip, block "
+                                               "or none")
+    imu_shift_sigma_rad: float | None = _opt(None, "sigma (rad) of a prior 0 +- sigma on every IMU shift; empty: free")
+    imu_drift: Grouping = _opt(Grouping.STRIP, "IMU attitude drift b_phi, b_omega, b_kappa (seed eq. 8): strip, block "
+                                               "or none")
+    imu_drift_sigma_rad_s: float | None = _opt(None, "sigma (rad/s) of a prior 0 +- sigma on every IMU drift; empty: "
+                                                     "free")
+    max_iterations: int = _opt(30, "Gauss-Newton iterations at most")
+    tolerance_sigma: float = _opt(1e-2, "converged when every correction is below this many of its conditional sigma")
+    on_rank_defect: OnRankDefect = _opt(OnRankDefect.DROP, "not-estimable combinations: drop (fixed and reported) or "
+                                                           "raise (stop with an error)")
     # estimability of the global parameters (adjustment/estimability.py): every free global in units of its
     # nominal magnitude (its a-priori sigma when it has one, else nominal_*), a combination is not estimable
     # when the observations determine it with a sigma above null_sigma_ratio nominal magnitudes, weak above
     # weak_sigma_ratio
-    weak_parameters: WeakParameters = WeakParameters.PRIOR
-    weak_sigma_ratio: float = 1.0
-    null_sigma_ratio: float = 1e3
-    nominal_gnss_shift_m: float = 0.5  # size a GNSS shift a_X, a_Y, a_Z typically has (seed eq. 7), m
-    nominal_gnss_drift_m_s: float = 0.001  # a GNSS drift b_X, b_Y, b_Z (6 cm per minute), m/s
-    nominal_imu_shift_rad: float = 1.75e-4  # an IMU attitude shift (0.01 deg, seed eq. 8), rad
-    nominal_imu_drift_rad_s: float = 1.75e-6  # an IMU attitude drift (0.006 deg per minute), rad/s
-    nominal_boresight_rad: float = 8.7e-3  # a boresight misalignment (0.5 deg), rad
-    # the error of the approximate lever arm, m; None: 0.1 m for a measured lever_arm_m, 3 m when none is given
-    # (0, 0, 0: an antenna offset of up to metres)
-    nominal_lever_arm_m: float | None = None
-    covariance: bool = True  # compute Qxx blocks, point and check-point accuracies
-    posterior_scaling: bool = True  # sigmas = sigma0 * sqrt(Qxx) (seed eq. 9); False: a-priori
-    covariance_method: str = "banded"  # Qxx blocks: "banded" (Takahashi), "dense" or "solves" (for checks)
-    blas_threads: int | None = 1  # OpenBLAS threads while adjusting (adjustment/threads.py); None: unchanged
+    weak_parameters: WeakParameters = _opt(WeakParameters.PRIOR, "weakly determined combinations of global "
+                                                                 "parameters: prior (held by one nominal magnitude, "
+                                                                 "honest sigmas), fix or estimate")
+    weak_sigma_ratio: float = _opt(1.0, "a combination is weak when the data determine it with a sigma above this "
+                                        "many nominal magnitudes")
+    null_sigma_ratio: float = _opt(1e3, "a combination is not estimable above this many nominal magnitudes")
+    nominal_gnss_shift_m: float = _opt(0.5, "typical size of a GNSS shift, for the estimability classes (m)")
+    nominal_gnss_drift_m_s: float = _opt(0.001, "typical size of a GNSS drift (m/s; 0.001 = 6 cm per minute)")
+    nominal_imu_shift_rad: float = _opt(1.75e-4, "typical size of an IMU attitude shift (rad; 1.75e-4 = 0.01 deg)")
+    nominal_imu_drift_rad_s: float = _opt(1.75e-6, "typical size of an IMU attitude drift (rad/s; 1.75e-6 = 0.006 deg "
+                                                   "per minute)")
+    nominal_boresight_rad: float = _opt(8.7e-3, "typical size of a boresight misalignment (rad; 8.7e-3 = 0.5 deg)")
+    nominal_lever_arm_m: float | None = _opt(None, "typical error of the approximate lever arm (m); empty: 0.1 m for "
+                                                   "a measured lever_arm_m, 3 m when none is given")
+    covariance: bool = _opt(True, "compute the covariance blocks: sigmas of orientations, points and check points")
+    posterior_scaling: bool = _opt(True, "sigmas scaled by the a-posteriori sigma0 (seed eq. 9); false: a-priori")
+    covariance_method: CovarianceMethod = _opt(CovarianceMethod.BANDED, "covariance blocks by banded (Takahashi "
+                                                                         "recursion), dense inverse or solves (for "
+                                                                         "checks)")
+    blas_threads: int | None = _opt(1, "OpenBLAS threads while adjusting; empty: unchanged (speed only: results are "
+                                       "the same)", affects_results=False)
     # quality control (adjustment/quality.py: adjust_with_quality; the pipeline's adjustment stage runs it)
-    snooping: bool = True  # Baarda data snooping (w-test) of the snooping_groups, rejecting and re-adjusting
-    snooping_alpha: float = 0.001  # significance level of each (two-sided) w-test: critical |w| = 3.29
-    snooping_mode: SnoopingMode = SnoopingMode.LOCAL  # "worst": one rejection per re-adjustment; "local": the
-    #   worst of each neighbourhood (observations sharing no image or point cannot mask each other)
-    # any of image, gnss, imu, gcp, geodetic (fiducials: inner_orientation)
-    snooping_groups: tuple[str, ...] = QC_GROUPS
-    snooping_max_correlation: float = 0.95  # two rays of one point whose w-tests correlate above this cannot be
-    #   told apart (e.g. the x of a 3-ray point in one strip): the worst is rejected together with the other
-    max_rejection_rounds: int = 60  # re-adjustments of the snooping at most (then the report says so)
-    danish: DanishMode = DanishMode.AUTO  # iterative reweighting of many blunders before the snooping
-    danish_auto_fraction: float = 0.005  # "auto" runs it when more observations than this fraction fail ...
-    danish_auto_min: int = 10  # ... and more than this many
-    danish_c: float = 3.0  # |w| up to which the weight is kept; above, weight * exp(1 - (|w| / c)^2)
-    danish_max_iterations: int = 10  # reweighting iterations at most
-    danish_groups: tuple[str, ...] = ("image", "gnss")  # reweighted groups (seed: image points, GNSS stations);
-    #   GCPs and IMU are left to the snooping: few and datum-defining, reweighting them all at once is unsafe
-    vce: bool = True  # variance component estimation (Foerstner, iterated): the estimated sigmas become weights
-    # any of image, gnss, imu, gcp, geodetic, ap (AP/interior priors), pos_prior
-    vce_groups: tuple[str, ...] = QC_GROUPS
-    vce_per_strip: bool = False  # one component per strip for the image points, GNSS and IMU
-    vce_image_by_sigma: bool = False  # one image component per a-priori sigma class (e.g. manual vs automatic)
-    vce_image_control: bool = True  # the image rays of control points (measured by hand) form one component of
-    #   their own, apart from the tie points (matched; split per strip only these): a few dozen manual rays
-    #   would else take the tie points' factor. (Check points adjusted as ties stay with the tie points: on
-    #   DBAT's SXB block their marks would inflate the component and hide the marks' blunders.)
-    vce_min_redundancy: float = 30.0  # a group with less redundancy keeps its a-priori sigma (reported)
-    vce_tolerance: float = 0.01  # converged when every estimated variance factor is within 1 +- this
-    vce_max_iterations: int = 20  # VCE iterations at most
-    reliability_power: float = 0.80  # power beta0 of the w-test for the minimal detectable blunder
-    ap_alpha: float = 0.05  # significance level of the AP t-test (|value| / sigma)
-    ap_max_correlation: float = 0.9  # |correlation| above this between estimated parameters is reported
-    drop_aps: bool = False  # fix non-significant / over-correlated APs (one per re-adjustment) and re-adjust
+    snooping: bool = _opt(True, "Baarda data snooping (w-test) of the snooping_groups, rejecting and re-adjusting")
+    snooping_alpha: float = _opt(0.001, "significance level of each two-sided w-test (0.001: critical |w| = 3.29)")
+    snooping_mode: SnoopingMode = _opt(SnoopingMode.LOCAL, "rejections per re-adjustment: worst (the largest |w| of "
+                                                           "the block) or local (the largest of each neighbourhood of "
+                                                           "images and points)")
+    snooping_groups: tuple[str, ...] = _opt(QC_GROUPS, "observation groups that are snooped, any of image, gnss, imu, "
+                                                       "gcp, geodetic")
+    snooping_max_correlation: float = _opt(0.95, "two observations whose w-tests correlate above this cannot be told "
+                                                 "apart and are rejected together")
+    max_rejection_rounds: int = _opt(60, "re-adjustments of the data snooping at most (the report says when it "
+                                         "stopped there)")
+    danish: DanishMode = _opt(DanishMode.AUTO, "iterative reweighting (Danish method) before the snooping: auto, on "
+                                               "or off")
+    danish_auto_fraction: float = _opt(0.005, "auto runs the reweighting when more observations than this fraction "
+                                              "fail the first w-test ...")
+    danish_auto_min: int = _opt(10, "... and more than this many")
+    danish_c: float = _opt(3.0, "|w| up to which an observation keeps its weight; above, weight * exp(1 - (|w| / "
+                                "c)^2)")
+    danish_max_iterations: int = _opt(10, "reweighting iterations at most")
+    danish_groups: tuple[str, ...] = _opt(("image", "gnss"), "reweighted groups, any of image, gnss (GCPs and IMU are "
+                                                             "left to the snooping)")
+    vce: bool = _opt(True, "variance component estimation (Foerstner, iterated): the estimated sigmas become the "
+                           "weights")
+    vce_groups: tuple[str, ...] = _opt(QC_GROUPS, "groups that get a variance component, any of image, gnss, imu, "
+                                                  "gcp, geodetic, ap, pos_prior")
+    vce_per_strip: bool = _opt(False, "one component per strip for the image points, GNSS and IMU")
+    vce_image_by_sigma: bool = _opt(False, "one image component per a-priori sigma class (e.g. manual and automatic "
+                                           "measurements)")
+    vce_image_control: bool = _opt(True, "the image rays of control points form a component of their own, apart from "
+                                         "the tie points")
+    vce_min_redundancy: float = _opt(30.0, "a group with less redundancy keeps its a-priori sigma (reported)")
+    vce_tolerance: float = _opt(0.01, "VCE converged when every variance factor is within 1 +- this")
+    vce_max_iterations: int = _opt(20, "VCE iterations at most")
+    reliability_power: float = _opt(0.80, "power beta0 of the w-test for the minimal detectable blunder (MDB)")
+    ap_alpha: float = _opt(0.05, "significance level of the additional parameters' t-test (|value| / sigma)")
+    ap_max_correlation: float = _opt(0.9, "|correlation| between estimated parameters above this is reported")
+    drop_aps: bool = _opt(False, "fix non-significant or over-correlated additional parameters (one per "
+                                 "re-adjustment) and re-adjust")
 
     def __post_init__(self):
         for name, enum in (("angle_convention", AngleConvention), ("control_plan", ControlPlan),
                            ("gcp_mode", GcpMode), ("check_rays", CheckRays), ("pos_mode", PosMode),
                            ("gnss_shift", Grouping), ("gnss_drift", Grouping), ("imu_shift", Grouping),
                            ("imu_drift", Grouping), ("on_rank_defect", OnRankDefect), ("weak_parameters", WeakParameters),
-                           ("snooping_mode", SnoopingMode), ("danish", DanishMode)):
+                           ("snooping_mode", SnoopingMode), ("danish", DanishMode),
+                           ("covariance_method", CovarianceMethod)):
             v = getattr(self, name)
             if v is None and name == "angle_convention":
                 continue
@@ -217,9 +269,6 @@ class AdjustmentOptions:
         if self.pos_mode == PosMode.CALIBRATED and self.pos_calibration is None:
             raise AdjustmentInputError("pos_mode='calibrated' needs pos_calibration=PosCalibration(...) with the "
                                        "known lever arm, boresight, shifts and drifts; or use 'uncalibrated'")
-        if self.covariance_method not in ("banded", "dense", "solves"):
-            raise AdjustmentInputError(f"AdjustmentOptions.covariance_method={self.covariance_method!r} is not "
-                                       f"one of ['banded', 'dense', 'solves']")
         if self.blas_threads is not None and int(self.blas_threads) < 1:
             raise AdjustmentInputError(f"AdjustmentOptions.blas_threads must be >= 1 or None, got "
                                        f"{self.blas_threads}")

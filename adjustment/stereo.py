@@ -21,10 +21,11 @@ import numpy as np
 
 from .block import Block
 from .camera import Camera, ideal_from_film
+from .errors import AdjustmentError
 from .rotation import AngleConvention, rotation_from_angles
 
 
-class StereoError(ValueError):
+class StereoError(AdjustmentError):
     """Orientations, strips or observations from which stereo models cannot be built or evaluated."""
 
 
@@ -293,6 +294,7 @@ def summarize_models(evals: list[ModelEvaluation]) -> dict:
         "control_points": _stats(np.vstack(ctl) if ctl else np.zeros((0, 3))),
         "y_parallax_rms_um": float(np.sqrt(np.mean(py**2))) if py.size else float("nan"),
         "y_parallax_max_abs_um": float(np.abs(py).max()) if py.size else float("nan"),
+        "n_y_parallax": int(py.size),
         "y_parallax_rms_um_per_model": {e.model.name: e.y_parallax_rms_um for e in evals},
     }
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import AdjustmentError
 
-class StripError(ValueError):
+
+class StripError(AdjustmentError):
     """Exposure times, positions or headings from which strips cannot be formed."""
 
 

@@ -16,17 +16,15 @@ pixel -> film transformation: a 2 x 3 or 3 x 3 matrix ``xy_film = M @ (col, row,
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from adjustment.camera import Camera
+from adjustment.imaging import ReadWindow
 
 from . import MatchingError
-
-ReadWindow = Callable[[int, int, int, int], np.ndarray]
 
 
 class FeatureError(MatchingError):

@@ -21,7 +21,7 @@ symmetric marks) are told apart by the data strip when its film rectangle is giv
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -29,15 +29,16 @@ import cv2
 import numpy as np
 
 from adjustment.camera import Camera
+from adjustment.imaging import ReadWindow
 from adjustment.interior import (MIN_FIDUCIALS, InteriorOrientation, InteriorOrientationError, TransformModel,
                                  fit_interior)
 
-WindowReader = Callable[[int, int, int, int], np.ndarray]
-"""``read_window(row0, col0, height, width) -> (height, width)`` array of one band (uint8/uint16/float), or
-``(height, width, bands)`` with 1-4 bands last (grey, grey + alpha, RGB, RGBA: read as grey)."""
+from . import MatchingError
+
+WindowReader = ReadWindow  # (adjustment/imaging.py)
 
 
-class FiducialDetectionError(ValueError):
+class FiducialDetectionError(MatchingError):
     """Fiducial marks cannot be detected on an image (bad scan, bad reader, bad mark description)."""
 
 
@@ -125,7 +126,7 @@ class Orientation:
 
     def __post_init__(self):
         if self.rotation_deg not in (0, 90, 180, 270):
-            raise ValueError(f"orientation: rotation_deg must be 0, 90, 180 or 270, got {self.rotation_deg}")
+            raise MarkDescriptionError(f"orientation: rotation_deg must be 0, 90, 180 or 270, got {self.rotation_deg}")
 
     def scan_from_film(self) -> np.ndarray:
         """2x2 matrix: scan (col, row) direction of film (x, y) directions (unit scale, no small rotation)."""

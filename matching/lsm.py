@@ -41,17 +41,15 @@ Window reading goes through ``read_window(row0, col0, height, width) -> ndarray`
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from adjustment.imaging import ReadWindow
 from adjustment.threads import blas_threads
 
 from . import MatchingError
-
-ReadWindow = Callable[[int, int, int, int], np.ndarray]
 
 _A = -0.5  # Keys' cubic convolution parameter
 

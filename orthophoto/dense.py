@@ -284,6 +284,48 @@ def dense_model(geom: EpipolarGeometry, left: OrientedImage, right: OrientedImag
                         opts.disparity_range_px)
 
 
+@dataclass(frozen=True)
+class ModelPlan:
+    """One stereo model to match densely: its normalised geometry, its two scans and the heights to search."""
+
+    name: str
+    geom: EpipolarGeometry
+    left: OrientedImage
+    right: OrientedImage
+    z_range_m: tuple[float, float]
+
+
+def plan_models(models: list[tuple[str, object, OrientedImage, OrientedImage]], xyz_m: np.ndarray,
+                max_pixels: int) -> list[ModelPlan]:
+    """The normalised geometry and the height range of every model (name, adjustment.stereo.StereoModel, left
+    and right image), from the object points xyz_m (n, 3; local frame): the heights of the points within a
+    footprint of the base's middle bound the disparities to search (all points' heights where fewer than
+    three are near); the normalised pair is centred on the middle of that range."""
+    from .epipolar import epipolar_geometry
+
+    xyz_m = np.asarray(xyz_m, float).reshape(-1, 3)
+    if len(xyz_m) == 0:
+        raise GridError("dense matching needs object points to bound the heights; none were given")
+    z_all = (float(np.min(xyz_m[:, 2])), float(np.max(xyz_m[:, 2])))
+    out = []
+    for name, model, left, right in models:
+        cam = left.camera
+        mid = 0.5 * (model.center_left_m + model.center_right_m)
+        reach = 0.6 * float(np.max(cam.format_mm)) / cam.focal_mm * (mid[2] - z_all[0])
+        near = np.hypot(xyz_m[:, 0] - mid[0], xyz_m[:, 1] - mid[1]) < reach
+        zr = (float(np.min(xyz_m[near, 2])), float(np.max(xyz_m[near, 2]))) if near.sum() >= 3 else z_all
+        geom = epipolar_geometry(model, left, right, 0.5 * (zr[0] + zr[1]), max_pixels=max_pixels)
+        out.append(ModelPlan(name, geom, left, right, zr))
+    return out
+
+
+def default_cell_m(plans: list[ModelPlan]) -> float:
+    """Twice the normalised images' ground pixel (median over the models), m: the DSM cell by default."""
+    gp = [p.geom.pixel_mm / p.geom.focal_mm * (0.5 * (p.geom.model.center_left_m[2] + p.geom.model.center_right_m[2])
+                                               - 0.5 * (p.z_range_m[0] + p.z_range_m[1])) for p in plans]
+    return 2.0 * float(np.median(gp))
+
+
 def fuse_windows(models: list[ModelHeights], grid: Grid, reference: np.ndarray | None = None,
                  min_count: int = 1, tile: int = 512) -> FusedDsm:
     """Per-cell median and count over the models' windows, tile by tile; holes filled.

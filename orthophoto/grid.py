@@ -13,8 +13,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .errors import OrthophotoError
 
-class GridError(ValueError):
+
+class GridError(OrthophotoError):
     """A grid or surface that cannot be built or sampled as asked."""
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .errors import OrthophotoError
 from .grid import Grid
 
 
@@ -49,7 +50,7 @@ def chip_offset(chip_from: np.ndarray, search_in: np.ndarray, col: float, row: f
     if r - half - search < 0 or c - half - search < 0 or r + half + search >= h or c + half + search >= w:
         return nan
     if search_in.shape[:2] != (h, w):
-        raise ValueError(f"rasters differ in shape {chip_from.shape} and {search_in.shape}; give the same grid")
+        raise OrthophotoError(f"rasters differ in shape {chip_from.shape} and {search_in.shape}; give the same grid")
     t = np.ascontiguousarray(chip_from[r - half:r + half + 1, c - half:c + half + 1], np.float32)
     s = np.ascontiguousarray(search_in[r - half - search:r + half + search + 1,
                                        c - half - search:c + half + search + 1], np.float32)

@@ -20,13 +20,13 @@ import cv2
 import numpy as np
 
 from adjustment.camera import Camera
+from adjustment.imaging import ReadWindow
 
+from .errors import OrthophotoError
 from .grid import Grid, Surface
 
-ReadWindow = Callable[[int, int, int, int], np.ndarray]
 
-
-class OrthoError(ValueError):
+class OrthoError(OrthophotoError):
     """An image, orientation or surface that cannot be orthorectified as asked."""
 
 

@@ -6,11 +6,14 @@ import argparse
 import json
 import logging
 import sys
+import traceback
 from pathlib import Path
 
+from .artifacts import read_summary
+from .artifacts.products import report_path
 from .errors import InputError, PipelineError
 from .project import load_project
-from .runner import SUMMARY, Runner
+from .runner import Runner
 from .stages import registered, stage_configs
 
 
@@ -35,19 +38,17 @@ def cmd_run(args) -> int:
     if args.json:
         out = []
         for r in records:
-            s = p.stage_dir(r["stage"]) / SUMMARY
-            out.append({**r, "summary": json.loads(s.read_text()) if s.is_file() else None})
+            out.append({**r, "summary": read_summary(p.stage_dir(r["stage"])) or None})
         print(json.dumps({"work_dir": str(p.work_dir), "stages": out}, indent=2))
         return 0
     if not args.quiet:
         print(f"\nproject {p.name}: results in {p.work_dir}")
         for r in records:
-            s = p.stage_dir(r["stage"]) / SUMMARY
-            summary = json.loads(s.read_text()) if s.is_file() else {}
+            summary = read_summary(p.stage_dir(r["stage"]))
             what = f"ran in {r['seconds']:.1f} s" if r["ran"] else "reused"
             print(f"  {r['stage']:<18} {what:<16} {_headline(r['stage'], summary)}")
             print(f"  {'':<18} {p.stage_dir(r['stage'])}")
-        report = p.stage_dir("report") / "report.html"
+        report = report_path(p.stage_dir("report"))
         if report.is_file():
             print(f"\nopen the report: {report}")
     return 0
@@ -81,7 +82,7 @@ def cmd_report(args) -> int:
     runner = _runner(args.project, args.quiet)
     runner.run(until="report")
     runner.run(only="report", force=True)
-    path = runner.project.stage_dir("report") / "report.html"
+    path = report_path(runner.project.stage_dir("report"))
     print(json.dumps({"report": str(path)}) if args.json else f"report: {path}")
     return 0
 
@@ -100,28 +101,23 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_export(args) -> int:
-    import csv
-
     import numpy as np
 
     from . import exchange
-    from .stages.adjustment_stage import AdjustmentConf, load_block
+    from .artifacts import adjusted
 
     runner = _runner(args.project, True)
     runner.run(until="adjustment")
     p = runner.project
-    conf = p.stage_conf("adjustment", AdjustmentConf)
-    upstream = {u: p.stage_dir(u) for u in runner.by_name["adjustment"].upstream}
-    norm, block, _ = load_block(p, upstream, conf)
-    with open(p.stage_dir("adjustment") / "orientations.csv", newline="") as f:
-        eo = {r["image"]: r for r in csv.DictReader(f)}
-    with open(p.stage_dir("adjustment") / "points.csv", newline="") as f:
-        pts = {r["point"]: r for r in csv.DictReader(f)}
-    centers = np.array([[float(eo[i][k]) for k in ("x_m", "y_m", "z_m")] for i in block.image_ids])
-    angles = np.radians([[float(eo[i][k]) for k in ("phi_deg", "omega_deg", "kappa_deg")] for i in block.image_ids])
-    points = np.array([[float(pts[q][k]) if q in pts else np.nan for k in ("x_m", "y_m", "z_m")]
-                       for q in block.point_ids])
-    conv = conf.angle_convention or block.convention
+    folder = p.stage_dir("adjustment")
+    block = adjusted.read_block(folder).block
+    eo = adjusted.read_orientations(folder)
+    at = {im: k for k, im in enumerate(eo.image_ids)}
+    idx = np.array([at[i] for i in block.image_ids], int)
+    centers, angles, conv = eo.centers_m[idx], eo.angles_rad[idx], eo.convention
+    pts = adjusted.read_points(folder)
+    pat = {q: k for k, q in enumerate(pts.ids)}
+    points = np.array([pts.xyz_m[pat[q]] if q in pat else np.full(3, np.nan) for q in block.point_ids]).reshape(-1, 3)
     out = Path(args.out) if args.out else p.work_dir / "exports" / args.format
     out.mkdir(parents=True, exist_ok=True)
     if args.format == "patb":
@@ -134,6 +130,23 @@ def cmd_export(args) -> int:
         print(json.dumps({k: str(v) for k, v in written.items()}))
     elif not args.quiet:
         print(f"{args.format} export of the adjusted block (local frame, film mm) in {out}")
+    return 0
+
+
+def option_tables() -> dict:
+    """Every table of the project file with its config class (or key help)."""
+    from .project import INPUT_HELP, PROJECT_HELP, ExecutorConf
+
+    return {"project": PROJECT_HELP, "inputs": INPUT_HELP, "executor": ExecutorConf, **stage_configs()}
+
+
+HIDDEN_OPTIONS = frozenset({"pos_calibration"})  # set from [adjustment] calibration, not a key of the table
+
+
+def cmd_options(args) -> int:
+    from .config import options_reference
+
+    print(options_reference(option_tables(), HIDDEN_OPTIONS, markdown=args.markdown), end="")
     return 0
 
 
@@ -163,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="filmtri", description="Aerial triangulation of scanned film photographs")
     ap.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     ap.add_argument("--json", action="store_true", help="machine-readable output")
+    ap.add_argument("--debug", action="store_true", help="print the traceback of an error (and debug logging)")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run the stages whose inputs or options changed")
     r.add_argument("project", help="path of the project.toml")
@@ -195,11 +209,18 @@ def build_parser() -> argparse.ArgumentParser:
     cm.add_argument("--out", help="camera.toml to write (default: print)")
     cm.add_argument("--format-mm", type=float, nargs=2, help="film format, e.g. 230 230")
     cm.set_defaults(func=cmd_camera)
+    op = sub.add_parser("options", help="every table and option of the project file, with default and unit")
+    op.add_argument("--markdown", action="store_true", help="as the Markdown of docs/options.md")
+    op.set_defaults(func=cmd_options)
     c = sub.add_parser("clean", help="delete a stage's outputs, or the whole work folder")
     c.add_argument("project")
     c.add_argument("stage", nargs="?", choices=names)
     c.set_defaults(func=cmd_clean)
     return ap
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -210,16 +231,22 @@ def main(argv: list[str] | None = None) -> int:
     from rasterio.errors import NotGeoreferencedWarning
 
     warnings.filterwarnings("ignore", category=NotGeoreferencedWarning)  # scans carry no georeference
-    logging.basicConfig(level=logging.WARNING if args.quiet or args.json else logging.INFO,
+    level = logging.DEBUG if args.debug else logging.WARNING if args.quiet or args.json else logging.INFO
+    logging.basicConfig(level=level,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%Y-%m-%d %H:%M:%S",
                         stream=sys.stderr)
     try:
         return args.func(args)
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     except PipelineError as e:
-        print(f"error: {e}", file=sys.stderr)
+        if args.debug:
+            traceback.print_exception(e, file=sys.stderr)
+        print(f"error: {e.where()}{_one_line(e)}", file=sys.stderr)
+        return 2 if isinstance(e, InputError) else 1
+    except Exception as e:  # a bug outside the stages: still one line, the traceback with --debug
+        if args.debug:
+            traceback.print_exception(e, file=sys.stderr)
+        print(f"error: internal error ({type(e).__name__}: {_one_line(e)}); rerun with --debug for the traceback "
+              f"and report it", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted; completed stages are kept, the running one left nothing behind", file=sys.stderr)

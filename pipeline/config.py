@@ -141,6 +141,59 @@ def config_to_dict(conf) -> dict:
     return {f.name: plain(getattr(conf, f.name)) for f in dataclasses.fields(conf)}
 
 
+def config_key_dict(conf) -> dict:
+    """The options that change results, for cache keys: config_to_dict without the fields whose metadata says
+    affects_results=False (speed only, e.g. thread counts)."""
+    out = config_to_dict(conf)
+    for f in dataclasses.fields(conf):
+        if f.metadata.get("affects_results") is False:
+            out.pop(f.name, None)
+    return out
+
+
 def describe_config(cls) -> list[tuple[str, Any, str]]:
     """(name, default, help) of every option, for `--help`-style listings and the docs."""
     return [(f.name, f.default, f.metadata.get("help", "")) for f in dataclasses.fields(cls)]
+
+
+def _shown(v) -> str:
+    if isinstance(v, enum.Enum):
+        return repr(v.value).replace("'", '"')
+    if v is None:
+        return "(empty)"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_shown(x) for x in v) + "]"
+    return repr(v)
+
+
+def options_reference(tables: dict[str, type | dict[str, str]], hidden: frozenset[str] = frozenset(),
+                      markdown: bool = True) -> str:
+    """Reference of every table of the project file: option, default, help (units in the help), as Markdown
+    (docs/options.md) or plain text.
+
+    `tables` maps a table name to its config class, or to {key: help} for tables without one."""
+    out = ["# Project options", "", "Every table and option of `project.toml` (docs/options.md is the output of "
+           "`filmtri options --markdown`). An option left out takes its default.", ""] if markdown else []
+    for name, cls in tables.items():
+        out += [f"## [{name}]", ""] if markdown else [f"[{name}]"]
+        doc = (cls.__doc__ or "").strip().split("\n")[0] if isinstance(cls, type) else ""
+        if doc and markdown:
+            out += [doc, ""]
+        if markdown:
+            out += ["| option | default | meaning |", "|---|---|---|"]
+        rows = describe_config(cls) if isinstance(cls, type) else [(k, None, h) for k, h in cls.items()]
+        for key, default, text in rows:
+            if key in hidden:
+                continue
+            dflt = _shown(default) if isinstance(cls, type) else ""
+            if markdown:
+                shown = f"`{dflt}`" if dflt else ""
+                out.append(f"| `{key}` | {shown} | {text.replace('|', '/')} |")
+            else:
+                out.append(f"  {key + (' = ' + dflt if dflt else ''):<40} {text}")
+        out.append("")
+    return "\n".join(out)

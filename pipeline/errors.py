@@ -1,4 +1,10 @@
-"""The error tree of the pipeline. Every message names the file, line or image and says how to fix it."""
+"""The error tree of the pipeline. Every message names the file, line or image and says how to fix it.
+
+The maths packages have their own roots (adjustment.errors.AdjustmentError, matching.MatchingError,
+orthophoto.OrthophotoError); the runner turns those, and any unexpected exception, into a StageError that
+names the stage (and the image or pair of the job that failed), so that the CLI prints one line: exit code 2
+for an InputError (bad input), 1 for every other failure.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +12,15 @@ from pathlib import Path
 
 
 class PipelineError(Exception):
-    """Base class of every error the pipeline raises on purpose."""
+    """Base class of every error the pipeline raises on purpose. The runner sets `stage` (the stage that
+    failed) and `item` (the image, pair or model of the failing job) where they are known."""
+
+    stage: str | None = None
+    item: str | None = None
+
+    def where(self) -> str:
+        """'stage X: image Y: ' (the parts that are known)."""
+        return "".join(f"{p}: " for p in (f"stage {self.stage}" if self.stage else None, self.item) if p)
 
 
 class InputError(PipelineError, ValueError):
@@ -27,8 +41,35 @@ class ConfigError(InputError):
 
 
 class StageError(PipelineError):
-    """A stage failed for a reason that is not bad input (a bug, or a failed computation)."""
+    """A stage failed for a reason that is not bad input (a failed computation, or a bug)."""
 
 
-class AdjustmentError(PipelineError):
-    """The adjustment cannot produce a meaningful result (rank defect, divergence)."""
+MATHS_ROOTS: tuple[type[BaseException], ...] = ()
+
+
+def maths_roots() -> tuple[type[BaseException], ...]:
+    """The root errors of the maths packages (imported on first use)."""
+    global MATHS_ROOTS
+    if not MATHS_ROOTS:
+        from adjustment.errors import AdjustmentError
+        from matching import MatchingError
+        from orthophoto.errors import OrthophotoError
+
+        MATHS_ROOTS = (AdjustmentError, MatchingError, OrthophotoError)
+    return MATHS_ROOTS
+
+
+def stage_failure(stage: str, e: Exception) -> PipelineError:
+    """The error a failed stage reports: pipeline errors keep their class (and gain the stage name), the maths
+    packages' errors become StageErrors with their message, anything else an internal StageError."""
+    item = getattr(e, "filmtri_item", None)
+    if isinstance(e, PipelineError):
+        out = e
+    elif isinstance(e, maths_roots()):
+        out = StageError(str(e))
+    else:
+        out = StageError(f"internal error ({type(e).__name__}: {e}); rerun with --debug for the traceback and "
+                         f"report it")
+    out.stage = out.stage or stage
+    out.item = out.item or item
+    return out

@@ -51,15 +51,51 @@ def make_executor(kind: str = "process", workers: int = 0, address: str = "") ->
     raise ConfigError(f"[executor] unknown kind {kind!r}")
 
 
+def describe_item(item) -> str | None:
+    """How an error names a job: 'image X', 'pair X-Y', 'model X__Y' (None when the job says nothing)."""
+    image = getattr(item, "image", None) or getattr(item, "image_id", None)
+    if isinstance(image, str):
+        return f"image {image}"
+    name = getattr(item, "name", None)
+    if isinstance(name, str):
+        return f"model {name}" if "__" in name else f"image {name}"
+    if isinstance(item, tuple):
+        names = [n for x in item if isinstance(n := getattr(x, "image", None) or getattr(x, "image_id", None)
+                                               or getattr(x, "name", None), str)]
+        if len(names) >= 2:
+            return f"pair {names[0]}-{names[1]}"
+        if names:
+            return f"image {names[0]}"
+        paths = [x for x in item if isinstance(x, str)]
+        if paths:
+            return f"scan {os.path.basename(paths[0])}"
+    if isinstance(item, str):
+        return f"scan {os.path.basename(item)}"
+    return None
+
+
 def map_with_progress(executor: cf.Executor, fn: Callable[..., Any], items: Iterable, desc: str,
                       quiet: bool = False) -> list:
-    """`fn(item)` for every item through the executor, results in input order, with a progress bar."""
+    """`fn(item)` for every item through the executor, results in input order, with a progress bar.
+
+    The first failing job stops the map (pending jobs are cancelled); its exception is raised with the job's
+    name (`describe_item`) attached as `filmtri_item`, for the runner's one-line message."""
     items = list(items)
     futures = [executor.submit(fn, item) for item in items]
     results: list = [None] * len(items)
     index = {f: i for i, f in enumerate(futures)}
     with tqdm(total=len(items), desc=desc, unit="item", disable=quiet or not items, leave=False) as bar:
         for f in cf.as_completed(futures):
-            results[index[f]] = f.result()
+            try:
+                results[index[f]] = f.result()
+            except Exception as e:
+                for other in futures:
+                    other.cancel()
+                try:
+                    if getattr(e, "filmtri_item", None) is None:
+                        e.filmtri_item = describe_item(items[index[f]])
+                except AttributeError:  # exceptions without a __dict__
+                    pass
+                raise
             bar.update(1)
     return results

@@ -9,7 +9,6 @@ needs to meet a map-scale tolerance from an editable table of specifications."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import tomllib
@@ -19,6 +18,7 @@ from pathlib import Path
 from adjustment.errors import AdjustmentError as MathAdjustmentError
 from adjustment.quality import adjust_with_quality
 
+from .artifacts import SUMMARY
 from .atomic import write_json_atomic, write_text_atomic
 from .errors import InputError
 from .runner import Runner
@@ -156,7 +156,7 @@ def control_plans(runner: Runner, tolerances_path: Path | None = None) -> dict:
     out = project.work_dir / "experiments" / "control-plans"
     tmp = out.parent / f".control-plans.partial-{os.getpid()}-{uuid.uuid4().hex[:6]}"
     tmp.mkdir(parents=True)
-    write_json_atomic(tmp / "summary.json", summary)
+    write_json_atomic(tmp / SUMMARY, summary)
     write_text_atomic(tmp / "table.txt", text)
     write_text_atomic(tmp / "tolerances.toml", DEFAULT_TOLERANCES if tolerances_path is None
                       else Path(tolerances_path).read_text())

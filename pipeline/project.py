@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import tomllib
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 from .config import line_of_key, option, parse_config
@@ -13,17 +14,25 @@ from .errors import ConfigError, InputError
 SCAN_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg")
 
 
+class ExecutorKind(StrEnum):
+    """Where per-image and per-pair jobs run."""
+
+    PROCESS = "process"
+    THREAD = "thread"
+    SERIAL = "serial"
+    DASK = "dask"
+
+
 @dataclass(frozen=True, kw_only=True)
 class ExecutorConf:
     """Where per-image and per-pair work runs (does not change results, so it is not part of any key)."""
 
-    kind: str = option("process", "process | thread | serial | dask (needs dask.distributed installed)")
+    kind: ExecutorKind = option(ExecutorKind.PROCESS, "process | thread | serial | dask (needs dask.distributed "
+                                                      "installed)")
     workers: int = option(0, "number of workers; 0 = one per CPU core")
     address: str = option("", "dask scheduler address for kind = 'dask' (empty: a local cluster)")
 
     def validate(self) -> None:
-        if self.kind not in ("process", "thread", "serial", "dask"):
-            raise ValueError(f"kind must be process, thread, serial or dask, got {self.kind!r}")
         if self.workers < 0:
             raise ValueError("workers must be >= 0")
 
@@ -52,6 +61,24 @@ class Inputs:
 
 
 INPUT_KEYS = ("camera", "scans", "pos", "gcps", "image_points", "film_points", "fiducials", "geoid", "geodetic")
+
+# the keys of [project] and [inputs] with their help (docs/formats.md describes each file)
+PROJECT_HELP = {
+    "name": "project name (default: the project file's folder name); names the default work folder",
+    "crs": "CRS of the ground coordinates (GCPs, projected POS, products), e.g. \"EPSG:32632\"",
+    "work_dir": "folder of the stage outputs, relative to the project file (default work/<name>)",
+}
+INPUT_HELP = {
+    "camera": "camera calibration file (camera.toml), required",
+    "scans": "folder of scans (.tif, .tiff, .png, .jpg) or a list of scan files",
+    "pos": "POS file: GNSS positions and IMU attitudes per exposure (pos.csv, or an EO export)",
+    "gcps": "ground control and check points (gcps.csv)",
+    "image_points": "image measurements of ground points in scan pixels (CSV)",
+    "film_points": "image measurements in film millimetres (CSV)",
+    "fiducials": "manual fiducial measurements in scan pixels (CSV); override detection per image",
+    "geoid": "geoid grid (GeoTIFF, geoid height above the ellipsoid, m)",
+    "geodetic": "geodetic observations between ground points: distances, height differences (CSV)",
+}
 
 
 @dataclass

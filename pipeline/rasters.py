@@ -101,7 +101,7 @@ def read_surface(path: str | Path, bounds_m: tuple[float, float, float, float] |
     try:
         ds = rasterio.open(path)
     except rasterio.errors.RasterioIOError as e:
-        raise RasterError(f"cannot open the DEM ({e}); check [inputs] dem in the project file", path) from None
+        raise RasterError(f"cannot open the DEM ({e}); check [orthophoto] dem in the project file", path) from None
     with ds:
         if ds.crs is None:
             raise RasterError("the DEM has no CRS; give a georeferenced GeoTIFF", path)

@@ -4,10 +4,8 @@ report/summary.json gathering every stage's figures. Plots are drawn with matplo
 from __future__ import annotations
 
 import base64
-import csv
 import html
 import io
-import json
 from pathlib import Path
 
 import numpy as np
@@ -15,20 +13,10 @@ import numpy as np
 from adjustment.camera import ray_from_film
 from adjustment.rotation import AngleConvention, rotation_from_angles
 
-from .normalized import load_normalized
+from .artifacts import adjusted, inner, read_summary
+from .artifacts.imported import load_normalized
 
 WEAK_SHOWN = 10  # weak combinations listed in the report (all are in summary.json)
-
-
-def _rows(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _json(path: Path):
-    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def _png(fig) -> str:
@@ -178,7 +166,7 @@ h2{border-bottom:2px solid #468;padding-bottom:2px}.warn{color:#a40}"""
 
 def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict]) -> tuple[str, dict]:
     """HTML text and the gathered summary of every stage present."""
-    summaries = {s: _json(d / "summary.json") for s, d in stage_dirs.items()}
+    summaries = {s: read_summary(d) or None for s, d in stage_dirs.items()}
     parts = [f"<h1>Aerial triangulation report: {html.escape(project.name)}</h1>",
              f"<p>Project file {html.escape(str(project.path))}; CRS {html.escape(project.crs)}.</p>"]
     norm = load_normalized(stage_dirs["import"]) if "import" in stage_dirs else None
@@ -191,13 +179,10 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
         parts.append(_table(["images", "scans", "POS", "strips", "control", "check", "frame", "geoid"],
                             [[imp["n_images"], imp["n_scans"], imp["n_pos"], imp["n_strips"], imp["n_control"],
                               imp["n_check"], imp["frame"]["kind"], imp.get("geoid", "")]]))
-        eo = _rows(stage_dirs.get("adjustment", Path("/nonexistent")) / "orientations.csv")
+        eo = adjusted.read_orientations(stage_dirs["adjustment"]) if "adjustment" in stage_dirs else None
         strips = {r["image"]: r["strip"] for r in norm.images}
-        if eo:
-            centers = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in eo])
-            angles = np.radians([[float(r[k]) for k in ("phi_deg", "omega_deg", "kappa_deg")] for r in eo])
-            names = [r["image"] for r in eo]
-            conv = adj.get("angle_convention") or norm.frame.get("angles", "phi_omega_kappa")
+        if eo is not None and eo.image_ids:
+            centers, angles, names, conv = eo.centers_m, eo.angles_rad, eo.image_ids, eo.convention.value
         elif norm.pos:
             centers = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in norm.pos])
             angles = np.array([[float(r[k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for r in norm.pos])
@@ -225,7 +210,7 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
         if s.get("failed"):
             parts.append('<p class="warn">Excluded scans:</p>' + _table(
                 ["image", "reason"], [[k, v] for k, v in s["failed"].items()]))
-        rows = _rows(stage_dirs["inner_orientation"] / "images.csv")
+        rows = inner.read_images(stage_dirs["inner_orientation"])
         if rows:
             parts.append(_img(plot_io(rows), "Fiducial RMS residual per scan (green ok, red rejected)"))
             parts.append(_table(["image", "status", "orientation", "RMS um", "scale x um/px", "scale y um/px",
@@ -318,21 +303,21 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
                                     [[r["observation"], r["group"], r["component"], r.get("w_at_rejection"),
                                       r.get("v_at_rejection"), r["unit"], r["reason"]] for r in rej]))
         # residual sketches of the control and check points (the seed's Fig. 6)
-        pts = {r["point"]: r for r in _rows(stage_dirs["adjustment"] / "points.csv")}
-        chk = _rows(stage_dirs["adjustment"] / "check_points.csv")
+        points = adjusted.read_points(stage_dirs["adjustment"])
+        at = {pid: k for k, pid in enumerate(points.ids)}
+        chk = adjusted.read_check_points(stage_dirs["adjustment"])
         xy, dd, kind = [], [], []
         for r in chk:
-            if r["point"] in pts and r["dx_m"] not in ("nan", ""):
-                p = pts[r["point"]]
-                xy.append([float(p["x_m"]), float(p["y_m"])])
+            if r["point"] in at and r["dx_m"] not in ("nan", ""):
+                xy.append(points.xyz_m[at[r["point"]], :2].tolist())
                 dd.append([float(r["dx_m"]), float(r["dy_m"]), float(r["dz_m"])])
                 kind.append("check")
         if norm is not None:
             for gr in norm.gcps or []:
-                p = pts.get(gr["id"])
-                if gr["role"] == "control" and p is not None and p["status"] in ("control", "fixed"):
+                k = at.get(gr["id"])
+                if gr["role"] == "control" and k is not None and points.status[k] in ("control", "fixed"):
                     xy.append([float(gr["x_m"]), float(gr["y_m"])])
-                    dd.append([float(p[k]) - float(gr[k]) for k in ("x_m", "y_m", "z_m")])
+                    dd.append([float(points.xyz_m[k, j]) - float(gr[c]) for j, c in enumerate(("x_m", "y_m", "z_m"))])
                     kind.append("control")
         if xy:
             a, b = plot_residual_sketch(np.array(xy), np.array(dd), kind, "Check (blue) and control (red) points")
@@ -350,9 +335,10 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
             c = r.get("check_points", {})
             rmse = c.get("rmse_m") or [None] * 3
             mx = c.get("max_abs_m") or [None] * 3
-            rows.append([name, r.get("n_models"), r.get("y_parallax_rms_um"), r.get("y_parallax_max_abs_um"),
-                         c.get("n"), *rmse, c.get("rmse_xy_m"), *mx])
-        parts.append(_table(["orientations", "models", "y-parallax RMS um", "y-parallax max um", "check points",
+            rows.append([name, r.get("n_models"), r.get("n_y_parallax"), r.get("y_parallax_rms_um"),
+                         r.get("y_parallax_max_abs_um"), c.get("n"), *rmse, c.get("rmse_xy_m"), *mx])
+        parts.append(_table(["orientations", "models", "y-parallax points", "y-parallax RMS um", "y-parallax max um",
+                             "check points",
                              "RMSE X", "RMSE Y", "RMSE Z", "RMSE XY", "max X", "max Y", "max Z"], rows))
     ortho = summaries.get("orthophoto")
     if ortho and ortho.get("grid"):

@@ -1,16 +1,17 @@
 """The cached stage runner.
 
-A stage's key is a hash of its name and version, its config section, the contents of the input files it
-reads directly, and its upstream stages' keys. `run` executes a stage only when its key changed or one of
-its outputs is missing. A stage writes into a staging folder; the manifest is written last, then the
-folder is renamed into place, so a run killed at any moment never leaves a stage that looks complete.
+A stage's key is a hash of its name and version, its config section (the options that change results),
+the contents of the input files it reads directly, the code it runs (pipeline/codehash.py: the source of
+its first-party modules without docstrings and comments) and its upstream stages' keys. `run` executes a
+stage only when its key changed or one of its outputs is missing. A stage writes into a staging folder; the
+manifest is written last, then the folder is renamed into place, so a run killed at any moment never leaves
+a stage that looks complete.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
 import os
 import shutil
@@ -21,17 +22,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .artifacts import MANIFEST, SUMMARY, read_manifest
 from .atomic import write_json_atomic, write_text_atomic
-from .config import config_to_dict
-from .errors import InputError, PipelineError, StageError
+from .codehash import CodeHasher
+from .config import config_key_dict
+from .errors import InputError, PipelineError, StageError, stage_failure
 from .executor import make_executor, map_with_progress
 from .hashing import FileHasher, sha256_file, sha256_json
 from .project import Project
 
 log = logging.getLogger("pipeline")
 
-MANIFEST = "manifest.json"
-SUMMARY = "summary.json"
 WORK_MARKER = ".filmtri-work"
 
 
@@ -44,9 +45,15 @@ class Stage:
     upstream: tuple[str, ...]
     run: Callable[["StageContext"], dict]
     inputs: Callable[[Project, Any], dict[str, Path]]
-    version: str = "1"
+    version: str = "1"  # bumped by hand for deliberate output-format changes
     description: str = ""
     validate: Callable[[Project, Any], None] | None = None  # reads inputs in memory, raises InputError
+    # the first-party modules the stage runs (the modules they import are followed); empty: run's module
+    code: tuple[str, ...] = ()
+
+    def code_roots(self) -> tuple[str, ...]:
+        """The modules whose code (and imports) go into the key."""
+        return self.code or (self.run.__module__,)
 
 
 class StageContext:
@@ -132,12 +139,13 @@ class StageState:
 class Runner:
     """Computes keys, reports status and runs stages of one project."""
 
-    def __init__(self, project: Project, stages: list[Stage], quiet: bool = False):
+    def __init__(self, project: Project, stages: list[Stage], quiet: bool = False, code_root: Path | None = None):
         self.project = project
         self.stages = stages
         self.by_name = {s.name: s for s in stages}
         self.quiet = quiet
         self.hasher = FileHasher(project.hash_cache_path())
+        self.code = CodeHasher(code_root)
 
     # ------------------------------------------------------------------ keys and status
     def _components(self, stage: Stage, keys: dict[str, str]) -> dict:
@@ -148,8 +156,9 @@ class Runner:
             if not Path(p).is_file():
                 raise InputError(f"input {name!r} of stage {stage.name!r} not found", p)
             inputs[name] = self.hasher(Path(p))
-        return {"stage": stage.name, "version": stage.version, "config": config_to_dict(conf),
-                "inputs": inputs, "upstream": {u: keys[u] for u in stage.upstream}}
+        return {"stage": stage.name, "version": stage.version, "config": config_key_dict(conf),
+                "inputs": inputs, "code": self.code.closure(stage.code_roots()),
+                "upstream": {u: keys[u] for u in stage.upstream}}
 
     def keys(self) -> dict[str, tuple[str, dict]]:
         """(key, components) of every stage, in order."""
@@ -162,13 +171,7 @@ class Runner:
         return out
 
     def _read_manifest(self, stage: str) -> dict | None:
-        p = self.project.stage_dir(stage) / MANIFEST
-        if not p.is_file():
-            return None
-        try:
-            return json.loads(p.read_text())
-        except (json.JSONDecodeError, OSError):
-            return None
+        return read_manifest(self.project.stage_dir(stage))
 
     def state(self, stage: Stage, key: str, comp: dict, states: dict[str, StageState]) -> StageState:
         """The state of one stage given its freshly computed key."""
@@ -198,14 +201,23 @@ class Runner:
                     reasons.append(f"input {k} removed")
                 elif oi[k] != ni[k]:
                     reasons.append(f"input {k} changed")
+            oc, nc = old.get("code", {}), comp["code"]
+            for k in sorted(set(oc) | set(nc)):
+                if k not in oc:
+                    reasons.append(f"runs new code {k}")
+                elif k not in nc:
+                    reasons.append(f"no longer runs {k}")
+                elif oc[k] != nc[k]:
+                    reasons.append(f"code of {k} changed")
             ou, nu = old.get("upstream", {}), comp["upstream"]
             for k in sorted(set(ou) | set(nu)):
                 if ou.get(k) != nu.get(k):
-                    reasons.append(f"upstream {k} changed")
+                    why = [r for r in (states[k].reasons if k in states else []) if not r.startswith("upstream ")]
+                    reasons.append(f"upstream {k} changed" + (f" ({'; '.join(why)})" if why else ""))
             if not reasons:
                 reasons.append("key changed")
         for u in stage.upstream:
-            if states[u].state != "fresh":
+            if states[u].state != "fresh" and not any(r.startswith(f"upstream {u} changed") for r in reasons):
                 reasons.append(f"upstream {u} is {states[u].state}")
         return StageState(stage.name, "fresh" if not reasons else "stale", reasons, key, m)
 
@@ -317,6 +329,12 @@ class Runner:
             manifest = {"stage": stage.name, "key": key, "components": comp, "outputs": outputs,
                         "started_unix": t0, "seconds": round(seconds, 3)}
             write_json_atomic(staging / MANIFEST, manifest)
+        except Exception as e:
+            shutil.rmtree(staging, ignore_errors=True)
+            failure = stage_failure(stage.name, e)
+            if failure is e:
+                raise
+            raise failure from e
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise

@@ -233,7 +233,7 @@ pos_heights = "ellipsoidal"
 
 def import_project(project_toml: Path):
     """Run the pipeline's import stage only; returns (the adjustment Block, the import's frame.json dict)."""
-    from pipeline.normalized import block_from_film_points, load_normalized
+    from pipeline.artifacts.imported import block_from_film_points, load_normalized
     from pipeline.project import load_project
     from pipeline.runner import Runner
     from pipeline.stages import registered, stage_configs

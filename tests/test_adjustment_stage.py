@@ -7,6 +7,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 
 from pipeline.cli import main
 from pipeline.project import load_project
@@ -43,6 +44,7 @@ def test_adjustment_stage_against_truth(sim_project, small_sim):
     np.testing.assert_allclose(np.sqrt(np.mean(d[:, 2] ** 2)), s["check_rmse_z_m"], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_option_change_reruns_only_the_adjustment(sim_project):
     assert main(["-q", "run", str(sim_project)]) == 0
     sim_project.write_text(sim_project.read_text() + "\n[adjustment]\ncontrol_plan = \"corners4\"\n")

@@ -15,6 +15,7 @@ BASE = BlockParams(n_strips=3, images_per_strip=6, n_check=9)
 RUNS = 50
 
 
+@pytest.mark.slow
 def test_orientation_intervals_cover_the_truth_95_percent():
     inside = []
     sigma0 = []

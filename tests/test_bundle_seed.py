@@ -62,6 +62,7 @@ def runs_test1():
     return sim, {k: r.summary() for k, r in runs.items()}
 
 
+@pytest.mark.slow
 def test_test1_uncalibrated_equals_calibrated_with_the_same_model(runs_test1):
     sim, s = runs_test1
     # weak directions estimated as they are: the two runs are one linear model with other values of the

@@ -410,6 +410,7 @@ def _central_template(crop, margin=20, max_px=301):
     return cv2.warpAffine(crop, m, (2 * hw + 1, 2 * hh + 1), flags=cv2.INTER_CUBIC)
 
 
+@pytest.mark.slow
 @pytest.mark.shared_data
 @pytest.mark.parametrize("kind", NAGAP_TYPES)
 def test_real_mark_crops_are_found_within_0p3_px(kind):

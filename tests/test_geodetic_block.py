@@ -138,6 +138,7 @@ def runs(sim, tmp_path_factory):
     return compare_frames(sim, tmp_path_factory.mktemp("frames"), options, PLACEMENT)
 
 
+@pytest.mark.slow
 def test_topocentric_adjustment_equals_the_flat_one(runs):
     """The earth-placed block imported into the topocentric frame is the flat block up to a rigid motion: its
     check-point RMSE against the truth (carried back through geodetic coordinates) and its reported RMSE

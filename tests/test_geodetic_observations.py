@@ -163,6 +163,7 @@ def test_distances_give_a_block_without_control_its_scale(sim):
     assert np.all(np.abs(r1.v_geodetic_m) < 4 * 0.01)
 
 
+@pytest.mark.slow
 def test_quality_control_rejects_a_blundered_distance(sim):
     """Residuals, redundancy numbers, w-tests and MDBs of the geodetic group; a 30 cm blunder in one of eight
     observations is found by the data snooping, the others pass; the redundancy numbers add up to n - u."""

@@ -11,7 +11,7 @@ import pytest
 from adjustment.frames import LocalFrame
 from pipeline.cli import main
 from pipeline.localframe import projected_from_local
-from pipeline.normalized import block_from_film_points, load_normalized
+from pipeline.artifacts.imported import block_from_film_points, load_normalized
 
 
 def _topocentric(project, extra: str = ""):
@@ -49,6 +49,7 @@ def test_topocentric_round_trip_and_geoid_constant(sim_project):
     assert block.pos is not None and np.all(np.isfinite(block.pos.antenna_xyz_m))
 
 
+@pytest.mark.slow
 def test_rph_pos_is_converted(sim_project):
     """A POS in roll/pitch/heading gives the same local attitudes as the equivalent grid omega-phi-kappa."""
     _topocentric(sim_project, "geoid_undulation_m = 0.0\n")
@@ -102,6 +103,7 @@ def test_swapped_xy_columns(sim_project, capsys):
     assert "swapped" in err and "pos.csv" in err
 
 
+@pytest.mark.slow
 def test_eo_export_pos_equals_the_csv(sim_project):
     """A POS post-processing EO export (whitespace table, header line, preamble) imports like the CSV."""
     _topocentric(sim_project, "geoid_undulation_m = 0.0\n")

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import rasterio
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,6 +37,7 @@ def _run(project: Path, *extra: str):
                           capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_bad_scans_are_excluded_by_name_and_the_block_continues(sample_project, tmp_path):
     project = _copy_sample(sample_project, tmp_path / "s")
     scans = project.parent / "scans"
@@ -63,6 +65,7 @@ def test_bad_scans_are_excluded_by_name_and_the_block_continues(sample_project, 
     assert p.returncode == 1 and "s01_0001" in p.stderr and "on_failure" in p.stderr
 
 
+@pytest.mark.slow
 def test_manual_fiducials_override_detection(sample_project, tmp_path):
     project = _copy_sample(sample_project, tmp_path / "m")
     truth = (project.parent / "truth" / "truth_fiducials.csv").read_text().splitlines()

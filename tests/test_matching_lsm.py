@@ -127,6 +127,7 @@ def _z_rms(err, res):
     return float(np.sqrt(np.mean((err[res.ok] / res.sigma_colrow_px[res.ok]) ** 2)))
 
 
+@pytest.mark.slow
 def test_sigma_takes_the_residual_correlation_into_account():
     """Noise blurred by 1 px (as scanner optics and the prefilter make it): the white-noise sigma is optimistic by
     almost 3; the sigma with the pooled residual autocorrelation describes the noise part of the errors (the

@@ -66,7 +66,7 @@ from matching.tracks import assemble_tracks, build_tracks, collect_tie_points, p
 from pipeline.stages.matching_stage import MatchingConf, median_resolution
 from test_dbat_sxb import CHECK_IDS, FOCAL_MM, PIXEL_MM, PP_CORNER_MM, SENSOR_PX, _film_from_pixel, _table
 
-pytestmark = pytest.mark.shared_data
+pytestmark = [pytest.mark.shared_data, pytest.mark.slow]  # the real blocks take minutes (SIFT, LSM)
 
 DBAT_CHECK_RMS_M = 0.421  # script/sxb/result/report.txt: RMS of the check-point differences, DBAT's tie points
 MIN_PAIR_MATCHES = 20  # an edge of the Toledo image graph

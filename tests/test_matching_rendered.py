@@ -100,6 +100,7 @@ def _truth_residuals_px(sim, cam, obs_track, obs_image, xy_film_mm):
     return (xy_film_mm - project(X[obs_track], C[obs_image], R[obs_image], cam)) / (PIXEL_UM * 1e-3)
 
 
+@pytest.mark.slow
 def test_pairs_and_matches(run):
     pairs = run["pairs"]
     assert pairs.method == "pos_footprints"
@@ -111,6 +112,7 @@ def test_pairs_and_matches(run):
         assert m.stats["guided"]
 
 
+@pytest.mark.slow
 def test_tie_points_agree_with_the_truth(run):
     tie, plan = run["tie"], run["plan"]
     e = np.linalg.norm(_truth_residuals_px(run["sim"], run["cam"], tie.obs_track, tie.obs_image, tie.xy_film_mm),

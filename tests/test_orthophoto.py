@@ -112,6 +112,7 @@ def _adjusted_eo(scene):
     return res.centers_m, rotation_from_angles(*res.angles_rad.T, conv=res.convention)
 
 
+@pytest.mark.slow
 def test_adjusted_mosaic_check_points_within_one_ground_pixel(scene):
     pix, seam = _mosaic(scene.images(*_adjusted_eo(scene)), scene.grid, scene.terrain)
     off = _check_offsets_px(scene, pix)
@@ -159,6 +160,7 @@ def test_windows_read_bounded_parts_of_the_scans(scene):
         assert hh * ww < 0.25 * w * h  # a 256-cell window needs ~260 x 260 scan pixels, never the scan
 
 
+@pytest.mark.slow
 def test_dsm_from_dense_matching_within_twice_the_tie_point_height_accuracy(scene):
     b = scene.sim.block
     centers, R = scene.true_eo()

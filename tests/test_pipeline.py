@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.normalized import block_from_film_points, load_normalized
+from pipeline.artifacts.imported import block_from_film_points, load_normalized
 from pipeline.project import load_project
 from pipeline.runner import Runner
 from pipeline.stages import registered, stage_configs
@@ -72,6 +72,7 @@ def test_run_reuse_and_normalised_block(sim_project, small_sim):
     np.testing.assert_array_equal(block.pos.strip, sim.pos.strip + 1)
 
 
+@pytest.mark.slow
 def test_option_change_reruns_and_status_says_why(sim_project):
     assert main(["-q", "run", str(sim_project)]) == 0
     code, out, _ = run_cli("status", str(sim_project))
@@ -89,6 +90,7 @@ def test_option_change_reruns_and_status_says_why(sim_project):
     assert "input pos changed" in out
 
 
+@pytest.mark.slow
 def test_clean_and_force(sim_project):
     assert main(["-q", "run", str(sim_project)]) == 0
     assert main(["-q", "clean", str(sim_project), "import"]) == 0
@@ -101,6 +103,7 @@ def test_clean_and_force(sim_project):
     assert not work_dir(sim_project).exists()
 
 
+@pytest.mark.slow
 def test_sigkill_mid_stage_then_run_gives_same_outputs(tmp_path, small_sim):
     from conftest import write_project
 
@@ -194,6 +197,7 @@ def test_bad_crs(sim_project):
     (lambda lines: lines.pop(7), ["pos.csv", "has no POS row"]),
     (lambda lines: lines.__setitem__(2, lines[2].replace("0.05", "abc", 1)), ["pos.csv:3:", "'abc' is not a number"]),
 ])
+@pytest.mark.slow
 def test_bad_pos_rows(sim_project, edit, fragments):
     # without scans the image list comes from POS and measurements: a dropped POS row leaves an image
     # with film measurements and no POS, which must be reported

@@ -126,6 +126,7 @@ def _orthophoto_in_a_copy(sample_project: Path, folder: Path, name: str, surface
     return run["stages"][-1]["summary"], copy / "orthophoto"
 
 
+@pytest.mark.slow
 def test_tie_point_surface_is_written_as_the_dsm(sample_project, tmp_path):
     """surface = "tie_points" writes dsm.tif too: the surface the orthophotos use, with tie points per cell
     as its count."""
@@ -141,6 +142,7 @@ def test_tie_point_surface_is_written_as_the_dsm(sample_project, tmp_path):
     print(f"tie-point surface: RMSE {np.sqrt(np.mean((h - z) ** 2)):.3f} m on {s['dsm']['cell_m']:.1f} m cells")
 
 
+@pytest.mark.slow
 def test_external_dem_is_written_as_the_dsm(sample_project, tmp_path):
     """surface = "dem" with the dense run's dsm.tif as the external DEM: the same heights come back out."""
     out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
@@ -236,13 +238,16 @@ def test_refine_disparity_removes_whole_pixel_locking():
 
 
 def test_orthophoto_conf_checks_its_options():
+    from pipeline.config import parse_config
+    from pipeline.errors import ConfigError
     from pipeline.stages.products import OrthophotoConf
 
-    OrthophotoConf(surface="dense").validate()
-    for bad in (dict(surface="sgm"), dict(dense_fill="zero"), dict(dense_block_size=4),
-                dict(dense_max_sigma_px=0.0), dict(surface="dem")):
-        with pytest.raises(ValueError):
-            OrthophotoConf(**bad).validate()
+    parse_config(OrthophotoConf, dict(surface="dense"))
+    for bad, says in ((dict(surface="sgm"), "'dem'"), (dict(dense_fill="zero"), "'interpolate'"),
+                      (dict(dense_block_size=4), "odd"), (dict(dense_max_sigma_px=0.0), "positive"),
+                      (dict(surface="dem"), "dem = ")):
+        with pytest.raises(ConfigError, match=says):
+            parse_config(OrthophotoConf, bad, table_name="orthophoto")
 
 
 def test_lattice_maps_equal_the_exact_collinearity_maps(small_sim):

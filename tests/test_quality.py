@@ -251,6 +251,7 @@ def test_blunders_in_every_group_are_found_on_a_multi_ray_block():
     assert flagged_det >= 0.95 * n_det, report
 
 
+@pytest.mark.slow
 def test_blunders_on_the_test1_layout_are_found_where_the_geometry_shows_them():
     """The seed's Test 1 layout (61/32 % overlap, tie points on a grid, half of them in two images only): a
     coordinate of a two-ray point along its base has no redundancy, so only the detectable blunders (expected
@@ -265,6 +266,7 @@ def _unit(rng) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
+@pytest.mark.slow
 def test_variance_components_recover_the_simulated_sigmas_from_weights_wrong_by_3(sim_test1):
     """Image, GNSS, IMU and GCP weights off by a factor 3 (alternately too large and too small); 200 surveyed
     tie points join the 5 GCPs so that the GCP component has redundancy."""
@@ -302,6 +304,7 @@ def test_variance_components_recover_the_simulated_sigmas_from_weights_wrong_by_
     assert abs(res.summary()["sigma0_um"] / prm.image_sigma_um - 1) < 0.05
 
 
+@pytest.mark.slow
 def test_noise_only_test1_quality_control_is_fast_and_rejects_few(sim_test1):
     opts = AdjustmentOptions(control_plan="corners4", lever_arm_m=tuple(sim_test1.truth.lever_arm_m))
     t0 = time.process_time()  # CPU time: the machine may be shared
@@ -335,6 +338,7 @@ def test_noise_only_test1_quality_control_is_fast_and_rejects_few(sim_test1):
     np.testing.assert_allclose(G.mdb, q.delta0 * G.sigma / np.sqrt(G.redundancy), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_ap_significance_correlations_and_dropping():
     """A camera whose radial distortion the calibration forgot: the Brown k1 AP is significant and kept, the
     rest are fixed as insignificant or over-correlated (k1-k2-k3), one per re-adjustment."""
@@ -383,6 +387,7 @@ def test_quality_options_are_checked():
     assert o.snooping and o.snooping_alpha == 0.001 and o.vce and o.danish == "auto" and not o.drop_aps
 
 
+@pytest.mark.slow
 def test_variance_components_per_strip(sim_test1):
     res = adjust_with_quality(sim_test1.block, AdjustmentOptions(control_plan="corners4", vce_per_strip=True,
                                                              lever_arm_m=tuple(sim_test1.truth.lever_arm_m)))

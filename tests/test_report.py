@@ -24,6 +24,7 @@ def _chromium() -> str:
     return exe
 
 
+@pytest.mark.slow
 def test_report_renders_offline_with_every_plot(sim_project, tmp_path):
     p = subprocess.run([sys.executable, "-m", "pipeline", "-q", "report", str(sim_project)], cwd=ROOT,
                        capture_output=True, text=True, timeout=300)

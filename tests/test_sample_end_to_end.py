@@ -38,6 +38,7 @@ def _tie_point_figures(work: Path, pixel_mm: float, label: str) -> tuple[float, 
     return share_tie, share_image, sigma0_tie_px
 
 
+@pytest.mark.slow
 def test_sample_runs_then_reuses_everything(sample_project):
     first = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     names = [s["stage"] for s in first["stages"]]
@@ -56,7 +57,7 @@ def test_sample_runs_then_reuses_everything(sample_project):
     truth = {r[0]: r for r in _rows(sample_project.parent / "truth" / "truth_scans.csv")[1:]}
     header = _rows(sample_project.parent / "truth" / "truth_scans.csv")[0]
     transforms = json.loads((work / "inner_orientation" / "transforms.json").read_text())
-    from pipeline.stages.inner_orientation import io_from_json
+    from pipeline.artifacts.inner import io_from_json
     worst = 0.0
     for image, t in transforms.items():
         row = dict(zip(header, truth[image]))
@@ -130,6 +131,7 @@ def test_sample_matching_at_the_measured_resolution(sample_project, tmp_path):
     assert adj["check_rmse_z_m"] < 1.3 * adj["check_expected_z_m"]
 
 
+@pytest.mark.slow
 def test_sample_products(sample_project):
     """DG stereo models show the POS errors as y-parallax, the adjusted ones are at noise level; the mosaic
     is a Cloud-Optimized GeoTIFF in the project CRS."""
@@ -137,10 +139,24 @@ def test_sample_products(sample_project):
 
     first = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
     work = Path(first["work_dir"])
-    dg = json.loads((work / "dg" / "summary.json").read_text())["comparison"]["orientations"]
-    # adjusted models: y-parallax a fraction of the 80 um scan pixel (the manual GCP measurements, 0.3 px,
-    # dominate it); DG models without calibration: the POS errors show as ten times more
-    assert dg["adjusted"]["y_parallax_rms_um"] < 0.5 * 80.0
+    dg_summary = json.loads((work / "dg" / "summary.json").read_text())
+    dg = dg_summary["comparison"]["orientations"]
+    # the dg stage's models use the block the adjustment adjusted: every image observation it kept, the
+    # matched tie points included (counted here from the matching's and the adjustment's own tables)
+    tie_obs = {(r[0], r[1]) for r in _rows(work / "matching" / "tie_points.csv")[1:]}
+    all_obs = {(r[0], r[1]) for r in _rows(work / "adjustment" / "residuals.csv")[1:]}
+    rejected = {(r[2], r[3]) for r in _rows(work / "adjustment" / "rejected.csv")[1:] if r[0] == "image"}
+    assert tie_obs <= all_obs
+    kept = all_obs - rejected
+    gcp_ids = {r[0] for r in _rows(work / "import" / "gcps.csv")[1:]}
+    assert dg_summary["block"]["n_observations"] == len(kept)
+    assert dg_summary["block"]["n_tie_points"] == len({p for p, _ in kept if p not in gcp_ids})
+    assert dg_summary["block"]["n_tie_points"] > 500
+    # the adjusted y-parallax comes from those tie points: thousands of point-in-model measurements, and a
+    # small fraction of the 80 um scan pixel; DG models without calibration show the POS errors as ten
+    # times more
+    assert dg["adjusted"]["n_y_parallax"] > 1000
+    assert dg["adjusted"]["y_parallax_rms_um"] < 0.1 * 80.0
     assert dg["dg_uncalibrated"]["y_parallax_rms_um"] > 10 * dg["adjusted"]["y_parallax_rms_um"]
     assert dg["dg_calibrated"]["y_parallax_rms_um"] < dg["dg_uncalibrated"]["y_parallax_rms_um"]
     assert dg["adjusted"]["check_points"]["rmse_xy_m"] < dg["dg_uncalibrated"]["check_points"]["rmse_xy_m"]

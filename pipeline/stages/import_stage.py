@@ -4,22 +4,50 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
-import numpy as np
-
 from adjustment.rotation import AngleConvention
+from adjustment.strips import detect_strips
 
+from ..artifacts.imported import write_normalized
 from ..config import config_to_dict, option
 from ..errors import InputError
-from ..normalized import write_normalized
+from ..localframe import convert_inputs
 from ..project import Project
 from ..readers import (read_camera, read_film_points, read_gcps, read_geodetic, read_image_points_px,
                        read_manual_fiducials, read_pos, read_pos_eo_export)
 from ..runner import Stage, StageContext
-from ..localframe import convert_inputs
 from ..scans import probe_scan
-from adjustment.strips import detect_strips
+
+
+class LocalFrameKind(StrEnum):
+    """The computation frame of the adjustment."""
+
+    TOPOCENTRIC = "topocentric"
+    PROJECTED = "projected"
+
+
+class HeightKind(StrEnum):
+    """What a height is measured from."""
+
+    ORTHOMETRIC = "orthometric"
+    ELLIPSOIDAL = "ellipsoidal"
+
+
+class PosFormat(StrEnum):
+    """The layout of the POS file."""
+
+    CSV = "csv"
+    EO_EXPORT = "eo_export"
+
+
+class AngleUnit(StrEnum):
+    """Angle unit of an EO export."""
+
+    DEG = "deg"
+    RAD = "rad"
+    GON = "gon"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -33,26 +61,22 @@ class ImportConf:
     default_sigma_angle_deg: float = option(0.01, "IMU attitude sigma (deg) where pos.csv gives none")
     default_sigma_px: float = option(0.5, "sigma (scan px) of manual image measurements that give none")
     default_sigma_um: float = option(6.0, "sigma (um) of film-mm image measurements that give none")
-    local_frame: str = option("topocentric", "computation frame: topocentric (ENU at the block centre, no map "
-                                             "distortion or earth curvature) or projected (the naive map plane)")
-    gcp_heights: str = option("orthometric", "heights in gcps.csv: orthometric (needs a geoid) or ellipsoidal")
-    pos_heights: str = option("ellipsoidal", "GNSS heights in pos.csv: ellipsoidal or orthometric")
+    local_frame: LocalFrameKind = option(LocalFrameKind.TOPOCENTRIC, "computation frame: topocentric (ENU at the "
+                                                                     "block centre, no map distortion or earth "
+                                                                     "curvature) or projected (the naive map plane)")
+    gcp_heights: HeightKind = option(HeightKind.ORTHOMETRIC, "heights in gcps.csv: orthometric (needs a geoid) or "
+                                                             "ellipsoidal")
+    pos_heights: HeightKind = option(HeightKind.ELLIPSOIDAL, "GNSS heights in pos.csv: ellipsoidal or orthometric")
     geoid_undulation_m: float | None = option(None, "a constant geoid undulation N (m), h = H + N; or give "
                                                     "[inputs] geoid, a GeoTIFF grid")
-    pos_format: str = option("csv", "pos file format: csv (docs/formats.md) or eo_export (a POS post-processing "
-                                    "exterior-orientation export: whitespace table with a header line)")
-    pos_angle_unit: str = option("deg", "angle unit of an eo_export pos file: deg, rad or gon")
+    pos_format: PosFormat = option(PosFormat.CSV, "pos file format: csv (docs/formats.md) or eo_export (a POS "
+                                                  "post-processing exterior-orientation export: whitespace table "
+                                                  "with a header line)")
+    pos_angle_unit: AngleUnit = option(AngleUnit.DEG, "angle unit of an eo_export pos file: deg, rad or gon")
     strip_max_turn_deg: float = option(20.0, "automatic strips (no strip column): a course change above this "
                                              "starts a new strip")
 
     def validate(self) -> None:
-        if self.pos_format not in ("csv", "eo_export"):
-            raise ValueError(f"pos_format must be 'csv' or 'eo_export', got {self.pos_format!r}")
-        if self.local_frame not in ("topocentric", "projected"):
-            raise ValueError(f"local_frame must be 'topocentric' or 'projected', got {self.local_frame!r}")
-        for k in ("gcp_heights", "pos_heights"):
-            if getattr(self, k) not in ("orthometric", "ellipsoidal"):
-                raise ValueError(f"{k} must be 'orthometric' or 'ellipsoidal', got {getattr(self, k)!r}")
         for k in ("default_sigma_xyz_m", "default_sigma_angle_deg", "default_sigma_px", "default_sigma_um"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"{k} must be positive")

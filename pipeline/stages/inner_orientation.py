@@ -6,22 +6,29 @@ low (no second copy of every scan) and precision high (no interpolation of the i
 
 from __future__ import annotations
 
-import dataclasses
-import enum
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
-from adjustment.interior import InteriorOrientation, Rejection, TransformModel, fit_interior
+from adjustment.interior import TransformModel, fit_interior
 from matching.fiducials import DetectionOptions, DrawnMark, MarkTemplate, inner_orientation
 
+from ..artifacts import inner
+from ..artifacts.imported import load_normalized
 from ..config import option
 from ..errors import InputError, StageError
-from ..normalized import load_normalized
 from ..project import Project
 from ..runner import Stage, StageContext
 from ..scans import WindowReader
+
+
+class OnFailure(StrEnum):
+    """What a scan whose inner orientation fails does to the block."""
+
+    EXCLUDE = "exclude"
+    STOP = "stop"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -37,53 +44,12 @@ class InnerOrientationConf:
     max_rms_um: float | None = option(None, "largest accepted RMS residual (um); empty: half a scan pixel")
     search_radius_mm: float = option(8.0, "half-size of the search window around each predicted mark, film mm")
     min_score: float = option(0.5, "normalised cross-correlation a mark must reach to count as found")
-    on_failure: str = option("exclude", "a scan whose fiducials fail: exclude it (the block continues) or stop")
+    on_failure: OnFailure = option(OnFailure.EXCLUDE, "a scan whose fiducials fail: exclude it (the block continues) "
+                                                      "or stop")
 
     def validate(self) -> None:
-        if self.on_failure not in ("exclude", "stop"):
-            raise ValueError(f"on_failure must be 'exclude' or 'stop', got {self.on_failure!r}")
         if self.scan_pixel_um < 0:
             raise ValueError("scan_pixel_um must be >= 0")
-
-
-# ------------------------------------------------------------------------------------------ serialisation
-
-
-def _plain(v):
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, enum.Enum):
-        return v.value
-    if isinstance(v, (tuple, list)):
-        return [_plain(x) for x in v]
-    if dataclasses.is_dataclass(v):
-        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
-    if isinstance(v, (np.floating, np.integer)):
-        return v.item()
-    return v
-
-
-def io_to_json(io: InteriorOrientation) -> dict:
-    """A JSON-able dict of a fitted inner orientation."""
-    return _plain(io)
-
-
-def io_from_json(d: dict) -> InteriorOrientation:
-    """The inner orientation back from `io_to_json`'s dict."""
-    arrays = {"params", "params_sigma", "colrow_px", "xy_film_mm", "used", "residuals_um", "redundancy_numbers", "w"}
-    kw = {}
-    for f in dataclasses.fields(InteriorOrientation):
-        v = d[f.name]
-        if f.name in arrays:
-            v = np.array(v, dtype=bool if f.name == "used" else float)
-        elif f.name == "model":
-            v = TransformModel(v)
-        elif f.name == "fiducial_ids" or f.name == "notes":
-            v = tuple(v)
-        elif f.name == "rejections":
-            v = tuple(Rejection(**r) for r in v)
-        kw[f.name] = v
-    return InteriorOrientation(**kw)
 
 
 # ------------------------------------------------------------------------------------------ per image
@@ -179,7 +145,7 @@ def run(ctx: StageContext) -> dict:
     cam = norm.camera
     images = [r for r in norm.images if r["scan"]]
     if not images:
-        ctx.write_json("transforms.json", {})
+        inner.write_transforms(ctx, {})
         return {"n_images": 0, "n_ok": 0, "n_failed": 0, "note": "no scans: nothing to orient"}
     if norm.camera_info["kind"] != "film":
         raise InputError("inner orientation from fiducials needs a film camera ([camera] kind = 'film')")
@@ -210,7 +176,7 @@ def run(ctx: StageContext) -> dict:
             ctx.log.warning("%s: %s", im, res["status"])
         if io is not None:
             if res["status"] == "ok":
-                transforms[im] = io_to_json(io)
+                transforms[im] = io
             s = io.summary()
             per_image[im] = {"status": res["status"], "source": res["source"], "orientation": res["orientation"],
                              **{k: s[k] for k in ("rms_um", "sigma0_um", "scale_x_um_per_px", "scale_y_um_per_px",
@@ -231,12 +197,8 @@ def run(ctx: StageContext) -> dict:
         raise StageError(f"inner orientation failed for {len(failed)} image(s), first {first[0]}: {first[1]}; "
                          f"measure its fiducials in [inputs] fiducials, or set [inner_orientation] on_failure = "
                          f"'exclude'")
-    ctx.write_json("transforms.json", transforms)
-    ctx.write_csv("images.csv", ["image", "status", "source", "orientation", "rms_um", "scale_x_um_per_px",
-                                 "scale_y_um_per_px", "shear_deg", "rotation_deg", "mirrored", "rejected"],
-                  image_rows)
-    ctx.write_csv("fiducials.csv", ["image", "fiducial", "col_px", "row_px", "score", "used", "vx_um", "vy_um"],
-                  fid_rows)
+    inner.write_transforms(ctx, transforms)
+    inner.write_tables(ctx, image_rows, fid_rows)
     ok_rms = [per_image[i]["rms_um"] for i in transforms]
     return {"n_images": len(images), "n_ok": len(transforms), "n_failed": len(failed), "failed": failed,
             "excluded": sorted(failed), "rms_um": float(np.sqrt(np.mean(np.square(ok_rms)))) if ok_rms else None,

@@ -5,8 +5,8 @@ goes through the project's executor."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -18,14 +18,23 @@ from matching.matchers import MatchOptions, PairPrediction, match_pair, toleranc
 from matching.pairs import PairOptions, select_pairs
 from matching.thinning import ThinningOptions
 from matching.tracks import assemble_tracks, collect_tie_points, image_statistics, plan_refinement
+from matching.views import ScanView
 
+from ..artifacts import inner
+from ..artifacts.imported import load_normalized
+from ..artifacts.tiepoints import TiePoints, matches_db_path, write_tie_points
 from ..config import option
 from ..errors import InputError
-from ..normalized import load_normalized
 from ..project import Project
 from ..runner import Stage, StageContext
 from ..scans import WindowReader
-from .inner_orientation import io_from_json
+
+
+class LsmResolution(StrEnum):
+    """How the least-squares matching sizes are chosen."""
+
+    NOMINAL = "nominal"
+    MEASURED = "measured"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -37,6 +46,9 @@ class MatchingConf:
     max_features: int = option(5000, "SIFT features per image")
     contrast_threshold: float = option(0.01, "SIFT contrast threshold (low for film grain)")
     min_overlap: float = option(0.1, "pairs whose predicted footprints overlap more than this fraction")
+    spatial_neighbours: int = option(10, "without POS attitudes: pairs with this many nearest centres per image")
+    exhaustive_max_images: int = option(200, "without POS positions: every pair is matched up to this many "
+                                             "images (quadratic cost); more is an error")
     grid: tuple[int, int] = option((5, 5), "thinning regions per image (at least the 3 x 3 Gruber positions)")
     per_region: int = option(4, "tie points kept per region")
     lsm_half_window_px: int = option(10, "least-squares matching window half-size (scan px)")
@@ -49,24 +61,30 @@ class MatchingConf:
                                           "position (scan px)")
     lsm_min_correlation: float = option(0.85, "least-squares matching drops a point whose final correlation is "
                                               "lower")
-    lsm_resolution: str = option("nominal", "'measured': each scan's effective pixel is measured from its power "
-                                            "spectrum and the LSM window, prefilter and residual lag are scaled by "
-                                            "the block's median (blurred or block-compressed scans); 'nominal': "
-                                            "the lsm_* sizes as given")
+    lsm_resolution: LsmResolution = option(LsmResolution.NOMINAL, "'measured': each scan's effective pixel is "
+                                                                  "measured from its power spectrum and the LSM "
+                                                                  "window, prefilter and residual lag are scaled by "
+                                                                  "the block's median (blurred or block-compressed "
+                                                                  "scans); 'nominal': the lsm_* sizes as given")
     max_sigma_px: float = option(0.5, "tie-point observations with a larger LSM sigma are dropped (scan px)")
     min_sigma_px: float = option(0.01, "floor of the tie-point sigma given to the adjustment (scan px): 8-bit "
                                        "scans and interpolation limit LSM to about this")
-    attitude_tolerance_deg: float = option(0.3, "unmodelled POS attitude error allowed by the match prediction")
+    attitude_tolerance_deg: float = option(0.3, "unmodelled POS attitude error allowed by the match prediction "
+                                                "(deg)")
+    position_tolerance_m: float = option(3.0, "unmodelled POS position error (lever arm, GNSS shifts) allowed by "
+                                              "the match prediction (m)")
     terrain_relief_m: float = option(100.0, "terrain relief around the mean height, for the match prediction")
     mask_margin_mm: float = option(3.0, "film border excluded from features (mm)")
     fiducial_radius_mm: float = option(4.0, "disc around each fiducial excluded from features (mm)")
     colmap_database: bool = option(True, "also write the matches as a COLMAP database")
 
     def validate(self) -> None:
+        if self.spatial_neighbours < 1 or self.exhaustive_max_images < 2:
+            raise ValueError("spatial_neighbours must be >= 1 and exhaustive_max_images >= 2")
+        if self.position_tolerance_m < 0 or self.attitude_tolerance_deg < 0:
+            raise ValueError("position_tolerance_m and attitude_tolerance_deg must be >= 0")
         if self.grid[0] < 3 or self.grid[1] < 3:
             raise ValueError("grid must be at least 3 x 3 (the Gruber positions)")
-        if self.lsm_resolution not in ("nominal", "measured"):
-            raise ValueError(f"lsm_resolution must be 'nominal' or 'measured', got {self.lsm_resolution!r}")
         if not 0.0 < self.lsm_min_correlation <= 1.0:
             raise ValueError(f"lsm_min_correlation must be in (0, 1], got {self.lsm_min_correlation}")
         try:
@@ -91,70 +109,50 @@ class MatchingConf:
         return median_resolution(resolutions).options(base)
 
 
+def pair_options(conf: MatchingConf) -> PairOptions:
+    """The pair selection options of the stage."""
+    return PairOptions(min_overlap=conf.min_overlap, spatial_neighbours=conf.spatial_neighbours,
+                       exhaustive_max_images=conf.exhaustive_max_images)
+
+
 def median_resolution(resolutions: list[Resolution]) -> Resolution:
     """The block's median scan by effective pixel (the upper one of an even count)."""
     return sorted(resolutions, key=lambda r: r.factor)[len(resolutions) // 2]
 
 
-class _ViewTransform:
-    """Pixel <-> film of a scan seen through a left-right flip (mirrored scans: SIFT is not mirror-invariant,
-    so a scanned-emulsion-down frame is matched through a flipped view that shows the film the right way)."""
+class _ScanReader:
+    """The window reader of a scan's view (matching/views.py: flipped for a mirrored inner orientation), opened
+    in the worker process."""
 
-    def __init__(self, io, width: int, flip: bool):
-        self.io, self.width, self.flip = io, width, flip
-
-    def _view(self, colrow):
-        c = np.array(colrow, float).reshape(-1, 2)
-        if self.flip:
-            c[:, 0] = self.width - 1 - c[:, 0]
-        return c
-
-    def film_from_pixel(self, colrow_px):
-        return self.io.film_from_pixel(self._view(colrow_px))
-
-    def pixel_from_film(self, xy_film_mm):
-        return self._view(self.io.pixel_from_film(np.asarray(xy_film_mm, float).reshape(-1, 2)))
-
-
-class _ViewReader:
-    """A window reader of the scan (flipped left-right when `flip`), opened in the worker process."""
-
-    def __init__(self, path: str, flip: bool):
-        self.reader = WindowReader(Path(path))
-        self.flip = flip
-        self.shape = self.reader.shape
+    def __init__(self, path: str, view: ScanView | None = None):
+        self.file = WindowReader(Path(path))
+        self.shape = self.file.shape
+        self.read = (view or ScanView(self.shape[1], False)).reader(self.file, self.shape)
 
     def __call__(self, row0, col0, height, width):
-        if not self.flip:
-            return self.reader(row0, col0, height, width)
-        w = self.shape[1]
-        return self.reader(row0, w - col0 - width, height, width)[:, ::-1]
+        return self.read(row0, col0, height, width)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
-        self.reader.close()
-
-
-def _view_transform(t: dict, width: int) -> _ViewTransform:
-    io = io_from_json(t)
-    return _ViewTransform(io, width, bool(io.mirrored))
+        self.file.close()
 
 
 @dataclass(frozen=True)
 class _FeatureJob:
     image: str
     scan: str
-    transform: dict
+    transform: object  # adjustment.interior.InteriorOrientation
     mask: FilmMask
     options: FeatureOptions
 
 
 def _features(job: _FeatureJob):
-    io = io_from_json(job.transform)
-    with _ViewReader(job.scan, bool(io.mirrored)) as r:
-        return extract_features(r, r.shape, _ViewTransform(io, r.shape[1], bool(io.mirrored)), job.mask,
+    io = job.transform
+    with _ScanReader(job.scan) as scan:
+        view = ScanView.of(io, scan.shape[1])
+        return extract_features(view.reader(scan, scan.shape), scan.shape, view.transform(io), job.mask,
                                 job.options, job.image)
 
 
@@ -164,7 +162,7 @@ def _match(args):
 
 
 def _resolution(scan: str) -> Resolution:
-    with _ViewReader(scan, False) as r:
+    with _ScanReader(scan) as r:
         try:
             return effective_resolution(r, r.shape)
         except LsmError as e:
@@ -173,14 +171,14 @@ def _resolution(scan: str) -> Resolution:
 
 
 def _references(args):
-    scan, flip, at, lopt = args
-    with _ViewReader(scan, flip) as r:
+    scan, view, at, lopt = args
+    with _ScanReader(scan, view) as r:
         return reference_patches(r, at, lopt)
 
 
 def _refine(args):
-    scan, flip, jobs, lopt = args
-    with _ViewReader(scan, flip) as r:
+    scan, view, jobs, lopt = args
+    with _ScanReader(scan, view) as r:
         return jobs, refine_points(r, jobs.ref_patches, jobs.colrow_init_px, jobs.affine_init, lopt, shape_px=r.shape)
 
 
@@ -188,11 +186,10 @@ def run(ctx: StageContext) -> dict:
     """Tie points of the block."""
     conf: MatchingConf = ctx.conf
     norm = load_normalized(ctx.upstream_dir("import"))
-    transforms = json.loads((ctx.upstream_dir("inner_orientation") / "transforms.json").read_text())
+    transforms = inner.read_transforms(ctx.upstream_dir("inner_orientation"))
     rows = [r for r in norm.images if r["image"] in transforms]
     if len(rows) < 2:
-        ctx.write_csv("tie_points.csv", ["point", "image", "x_mm", "y_mm", "col_px", "row_px", "sigma_mm",
-                                         "correlation"], [])
+        write_tie_points(ctx, TiePoints.empty())
         return {"n_images": len(rows), "n_tie_points": 0, "note": "fewer than two oriented scans"}
     cam = norm.camera
     ids = [r["image"] for r in rows]
@@ -214,18 +211,18 @@ def run(ctx: StageContext) -> dict:
         A = np.array([[float(pos[i][k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for i in ids])
         R = rotation_from_angles(A[:, 0], A[:, 1], A[:, 2], norm.frame.get("angles", "phi_omega_kappa"))
         pairs = select_pairs(len(ids), centers_m=C, R=R, camera=cam, z_m=z_mean,
-                             options=PairOptions(min_overlap=conf.min_overlap), image_ids=ids)
+                             options=pair_options(conf), image_ids=ids)
         sig_xyz = float(np.median([float(pos[i]["sigma_x_m"]) for i in ids]))
         sig_ang = float(np.median([float(pos[i]["sigma_phi_rad"]) for i in ids]))
         height = float(np.median(C[:, 2]) - z_mean)
-        tol = tolerance_from_pos(cam, height, sig_xyz, sig_ang, unmodelled_m=3.0,
+        tol = tolerance_from_pos(cam, height, sig_xyz, sig_ang, unmodelled_m=conf.position_tolerance_m,
                                  unmodelled_rad=np.radians(conf.attitude_tolerance_deg))
         half = 0.5 * conf.terrain_relief_m
         preds = [PairPrediction(camera=cam, center_a_m=C[a], R_a=R[a], center_b_m=C[b], R_b=R[b],
                                 z_min_m=z_mean - half, z_max_m=z_mean + half, tolerance_mm=tol)
                  for a, b in pairs.pairs]
     else:
-        pairs = select_pairs(len(ids), image_ids=ids)
+        pairs = select_pairs(len(ids), options=pair_options(conf), image_ids=ids)
         preds = [None] * len(pairs.pairs)
     matches = ctx.map(_match, [(feats[a], feats[b], p, int(a), int(b)) for (a, b), p in zip(pairs.pairs, preds)],
                       "pairs")
@@ -235,42 +232,37 @@ def run(ctx: StageContext) -> dict:
     scans = [r["scan"] for r in rows]
     resolutions = ctx.map(_resolution, scans, "effective resolution") if conf.lsm_resolution == "measured" else None
     lopt = conf.lsm_options_at(resolutions)
-    views = [_view_transform(transforms[i], int(r["width_px"])) for i, r in zip(ids, rows)]
-    flips = [v.flip for v in views]
-    refs = ctx.map(_references, [(scans[i], flips[i], plan.reference_positions(i)[1], lopt)
+    views = [ScanView.of(transforms[i], int(r["width_px"])) for i, r in zip(ids, rows)]
+    refs = ctx.map(_references, [(scans[i], views[i], plan.reference_positions(i)[1], lopt)
                                  for i in range(len(ids))], "reference patches")
     patches = {}
     for i in range(len(ids)):
         patches.update({int(k): v for k, v in zip(plan.reference_positions(i)[0], refs[i])})
-    refined = ctx.map(_refine, [(scans[i], flips[i], plan.search_jobs(i, patches), lopt) for i in range(len(ids))],
+    refined = ctx.map(_refine, [(scans[i], views[i], plan.search_jobs(i, patches), lopt) for i in range(len(ids))],
                       "lsm")
-    tie = collect_tie_points(plan, dict(enumerate(refined)), views, max_sigma_px=conf.max_sigma_px)
+    tie = collect_tie_points(plan, dict(enumerate(refined)), [v.transform(transforms[i]) for i, v in zip(ids, views)],
+                             max_sigma_px=conf.max_sigma_px)
     # scan pixels of the original (unflipped) scans
-    colrow = np.array(tie.colrow_px, float)
+    colrow = np.array(tie.colrow_px, float).reshape(-1, 2)
     for k, v in enumerate(views):
-        if v.flip:
-            sel = tie.obs_image == k
-            colrow[sel, 0] = v.width - 1 - colrow[sel, 0]
-    px_mm = np.array([float(np.mean(io_from_json(transforms[i]).scale_um_per_px)) * 1e-3 for i in ids])
+        sel = tie.obs_image == k
+        colrow[sel] = v.scan_from_view(colrow[sel])
+    px_mm = np.array([float(np.mean(transforms[i].scale_um_per_px)) * 1e-3 for i in ids])
     sigma = np.maximum(tie.sigma_mm, conf.min_sigma_px * px_mm[tie.obs_image])
-    ctx.write_csv("tie_points.csv", ["point", "image", "x_mm", "y_mm", "col_px", "row_px", "sigma_mm",
-                                     "lsm_sigma_px", "correlation"],
-                  [[f"M{int(t):06d}", ids[int(i)], *map(float, xy), *map(float, cr), float(s), float(sp), float(c)]
-                   for t, i, xy, cr, s, sp, c in zip(tie.obs_track, tie.obs_image, tie.xy_film_mm, colrow,
-                                                     sigma, tie.sigma_px, tie.correlation)])
+    write_tie_points(ctx, TiePoints(point=[f"M{int(t):06d}" for t in tie.obs_track],
+                                    image=[ids[int(i)] for i in tie.obs_image],
+                                    xy_film_mm=np.asarray(tie.xy_film_mm, float).reshape(-1, 2),
+                                    colrow_px=colrow.reshape(-1, 2), sigma_mm=np.asarray(sigma, float),
+                                    lsm_sigma_px=np.asarray(tie.sigma_px, float),
+                                    correlation=np.asarray(tie.correlation, float)))
     stats = image_statistics(tie, len(ids), cam.format_mm)
     if conf.colmap_database:
         from ..colmap_db import write_colmap_database
 
         shapes = [(int(r["height_px"]), int(r["width_px"])) for r in rows]
-        kps = []
-        for f, v in zip(feats, views):
-            c = np.array(f.colrow_px, float)
-            if v.flip:
-                c[:, 0] = v.width - 1 - c[:, 0]
-            kps.append(c)
-        write_colmap_database(ctx.path("matches.db"), ids, shapes, kps, matches,
-                              focal_px=[cam.focal_mm * 1e3 / float(np.mean(io_from_json(transforms[i]).scale_um_per_px))
+        kps = [v.scan_from_view(f.colrow_px) for f, v in zip(feats, views)]
+        write_colmap_database(matches_db_path(ctx), ids, shapes, kps, matches,
+                              focal_px=[cam.focal_mm * 1e3 / float(np.mean(transforms[i].scale_um_per_px))
                                         for i in ids])
     rays = np.bincount(tie.obs_track, minlength=tie.n_tracks) if tie.n_tracks else np.zeros(0, int)
     return {"n_images": len(ids), "n_pairs": len(pairs.pairs), "pair_method": pairs.method,

@@ -3,9 +3,10 @@ mm through each image's inner orientation, and (once it exists) the tie points o
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
+
+from ..artifacts import inner
+from ..artifacts.tiepoints import read_tie_points
 
 
 def image_observations(upstream: dict, norm, mode: str) -> tuple[list[dict], dict]:
@@ -17,13 +18,9 @@ def image_observations(upstream: dict, norm, mode: str) -> tuple[list[dict], dic
               "scan_pixel_measurements": 0, "scan_pixel_skipped_in_film_file": 0, "scan_pixel_unused": 0}
     rows: list[dict] = []
     report["matched_tie_points"] = 0
-    if mode != "film" and "matching" in upstream and (upstream["matching"] / "tie_points.csv").is_file():
-        import csv
-
-        with open(upstream["matching"] / "tie_points.csv", newline="") as f:
-            tie = list(csv.DictReader(f))
-        rows += [{"point": r["point"], "image": r["image"], "x_mm": float(r["x_mm"]), "y_mm": float(r["y_mm"]),
-                  "sigma_mm": float(r["sigma_mm"])} for r in tie]
+    tie = read_tie_points(upstream["matching"]) if mode != "film" and "matching" in upstream else None
+    if tie is not None:
+        rows += tie.observation_rows()
         report["matched_tie_points"] = len(tie)
     px = norm.image_points_px or []
     if mode == "film" or not px:
@@ -33,21 +30,16 @@ def image_observations(upstream: dict, norm, mode: str) -> tuple[list[dict], dic
         report["scan_pixel_unused"] = len(px)
         report["note"] = "scan-pixel measurements need the inner_orientation stage"
         return rows, report
-    io_dir = upstream["inner_orientation"]
-    transforms = json.loads((io_dir / "transforms.json").read_text())
-    from .inner_orientation import io_from_json
-
-    cache = {}
+    transforms = inner.read_transforms(upstream["inner_orientation"])
     for r in px:
         key = (r["point"], r["image"])
         if key in film_pairs:
             report["scan_pixel_skipped_in_film_file"] += 1
             continue
-        t = transforms.get(r["image"])
-        if t is None:
+        io = transforms.get(r["image"])
+        if io is None:
             report["scan_pixel_unused"] += 1
             continue
-        io = cache.get(r["image"]) or cache.setdefault(r["image"], io_from_json(t))
         colrow = np.array([float(r["col_px"]), float(r["row_px"])])
         xy = io.film_from_pixel(colrow)
         scale = np.mean(io.scale_um_per_px) * 1e-3  # mm per px

@@ -7,68 +7,40 @@ POS alone show large y-parallax; the adjusted ones are at the image-noise level.
 
 from __future__ import annotations
 
-import csv
-import json
 import time
 from dataclasses import dataclass, replace
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
 from adjustment.frames import LocalFrame
 from adjustment.posmodel import apply_pos_calibration
-from adjustment.rotation import rotation_from_angles
 from adjustment.stereo import dg_comparison, eo_from_block_pos, make_model, model_pairs, strips_from_pos
-from orthophoto.dense import FusedDsm, ModelHeights, SgbmOptions, dense_model, fuse_windows
+from orthophoto.dense import (FusedDsm, ModelHeights, SgbmOptions, default_cell_m, dense_model, fuse_windows,
+                              plan_models)
 from orthophoto.epipolar import EpipolarGeometry, epipolar_geometry
 from orthophoto.grid import Grid, GridError, Surface, fill_holes, surface_from_points
 from orthophoto.mosaic import Mosaic
 from orthophoto.rectify import (GroundFrame, OrientedImage, OrthoError, footprint_bounds, local_ground_frame,
                                 orthophoto_grid)
 
+from ..artifacts import adjusted, inner
+from ..artifacts.imported import load_geoid, load_normalized
+from ..artifacts.products import epipolar_folder, orthophoto_paths, per_image_path, write_comparison, write_dense_models
 from ..config import option
 from ..errors import InputError, StageError
-from ..normalized import load_geoid
 from ..project import Project
 from ..runner import Stage, StageContext
-from .adjustment_stage import AdjustmentConf, load_block, load_calibration
-from .inner_orientation import io_from_json
-
-
-def _rows(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def adjusted_eo(adj_dir: Path, image_ids: list[str], conv) -> tuple[np.ndarray, np.ndarray]:
-    """Adjusted centres (local frame) and rotations of the images, from the adjustment's orientations.csv."""
-    eo = {r["image"]: r for r in _rows(adj_dir / "orientations.csv")}
-    c = np.array([[float(eo[i][k]) for k in ("x_m", "y_m", "z_m")] for i in image_ids])
-    a = np.radians([[float(eo[i][k]) for k in ("phi_deg", "omega_deg", "kappa_deg")] for i in image_ids])
-    return c, rotation_from_angles(a[:, 0], a[:, 1], a[:, 2], conv)
-
-
-def _without_rejected(block, adj_dir: Path):
-    """The block without the image observations the adjustment rejected as blunders (its rejected.csv)."""
-    p = adj_dir / "rejected.csv"
-    if not p.is_file():
-        return block
-    bad = {(r["point"], r["image"]) for r in _rows(p) if r.get("group") == "image"}
-    if not bad:
-        return block
-    o = block.observations
-    keep = np.array([(block.point_ids[pi], block.image_ids[ii]) not in bad
-                     for pi, ii in zip(o.point_index, o.image_index)], bool)
-    obs = replace(o, image_index=o.image_index[keep], point_index=o.point_index[keep],
-                  xy_film_mm=o.xy_film_mm[keep], sigma_mm=o.sigma_mm[keep])
-    return replace(block, observations=obs)
+from .adjustment_stage import AdjustmentConf, load_calibration
 
 
 def _orientation_sets(project: Project, upstream: dict, conf_adj: AdjustmentConf):
-    norm, block, _ = load_block(project, upstream, conf_adj)
-    block = _without_rejected(block, upstream["adjustment"])
-    conv = conf_adj.angle_convention or block.convention
-    sets = {"adjusted": adjusted_eo(upstream["adjustment"], block.image_ids, conv)}
+    """The normalised inputs, the block the adjustment adjusted (without the observations it rejected), and
+    the orientation sets: adjusted, DG uncalibrated and (with a known calibration) DG calibrated."""
+    norm = load_normalized(upstream["import"])
+    block = adjusted.read_block(upstream["adjustment"]).kept()
+    sets = {"adjusted": adjusted.read_orientations(upstream["adjustment"]).for_images(block.image_ids)}
     if block.pos is not None:
         sets["dg_uncalibrated"] = eo_from_block_pos(block, conf_adj.lever_arm_m, (0.0, 0.0, 0.0))
         cal = load_calibration(project, conf_adj, block, required=False)
@@ -76,6 +48,14 @@ def _orientation_sets(project: Project, upstream: dict, conf_adj: AdjustmentConf
             b2 = replace(block, pos=apply_pos_calibration(block.pos, cal))
             sets["dg_calibrated"] = eo_from_block_pos(b2, cal.lever_arm_m, cal.boresight_rad)
     return norm, block, sets
+
+
+def _block_counts(block) -> dict:
+    """How many image observations, points and tie points the products' block has."""
+    o = block.observations
+    ground = set(int(i) for i in block.ground.point_index)
+    used = set(int(i) for i in o.point_index)
+    return {"n_observations": len(o), "n_points": len(used), "n_tie_points": len(used - ground)}
 
 
 # ---------------------------------------------------------------------------------------------------- dg
@@ -97,20 +77,18 @@ def run_dg(ctx: StageContext) -> dict:
         return {"note": "no POS: direct georeferencing needs GNSS/IMU observations", "comparison": {}}
     strips = strips_from_pos(block)
     comparison = dg_comparison(block, sets, strips)
-    ctx.write_json("comparison.json", comparison)
-    rows = [[name, model, v] for name, res in comparison["orientations"].items()
-            for model, v in res.get("y_parallax_rms_um_per_model", {}).items()]
-    ctx.write_csv("models.csv", ["orientation", "model", "y_parallax_rms_um"], rows)
+    write_comparison(ctx, comparison)
     pairs_written = 0
     if ctx.conf.epipolar_pairs and "inner_orientation" in ctx.upstream:
         pairs_written = _write_pairs(ctx, norm, block, sets["adjusted"], strips)
-    return {"comparison": comparison, "n_models": len(model_pairs(strips)), "epipolar_pairs": pairs_written}
+    return {"comparison": comparison, "n_models": len(model_pairs(strips)), "epipolar_pairs": pairs_written,
+            "block": _block_counts(block)}
 
 
 def _oriented_images(norm, block, upstream: dict, eo) -> list[OrientedImage]:
     from ..rasters import RasterWindowReader
 
-    transforms = json.loads((upstream["inner_orientation"] / "transforms.json").read_text())
+    transforms = inner.read_transforms(upstream["inner_orientation"])
     scans = {r["image"]: r for r in norm.images}
     c, R = eo
     out = []
@@ -121,7 +99,7 @@ def _oriented_images(norm, block, upstream: dict, eo) -> list[OrientedImage]:
         r = scans[im]
         out.append(OrientedImage(name=im, read_window=RasterWindowReader(r["scan"]),
                                  size_px=(int(r["width_px"]), int(r["height_px"])),
-                                 pixel_film=io_from_json(transforms[im]), camera=block.camera, center_m=c[i], R=R[i],
+                                 pixel_film=transforms[im], camera=block.camera, center_m=c[i], R=R[i],
                                  film_bounds_mm=(-f[0] + 3, -f[1] + 3, f[0] - 3, f[1] - 3)))
     return out
 
@@ -163,7 +141,7 @@ def _write_pairs(ctx, norm, block, eo, strips) -> int:
     images = {im.name: im for im in _oriented_images(norm, block, ctx.upstream, eo)}
     c, R = eo
     z_ref = _z_ref(norm, c)
-    folder = ctx.path("epipolar")  # the folder; write_epipolar_pair creates it
+    folder = epipolar_folder(ctx)  # write_epipolar_pair creates it
     jobs = []
     for left, right in model_pairs(strips):
         a, b = block.image_ids[left], block.image_ids[right]
@@ -178,8 +156,19 @@ def _write_pairs(ctx, norm, block, eo, strips) -> int:
 # ---------------------------------------------------------------------------------------------- orthophoto
 
 
-SURFACES = ("dense", "tie_points", "dem")
-DSM_FILLS = ("tie_points", "interpolate")
+class SurfaceKind(StrEnum):
+    """The surface the orthophotos are rectified onto."""
+
+    DENSE = "dense"
+    TIE_POINTS = "tie_points"
+    DEM = "dem"
+
+
+class DsmFill(StrEnum):
+    """How holes of the dense DSM are filled."""
+
+    TIE_POINTS = "tie_points"
+    INTERPOLATE = "interpolate"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -187,9 +176,9 @@ class OrthophotoConf:
     """Options of the orthophoto stage."""
 
     cell_m: float = option(0.0, "ground cell of the orthophotos (m); 0 = the mean ground pixel of the scans")
-    surface: str = option("tie_points", "surface to rectify onto, written as dsm.tif: dense (SGBM on the "
-                                        "normalised pairs of the adjusted models), tie_points (the adjusted "
-                                        "points) or dem")
+    surface: SurfaceKind = option(SurfaceKind.TIE_POINTS, "surface to rectify onto, written as dsm.tif: dense (SGBM "
+                                                          "on the normalised pairs of the adjusted models), "
+                                                          "tie_points (the adjusted points) or dem")
     dem: str = option("", "external DEM (GeoTIFF, any CRS; heights as the GCPs') for surface = 'dem'")
     surface_cell_m: float = option(0.0, "cell of the tie-point surface (m); 0 = 8 orthophoto cells")
     dsm_cell_m: float = option(0.0, "cell of the dense DSM (m); 0 = twice the normalised images' ground pixel")
@@ -199,21 +188,18 @@ class OrthophotoConf:
     dense_speckle_px: int = option(4000, "matched patches smaller than this (normalised pixels) that jump from "
                                          "their surroundings are dropped (mismatches on periodic texture)")
     dense_max_sigma_px: float = option(0.1, "refined disparities whose own precision is worse (px) are dropped")
-    dense_fill: str = option("tie_points", "holes of the dense DSM: tie_points (the tie-point surface plus the "
-                                           "interpolated offset of the surrounding cells) or interpolate (from "
-                                           "the surrounding cells only)")
+    dense_fill: DsmFill = option(DsmFill.TIE_POINTS, "holes of the dense DSM: tie_points (the tie-point surface plus "
+                                                     "the interpolated offset of the surrounding cells) or "
+                                                     "interpolate (from the surrounding cells only)")
     dense_min_models: int = option(1, "cells measured by fewer models are holes (filled)")
     dg_mosaic: bool = option(True, "also a mosaic from the direct-georeferencing orientations, for comparison")
     per_image: bool = option(False, "also write one orthophoto per image")
-    workers: int = option(2, "threads for rectification and compression")
+    workers: int = option(2, "threads for rectification and compression (does not change results)",
+                          affects_results=False)
 
     def validate(self) -> None:
-        if self.surface not in SURFACES:
-            raise ValueError(f"surface must be one of {', '.join(SURFACES)}, got {self.surface!r}")
         if self.surface == "dem" and not self.dem:
             raise ValueError("surface = 'dem' needs dem = 'path/to/dem.tif'")
-        if self.dense_fill not in DSM_FILLS:
-            raise ValueError(f"dense_fill must be one of {', '.join(DSM_FILLS)}, got {self.dense_fill!r}")
         if self.dense_block_size < 1 or self.dense_block_size % 2 == 0:
             raise ValueError(f"dense_block_size must be a positive odd number, got {self.dense_block_size}")
         if self.dense_max_pixels < 10_000:
@@ -302,37 +288,20 @@ def _dense_dsm(ctx: StageContext, conf: OrthophotoConf, block, eo, images: list[
                          "give pos.csv or use surface = 'tie_points'", ctx.project.path)
     by_name = {im.name: im for im in images}
     c, R = eo
-    z_all = (float(np.min(xyz_local[:, 2])), float(np.max(xyz_local[:, 2])))
-    jobs, names = [], []
-    for left, right in model_pairs(strips_from_pos(block)):
-        a, b = block.image_ids[left], block.image_ids[right]
-        if a not in by_name or b not in by_name:
-            continue
-        model = make_model(left, right, c, R, block.image_ids)
-        # the heights of the tie points near the model (within a footprint of the base's middle) bound the
-        # disparities to search
-        mid = 0.5 * (c[left] + c[right])
-        reach = 0.6 * float(np.max(block.camera.format_mm)) / block.camera.focal_mm * (mid[2] - z_all[0])
-        near = np.hypot(xyz_local[:, 0] - mid[0], xyz_local[:, 1] - mid[1]) < reach
-        zr = (float(np.min(xyz_local[near, 2])), float(np.max(xyz_local[near, 2]))) if near.sum() >= 3 else z_all
-        geom = epipolar_geometry(model, by_name[a], by_name[b], 0.5 * (zr[0] + zr[1]),
-                                 max_pixels=conf.dense_max_pixels)
-        jobs.append((geom, by_name[a], by_name[b], zr))
-        names.append(f"{a}__{b}")
-    if not jobs:
+    pairs = [(f"{block.image_ids[a]}__{block.image_ids[b]}", make_model(a, b, c, R, block.image_ids),
+              by_name[block.image_ids[a]], by_name[block.image_ids[b]])
+             for a, b in model_pairs(strips_from_pos(block))
+             if block.image_ids[a] in by_name and block.image_ids[b] in by_name]
+    if not pairs:
         raise InputError("[orthophoto] surface = 'dense': no stereo model has both scans oriented; "
                          "use surface = 'tie_points'", ctx.project.path)
-    if conf.dsm_cell_m:
-        cell = conf.dsm_cell_m
-    else:  # twice the normalised images' ground pixel (median over the models)
-        gp = [g.pixel_mm / g.focal_mm * (0.5 * (g.model.center_left_m[2] + g.model.center_right_m[2]) -
-                                          0.5 * (zr[0] + zr[1])) for g, _, _, zr in jobs]
-        cell = 2.0 * float(np.median(gp))
-    grid = Grid.covering(bounds, cell)
+    plans = plan_models(pairs, xyz_local, conf.dense_max_pixels)
+    names = [p.name for p in plans]
+    grid = Grid.covering(bounds, conf.dsm_cell_m or default_cell_m(plans))
     opts = SgbmOptions(block_size=conf.dense_block_size, speckle_window=conf.dense_speckle_px,
                        refine_max_sigma_px=conf.dense_max_sigma_px)
     t0 = time.perf_counter()
-    models = ctx.map(_dense_job, [_DenseJob(g, lft, rgt, grid, frame, opts, zr) for g, lft, rgt, zr in jobs],
+    models = ctx.map(_dense_job, [_DenseJob(p.geom, p.left, p.right, grid, frame, opts, p.z_range_m) for p in plans],
                      "dense matching")
     t1 = time.perf_counter()
     reference = tie_surface.sample_grid(grid) if conf.dense_fill == "tie_points" else None
@@ -343,8 +312,7 @@ def _dense_dsm(ctx: StageContext, conf: OrthophotoConf, block, eo, images: list[
     per_model = [{"model": n, "matched_share": round(m.n_matched / max(m.n_valid, 1), 4),
                   "pixel_um": round(m.pixel_mm * 1e3, 3), "disparity_range_px": m.disparity_range_px}
                  for n, m in zip(names, models)]
-    ctx.write_csv("dense_models.csv", ["model", "matched_share", "pixel_um", "disparity_range_px"],
-                  [[r["model"], r["matched_share"], r["pixel_um"], r["disparity_range_px"]] for r in per_model])
+    write_dense_models(ctx, per_model)
     return fused, {"n_models": len(models), "fill": conf.dense_fill,
                    "matched_share_mean": round(float(np.mean([r["matched_share"] for r in per_model])), 4),
                    "normalised_pixel_um": [round(float(np.min([r["pixel_um"] for r in per_model])), 1),
@@ -393,8 +361,8 @@ def run_orthophoto(ctx: StageContext) -> dict:
     images = _oriented_images(norm, block, ctx.upstream, sets["adjusted"])
     if not images:
         return {"note": "no oriented scans: nothing to rectify", "files": []}
-    pts = [r for r in _rows(ctx.upstream_dir("adjustment") / "points.csv") if r["crs_x"]]
-    xyz = np.array([[float(r[k]) for k in ("crs_x", "crs_y", "crs_z")] for r in pts])
+    pts = adjusted.read_points(ctx.upstream_dir("adjustment"))
+    xyz = pts.crs_xyz[pts.determined()]
     zr = (float(np.min(xyz[:, 2])), float(np.max(xyz[:, 2])))
     b = np.array([footprint_bounds(im, zr, frame) for im in images])
     bounds = (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max())
@@ -415,7 +383,7 @@ def run_orthophoto(ctx: StageContext) -> dict:
         cell = conf.surface_cell_m or 8 * probe.cell_m
         tie_surface = surface_from_points(xyz, Grid.covering(bounds, cell))
         if conf.surface == "dense":
-            xyz_local = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in pts])
+            xyz_local = pts.xyz_m[pts.determined()]
             try:
                 fused, dense = _dense_dsm(ctx, conf, block, sets["adjusted"], images, frame, xyz_local, bounds,
                                           tie_surface)
@@ -425,18 +393,21 @@ def run_orthophoto(ctx: StageContext) -> dict:
         else:
             fused = _points_dsm(xyz, tie_surface)
     surface = fused.surface
-    write_dsm(ctx.out_dir, "dsm", fused, ctx.project.crs)
+    paths = orthophoto_paths(ctx)
+    write_dsm(paths["folder"], paths["dsm_stem"], fused, ctx.project.crs)
     grid = orthophoto_grid(images, surface, conf.cell_m or None, frame)
-    files = write_mosaic(ctx.path("mosaic.tif"), Mosaic(images, grid, surface, frame), ctx.project.crs,
-                         seams_path=ctx.path("seams.tif"), workers=conf.workers)
-    out = {"dsm": "dsm.tif", "dsm_count": "dsm_count.tif", "mosaic": "mosaic.tif", "seams": "seams.tif"}
+    write_mosaic(paths["mosaic"], Mosaic(images, grid, surface, frame), ctx.project.crs, seams_path=paths["seams"],
+                 workers=conf.workers)
+    stem = paths["dsm_stem"]
+    out = {"dsm": f"{stem}.tif", "dsm_count": f"{stem}_count.tif", "mosaic": paths["mosaic"].name,
+           "seams": paths["seams"].name}
     if conf.dg_mosaic and "dg_uncalibrated" in sets:
         dg_images = _oriented_images(norm, block, ctx.upstream, sets.get("dg_calibrated", sets["dg_uncalibrated"]))
-        write_mosaic(ctx.path("mosaic_dg.tif"), Mosaic(dg_images, grid, surface, frame), ctx.project.crs,
+        write_mosaic(paths["mosaic_dg"], Mosaic(dg_images, grid, surface, frame), ctx.project.crs,
                      workers=conf.workers)
-        out["mosaic_dg"] = "mosaic_dg.tif"
+        out["mosaic_dg"] = paths["mosaic_dg"].name
     if conf.per_image:
-        write_orthophotos([(im, grid, surface, ctx.path(f"images/{im.name}.tif")) for im in images],
+        write_orthophotos([(im, grid, surface, per_image_path(ctx, im.name)) for im in images],
                           ctx.project.crs, workers=conf.workers, frame=frame)
         out["per_image"] = len(images)
     return {"grid": {"cell_m": grid.cell_m, "width": grid.width, "height": grid.height,

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..artifacts import read_manifest
+from ..artifacts.products import write_report
 from ..project import Project
 from ..report import build_report
-from ..runner import MANIFEST, Stage, StageContext
+from ..runner import Stage, StageContext
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -19,9 +20,9 @@ class ReportConf:
 def run(ctx: StageContext) -> dict:
     """Write report.html and return the gathered summary."""
     dirs = {u: ctx.upstream_dir(u) for u in ctx.stage.upstream}
-    manifests = {u: json.loads((d / MANIFEST).read_text()) for u, d in dirs.items() if (d / MANIFEST).is_file()}
+    manifests = {u: m for u, d in dirs.items() if (m := read_manifest(d)) is not None}
     doc, summary = build_report(ctx.project, dirs, manifests)
-    ctx.write_text("report.html", doc)
+    write_report(ctx, doc)
     return summary
 
 

@@ -1,4 +1,4 @@
-"""The import stage's normalised tables: writing them, and loading them back for the later stages.
+"""The import stage's files: the normalised tables, their one writer and their one reader.
 
 Internal units: metres in a local object frame, film millimetres, radians. The frame is described in
 frame.json; until the reference-frame module is wired in, the local frame is the project CRS shifted to a
@@ -17,6 +17,25 @@ from adjustment.block import Block, GroundPoints, ImageObservations, PosObservat
 from adjustment.camera import Camera
 from adjustment.rotation import AngleConvention
 
+FRAME = "frame.json"
+GEOID = "geoid.npz"
+CAMERA = "camera.json"
+POS = "pos.csv"
+IMAGES = "images.csv"
+GCPS = "gcps.csv"
+GEODETIC = "geodetic.csv"
+FILM_POINTS = "film_points.csv"
+IMAGE_POINTS_PX = "image_points_px.csv"
+FIDUCIALS_MANUAL = "fiducials_manual.csv"
+
+
+def camera_to_json(cam: Camera) -> dict:
+    """The camera's own fields as JSON (camera.json holds them, plus the import's extras)."""
+    return {"name": cam.name, "focal_mm": cam.focal_mm, "pp_mm": list(cam.pp_mm), "radial_k": list(cam.radial_k),
+            "decentering_p": list(cam.decentering_p), "format_mm": list(cam.format_mm),
+            "fiducial_ids": list(cam.fiducial_ids), "fiducials_mm": np.asarray(cam.fiducials_mm).tolist(),
+            "pixel_pitch_um": cam.pixel_pitch_um, "sensor_px": list(cam.sensor_px) if cam.sensor_px else None}
+
 
 def write_normalized(ctx, data: dict, conf) -> dict:
     """Write the normalised inputs into the stage folder; return the stage summary."""
@@ -27,16 +46,12 @@ def write_normalized(ctx, data: dict, conf) -> dict:
 
     conversion, local_xyz = data["conversion"], data["local"]
     frame = {**conversion.description, "angles": conf.pos_angles.value}
-    ctx.write_json("frame.json", frame)
+    ctx.write_json(FRAME, frame)
     if conversion.geoid.kind == "grid":
-        np.savez_compressed(ctx.path("geoid.npz"), grid_m=conversion.geoid.grid_m,
+        np.savez_compressed(ctx.path(GEOID), grid_m=conversion.geoid.grid_m,
                             affine=np.asarray(conversion.geoid.affine), name=conversion.geoid.name)
-    ctx.write_json("camera.json", {
-        "name": cam.name, "kind": cam_file.kind, "focal_mm": cam.focal_mm, "pp_mm": list(cam.pp_mm),
-        "ppa_mm": list(cam_file.ppa_mm), "radial_k": list(cam.radial_k), "decentering_p": list(cam.decentering_p),
-        "format_mm": list(cam.format_mm), "fiducial_ids": list(cam.fiducial_ids),
-        "fiducials_mm": cam.fiducials_mm.tolist(), "pixel_pitch_um": cam.pixel_pitch_um,
-        "sensor_px": list(cam.sensor_px) if cam.sensor_px else None, "mark": cam_file.mark,
+    ctx.write_json(CAMERA, {
+        **camera_to_json(cam), "kind": cam_file.kind, "ppa_mm": list(cam_file.ppa_mm), "mark": cam_file.mark,
         "template_path": str(cam_file.template_path) if cam_file.template_path else None,
         "template_pixel_um": cam_file.template_pixel_um,
         "data_strip_mm": list(cam_file.data_strip_mm) if cam_file.data_strip_mm else None})
@@ -56,11 +71,11 @@ def write_normalized(ctx, data: dict, conf) -> dict:
             strip_of[im], time_of[im] = int(strips[i]), float(pos.time_s[i])
             rows.append([im, float(pos.time_s[i]), int(strips[i]), *map(float, local[i]),
                          *map(float, angles[i]), *map(float, sig_xyz[i]), *map(float, sig_ang[i])])
-        ctx.write_csv("pos.csv", ["image", "time_s", "strip", "x_m", "y_m", "z_m", "phi_rad", "omega_rad",
+        ctx.write_csv(POS, ["image", "time_s", "strip", "x_m", "y_m", "z_m", "phi_rad", "omega_rad",
                                   "kappa_rad", "sigma_x_m", "sigma_y_m", "sigma_z_m", "sigma_phi_rad",
                                   "sigma_omega_rad", "sigma_kappa_rad"], rows)
     scans = data["scans"]
-    ctx.write_csv("images.csv", ["image", "scan", "width_px", "height_px", "scan_status", "time_s", "strip"],
+    ctx.write_csv(IMAGES, ["image", "scan", "width_px", "height_px", "scan_status", "time_s", "strip"],
                   [[im, str(scans[im]["path"]) if im in scans else "", scans.get(im, {}).get("width", 0),
                     scans.get(im, {}).get("height", 0), scans.get(im, {}).get("status", "no scan"),
                     time_of.get(im, ""), strip_of.get(im, "")] for im in images])
@@ -70,27 +85,27 @@ def write_normalized(ctx, data: dict, conf) -> dict:
         sv = gcps.surveyed if gcps.surveyed is not None else np.ones((len(gcps.ids), 3), bool)
         xyz_out = np.where(sv, local, np.nan)
         sig_out = np.where(sv, gcps.sigma_xyz_m, np.inf)
-        ctx.write_csv("gcps.csv", ["id", "x_m", "y_m", "z_m", "sigma_x_m", "sigma_y_m", "sigma_z_m", "role"],
+        ctx.write_csv(GCPS, ["id", "x_m", "y_m", "z_m", "sigma_x_m", "sigma_y_m", "sigma_z_m", "role"],
                       [[pid, *map(float, xyz_out[i]), *map(float, sig_out[i]),
                         "check" if gcps.is_check[i] else "control"] for i, pid in enumerate(gcps.ids)])
     if data.get("geodetic") is not None:
         t = data["geodetic"]
-        ctx.write_csv("geodetic.csv", ["kind", "from", "to", "value_m", "sigma_m"],
+        ctx.write_csv(GEODETIC, ["kind", "from", "to", "value_m", "sigma_m"],
                       [[k, pa, pb, float(v), float(sg)]
                        for k, pa, pb, v, sg in zip(t.kinds, t.from_ids, t.to_ids, t.value_m, t.sigma_m)])
     if data["film_points"] is not None:
         t = data["film_points"]
-        ctx.write_csv("film_points.csv", ["point", "image", "x_mm", "y_mm", "sigma_mm"],
+        ctx.write_csv(FILM_POINTS, ["point", "image", "x_mm", "y_mm", "sigma_mm"],
                       [[p, im, float(xy[0]), float(xy[1]), float(s)]
                        for p, im, xy, s in zip(t.point_ids, t.image_ids, t.xy, t.sigma)])
     if data["image_points"] is not None:
         t = data["image_points"]
-        ctx.write_csv("image_points_px.csv", ["point", "image", "col_px", "row_px", "sigma_px"],
+        ctx.write_csv(IMAGE_POINTS_PX, ["point", "image", "col_px", "row_px", "sigma_px"],
                       [[p, im, float(xy[0]), float(xy[1]), float(s)]
                        for p, im, xy, s in zip(t.point_ids, t.image_ids, t.xy, t.sigma)])
     if data["fiducials"] is not None:
         t = data["fiducials"]
-        ctx.write_csv("fiducials_manual.csv", ["image", "fiducial", "col_px", "row_px"],
+        ctx.write_csv(FIDUCIALS_MANUAL, ["image", "fiducial", "col_px", "row_px"],
                       [[im, f, float(xy[0]), float(xy[1])]
                        for im, f, xy in zip(t.image_ids, t.fiducial_ids, t.colrow_px)])
     bad_scans = {im: s["status"] for im, s in scans.items() if s["status"] != "ok"}
@@ -112,7 +127,8 @@ def write_normalized(ctx, data: dict, conf) -> dict:
 # --------------------------------------------------------------------------------------------- loading
 
 
-def _read_csv(path: Path) -> list[dict]:
+def read_csv(path: Path) -> list[dict]:
+    """A CSV file as a list of dicts (strings)."""
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
 
@@ -145,24 +161,24 @@ def camera_from_json(d: dict) -> Camera:
 def load_normalized(folder: Path) -> Normalized:
     """Load the import stage's outputs from its folder."""
     folder = Path(folder)
-    cam = json.loads((folder / "camera.json").read_text())
+    cam = json.loads((folder / CAMERA).read_text())
 
     def opt(name):
         p = folder / name
-        return _read_csv(p) if p.is_file() else None
+        return read_csv(p) if p.is_file() else None
 
-    return Normalized(folder=folder, frame=json.loads((folder / "frame.json").read_text()),
-                      camera=camera_from_json(cam), camera_info=cam, images=_read_csv(folder / "images.csv"),
-                      pos=opt("pos.csv"), gcps=opt("gcps.csv"), film_points=opt("film_points.csv"),
-                      image_points_px=opt("image_points_px.csv"), fiducials_manual=opt("fiducials_manual.csv"),
-                      geodetic=opt("geodetic.csv"))
+    return Normalized(folder=folder, frame=json.loads((folder / FRAME).read_text()),
+                      camera=camera_from_json(cam), camera_info=cam, images=read_csv(folder / IMAGES),
+                      pos=opt(POS), gcps=opt(GCPS), film_points=opt(FILM_POINTS),
+                      image_points_px=opt(IMAGE_POINTS_PX), fiducials_manual=opt(FIDUCIALS_MANUAL),
+                      geodetic=opt(GEODETIC))
 
 
 def load_geoid(norm: Normalized):
     """The geoid the import stage used (none, constant or its grid)."""
     from adjustment.frames import Geoid
 
-    p = norm.folder / "geoid.npz"
+    p = norm.folder / GEOID
     if p.is_file():
         z = np.load(p)
         return Geoid.from_grid(z["grid_m"], tuple(z["affine"]), str(z["name"]))

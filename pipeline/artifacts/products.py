@@ -1,0 +1,64 @@
+"""The files of the product stages: dg (comparison.json, models.csv, epipolar/), orthophoto (dsm.tif,
+dsm_count.tif, mosaic.tif, seams.tif, mosaic_dg.tif, dense_models.csv, images/) and report (report.html)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+COMPARISON = "comparison.json"
+MODELS = "models.csv"
+EPIPOLAR = "epipolar"
+DSM_STEM = "dsm"  # dsm.tif and dsm_count.tif
+MOSAIC = "mosaic.tif"
+SEAMS = "seams.tif"
+MOSAIC_DG = "mosaic_dg.tif"
+DENSE_MODELS = "dense_models.csv"
+PER_IMAGE = "images"
+REPORT = "report.html"
+
+
+def write_comparison(ctx, comparison: dict) -> None:
+    """comparison.json and models.csv (y-parallax RMS per model and orientation set, um)."""
+    ctx.write_json(COMPARISON, comparison)
+    rows = [[name, model, v] for name, res in comparison["orientations"].items()
+            for model, v in res.get("y_parallax_rms_um_per_model", {}).items()]
+    ctx.write_csv(MODELS, ["orientation", "model", "y_parallax_rms_um"], rows)
+
+
+def read_comparison(stage_dir: Path) -> dict:
+    """The dg stage's comparison.json ({} when it wrote none)."""
+    p = Path(stage_dir) / COMPARISON
+    return json.loads(p.read_text()) if p.is_file() else {}
+
+
+def epipolar_folder(ctx) -> Path:
+    """The folder of the normalised pairs (<left>__<right>_left.tif, _right.tif and .json)."""
+    return ctx.path(EPIPOLAR)
+
+
+def write_dense_models(ctx, per_model: list[dict]) -> None:
+    """dense_models.csv: per stereo model, the matched share, normalised pixel (um) and disparity range (px)."""
+    ctx.write_csv(DENSE_MODELS, ["model", "matched_share", "pixel_um", "disparity_range_px"],
+                  [[r["model"], r["matched_share"], r["pixel_um"], r["disparity_range_px"]] for r in per_model])
+
+
+def orthophoto_paths(ctx) -> dict[str, Path]:
+    """Where the orthophoto stage's rasters go: the DSM folder and stem, mosaic, seams, DG mosaic."""
+    return {"folder": ctx.out_dir, "dsm_stem": DSM_STEM, "mosaic": ctx.path(MOSAIC), "seams": ctx.path(SEAMS),
+            "mosaic_dg": ctx.path(MOSAIC_DG)}
+
+
+def per_image_path(ctx, image: str) -> Path:
+    """images/<image>.tif."""
+    return ctx.path(f"{PER_IMAGE}/{image}.tif")
+
+
+def write_report(ctx, html_text: str) -> None:
+    """report.html."""
+    ctx.write_text(REPORT, html_text)
+
+
+def report_path(stage_dir: Path) -> Path:
+    """The report stage's report.html."""
+    return Path(stage_dir) / REPORT
