@@ -1,4 +1,4 @@
-"""Fiducial detection on synthetic and real-mark scans (matching/fiducials.py).
+"""Fiducial detection on synthetic and real-mark scans (matching/fiducials/).
 
 The synthetic scans are drawn here, independently of the detector: a film canvas (scanner border, film base,
 textured image area, a data strip) warped onto the scan by a known affine (scanner scale, orientation, small
