@@ -558,15 +558,53 @@ def _factors(given, shape) -> np.ndarray:
     return f
 
 
-def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | None = None
-                    ) -> tuple[AdjustmentResult, Internals]:
-    """One adjustment with reweighted observations and a warm start; returns the result and its internals.
+@dataclass
+class _Roles:
+    """What every point and observation is in this adjustment (set up once, read by the results)."""
 
-    BLAS threads are not limited here (the caller does); used by `adjust` and by adjustment.quality.
-    """
-    rw = rw or Reweighting()
-    t_start = time.perf_counter()
-    _check_block(block)
+    status: np.ndarray  # (n_points,) object: tie, control, fixed, check, undetermined
+    ground_xyz: np.ndarray  # (n_points, 3) surveyed coordinates (NaN where none)
+    sig_g: np.ndarray  # (n_ground, 3) survey sigmas used (inf: the coordinate does not control)
+    ctrl_mask: np.ndarray  # (n_ground,) bool: the ground point controls
+    sigma_mm: np.ndarray  # (n_observations,) image sigma used
+
+
+@dataclass
+class _Setup:
+    """The problem of one adjustment: the linearisation's arrays, the start and the roles."""
+
+    P: _Problem
+    state: _State
+    roles: _Roles
+    gi: np.ndarray  # point index of each ground point
+    f_gcp: np.ndarray  # (n_ground, 3) reweighting factors of the control coordinates (0: not control)
+    heading: np.ndarray  # (n_images,) flight heading of the camera x axis, rad
+    C0: np.ndarray  # (n_images, 3) approximate centres
+    geo_status: list  # status of every geodetic observation
+    diagnosis: list[dict]
+
+
+@dataclass
+class _Solved:
+    """The converged adjustment, before its results are assembled."""
+
+    state: _State
+    ne: object
+    res: dict
+    est: object  # the estimability analysis that holds
+    sigma0: float
+    s2: float  # the variance factor the covariances are scaled by
+    n_obs: int
+    n_unk: int
+    iterations: int
+    converged: bool
+    log: list[dict]
+    diagnosis: list[dict]
+    plan: object
+
+
+def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
+    """Observations, weights, the roles of the points, the parameter layout and the start of one adjustment."""
     conv = AngleConvention(options.angle_convention or block.convention)
     cam = block.camera
     n_img = len(block.image_ids)
@@ -752,7 +790,16 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
         gcp_w=f_gcp[gk] / sig_g[gk] ** 2 if gk.size else np.zeros((0, 3)), gcp_rows=gk,
         prior_factor=prior_factor, frame=block.frame, **geo)
     state = _State(C0.copy(), A0.copy(), X0[unknown].copy(), layout.value.copy())
-    t_setup = time.perf_counter()
+    return _Setup(P=P, state=state, roles=_Roles(status, ground_xyz, sig_g, ctrl_mask, sigma_mm), gi=gi,
+                  f_gcp=f_gcp, heading=heading, C0=C0, geo_status=geo_status, diagnosis=diagnosis)
+
+
+def _solve(block: Block, S: _Setup, options: AdjustmentOptions, rw: Reweighting) -> _Solved:
+    """Estimability at the start (minimal constraints, weak directions), the iterations, and the estimability
+    again at the solution when weak directions may have moved."""
+    P, state, layout, status, gi, f_gcp, heading = S.P, S.state, S.P.layout, S.roles.status, S.gi, S.f_gcp, S.heading
+    C0, unknown, n_img = S.C0, S.P.unknown_points, S.P.n_img
+    diagnosis = list(S.diagnosis)
 
     # estimability of the globals at the approximate values: minimal constraints, weak directions
     ne, res, _ = _linearize(P, state)
@@ -800,21 +847,37 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
             it += it2
     diagnosis += found
     converged = True
-    t_solve = time.perf_counter()
     sigma0 = float(np.sqrt(ne.cost / redundancy))
-    s2 = sigma0**2 if options.posterior_scaling else 1.0
-    result, red, fac = _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0,
-                                s2, sigma_mm, n_obs, n_unk, it, converged, log, diagnosis, plan)
+    return _Solved(state=state, ne=ne, res=res, est=est, sigma0=sigma0,
+                   s2=sigma0**2 if options.posterior_scaling else 1.0, n_obs=n_obs, n_unk=n_unk, iterations=it,
+                   converged=converged, log=log, diagnosis=diagnosis, plan=plan)
+
+
+def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | None = None
+                    ) -> tuple[AdjustmentResult, Internals]:
+    """One adjustment with reweighted observations and a warm start; returns the result and its internals.
+
+    BLAS threads are not limited here (the caller does); used by `adjust` and by adjustment.quality.
+    """
+    rw = rw or Reweighting()
+    t_start = time.perf_counter()
+    _check_block(block)
+    S = _setup(block, options, rw)
+    t_setup = time.perf_counter()
+    sol = _solve(block, S, options, rw)
+    t_solve = time.perf_counter()
+    result, red, fac = _results(block, S.P, S.roles, sol, options)
     t_end = time.perf_counter()
     result.timing_s = {"setup": t_setup - t_start, "iterations": t_solve - t_setup,
                        "covariance": t_end - t_solve, "total": t_end - t_start}
-    result.estimability = est
-    if geo_status:
-        v = np.full(len(geo_status), np.nan)
-        if "geodetic" in res:
-            v[P.geo_rows] = -res["geodetic"][:, 0]
-        result.v_geodetic_m, result.geodetic_status = v, geo_status
-    return result, Internals(P, ne, res, plan, red, fac, status, ctrl_mask, est)
+    result.estimability = sol.est
+    if S.geo_status:
+        v = np.full(len(S.geo_status), np.nan)
+        if "geodetic" in sol.res:
+            v[S.P.geo_rows] = -sol.res["geodetic"][:, 0]
+        result.v_geodetic_m, result.geodetic_status = v, S.geo_status
+    return result, Internals(S.P, sol.ne, sol.res, sol.plan, red, fac, S.roles.status, S.roles.ctrl_mask, sol.est)
+
 
 
 def _iterate(block: Block, P: _Problem, state: _State, ne, res, red0, fac0, plan, options: AdjustmentOptions,
@@ -1115,8 +1178,14 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading
     return out, est, red, reusable() if not len(est.constraints) and not lost.any() else None
 
 
-def _results(block, P, state, ne, res, options, status, ground_xyz, sig_g, ctrl_mask, sigma0, s2, sigma_mm,
-             n_obs, n_unk, iterations, converged, log, diagnosis, plan=None) -> AdjustmentResult:
+def _results(block: Block, P: _Problem, roles: _Roles, sol: _Solved, options: AdjustmentOptions
+             ) -> tuple[AdjustmentResult, object, object]:
+    """The result of a converged adjustment: parameters, points, check points, residuals, accuracies."""
+    state, ne, res, sigma0, s2 = sol.state, sol.ne, sol.res, sol.sigma0, sol.s2
+    status, ground_xyz, sig_g, ctrl_mask, sigma_mm = (roles.status, roles.ground_xyz, roles.sig_g, roles.ctrl_mask,
+                                                     roles.sigma_mm)
+    n_obs, n_unk, iterations, converged, log, diagnosis, plan = (sol.n_obs, sol.n_unk, sol.iterations, sol.converged,
+                                                                 sol.log, sol.diagnosis, sol.plan)
     L = P.layout
     n_img, n_pts = P.n_img, len(block.point_ids)
     obs = block.observations
