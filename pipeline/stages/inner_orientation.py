@@ -138,17 +138,9 @@ def _mark(info: dict):
         raise InputError(f"[fiducials] mark {m}: {e}") from None
 
 
-def run(ctx: StageContext) -> dict:
-    """Inner orientation of every scan."""
-    conf: InnerOrientationConf = ctx.conf
-    norm = load_normalized(ctx.upstream_dir("import"))
-    cam = norm.camera
-    images = [r for r in norm.images if r["scan"]]
-    if not images:
-        inner.write_transforms(ctx, {})
-        return {"n_images": 0, "n_ok": 0, "n_failed": 0, "note": "no scans: nothing to orient"}
-    if norm.camera_info["kind"] != "film":
-        raise InputError("inner orientation from fiducials needs a film camera ([camera] kind = 'film')")
+def _jobs(ctx: StageContext, norm, images: list[dict]) -> list[_Job]:
+    """One job per readable scan: its mark, pixel size, data strip and manual fiducials."""
+    conf, cam = ctx.conf, norm.camera
     mark = _mark(norm.camera_info)
     manual: dict[str, np.ndarray] = {}
     for r in norm.fiducials_manual or []:
@@ -156,42 +148,59 @@ def run(ctx: StageContext) -> dict:
         a[cam.fiducial_ids.index(r["fiducial"])] = (float(r["col_px"]), float(r["row_px"]))
     ds = norm.camera_info.get("data_strip_mm")
     jobs = []
-    failed: dict[str, str] = {}
     for r in images:
-        if r["scan_status"] != "ok":
-            failed[r["image"]] = f"failed: {r['scan_status']}"
-            continue
         px = conf.scan_pixel_um or _pixel_um_from_tags(Path(r["scan"]))
         if not px:
             raise InputError(f"scan {r['image']}: no resolution tag in the TIFF; give [inner_orientation] "
                              f"scan_pixel_um (e.g. 12.5, 15, 21 or 25)", ctx.project.path)
         jobs.append(_Job(r["image"], r["scan"], cam, mark, float(px), conf, tuple(ds) if ds else None,
                          manual.get(r["image"])))
-    results = ctx.map(_process, jobs, "fiducials")
+    return jobs
+
+
+def _tables(results: list[dict]) -> tuple[dict, list, list, dict]:
+    """The accepted transformations, the rows of images.csv and fiducials.csv, and the per-image summary."""
     transforms, image_rows, fid_rows, per_image = {}, [], [], {}
     for res in results:
         im, io = res["image"], res.get("io")
-        if res["status"] != "ok":
-            failed[im] = res["status"]
-            ctx.log.warning("%s: %s", im, res["status"])
-        if io is not None:
-            if res["status"] == "ok":
-                transforms[im] = io
-            s = io.summary()
-            per_image[im] = {"status": res["status"], "source": res["source"], "orientation": res["orientation"],
-                             **{k: s[k] for k in ("rms_um", "sigma0_um", "scale_x_um_per_px", "scale_y_um_per_px",
-                                                  "shear_deg", "rotation_deg", "mirrored", "redundancy")},
-                             "rejected": list(io.rejected_ids)}
-            image_rows.append([im, res["status"], res["source"], res["orientation"] or "", s["rms_um"],
-                               s["scale_x_um_per_px"], s["scale_y_um_per_px"], s["shear_deg"], s["rotation_deg"],
-                               int(s["mirrored"]), " ".join(io.rejected_ids)])
-            for k, fid in enumerate(io.fiducial_ids):
-                score = res["scores"][k] if res.get("scores") else ""
-                fid_rows.append([im, fid, *map(float, io.colrow_px[k]), score, int(io.used[k]),
-                                 *map(float, io.residuals_um[k])])
-        else:
+        if io is None:
             per_image[im] = {"status": res["status"], "source": res["source"]}
             image_rows.append([im, res["status"], res["source"], "", "", "", "", "", "", "", ""])
+            continue
+        if res["status"] == "ok":
+            transforms[im] = io
+        s = io.summary()
+        per_image[im] = {"status": res["status"], "source": res["source"], "orientation": res["orientation"],
+                         **{k: s[k] for k in ("rms_um", "sigma0_um", "scale_x_um_per_px", "scale_y_um_per_px",
+                                              "shear_deg", "rotation_deg", "mirrored", "redundancy")},
+                         "rejected": list(io.rejected_ids)}
+        image_rows.append([im, res["status"], res["source"], res["orientation"] or "", s["rms_um"],
+                           s["scale_x_um_per_px"], s["scale_y_um_per_px"], s["shear_deg"], s["rotation_deg"],
+                           int(s["mirrored"]), " ".join(io.rejected_ids)])
+        for k, fid in enumerate(io.fiducial_ids):
+            score = res["scores"][k] if res.get("scores") else ""
+            fid_rows.append([im, fid, *map(float, io.colrow_px[k]), score, int(io.used[k]),
+                             *map(float, io.residuals_um[k])])
+    return transforms, image_rows, fid_rows, per_image
+
+
+def run(ctx: StageContext) -> dict:
+    """Inner orientation of every scan."""
+    conf: InnerOrientationConf = ctx.conf
+    norm = load_normalized(ctx.upstream_dir("import"))
+    images = [r for r in norm.images if r["scan"]]
+    if not images:
+        inner.write_transforms(ctx, {})
+        return {"n_images": 0, "n_ok": 0, "n_failed": 0, "note": "no scans: nothing to orient"}
+    if norm.camera_info["kind"] != "film":
+        raise InputError("inner orientation from fiducials needs a film camera ([camera] kind = 'film')")
+    failed = {r["image"]: f"failed: {r['scan_status']}" for r in images if r["scan_status"] != "ok"}
+    results = ctx.map(_process, _jobs(ctx, norm, [r for r in images if r["scan_status"] == "ok"]), "fiducials")
+    for res in results:
+        if res["status"] != "ok":
+            failed[res["image"]] = res["status"]
+            ctx.log.warning("%s: %s", res["image"], res["status"])
+    transforms, image_rows, fid_rows, per_image = _tables(results)
     if failed and conf.on_failure == "stop":
         first = next(iter(failed.items()))
         raise StageError(f"inner orientation failed for {len(failed)} image(s), first {first[0]}: {first[1]}; "

@@ -12,13 +12,14 @@ from pathlib import Path
 import numpy as np
 
 from adjustment.rotation import rotation_from_angles
-from matching.features import FeatureOptions, FilmMask, extract_features
-from matching.lsm import LsmError, LsmOptions, Resolution, effective_resolution, reference_patches, refine_points
-from matching.matchers import MatchOptions, PairPrediction, match_pair, tolerance_from_pos
-from matching.pairs import PairOptions, select_pairs
+from matching import MatchingError
+from matching.block import (BlockMatchOptions, BlockTiePoints, PosGuide, ResolutionError, View, match_block,
+                            median_resolution)
+from matching.features import FeatureOptions, FilmMask
+from matching.lsm import LsmOptions, Resolution
+from matching.matchers import MatchOptions
+from matching.pairs import PairOptions
 from matching.thinning import ThinningOptions
-from matching.tracks import assemble_tracks, collect_tie_points, image_statistics, plan_refinement
-from matching.views import ScanView
 
 from ..artifacts import inner
 from ..artifacts.imported import load_normalized
@@ -37,20 +38,63 @@ class LsmResolution(StrEnum):
     MEASURED = "measured"
 
 
+class PairGeometry(StrEnum):
+    """The geometric model a pair's matches are verified with."""
+
+    AUTO = "auto"
+    FUNDAMENTAL = "fundamental"
+    HOMOGRAPHY = "homography"
+
+
 @dataclass(frozen=True, kw_only=True)
 class MatchingConf:
-    """Options of the matching stage."""
+    """Options of the matching stage: every option of matching.block.BlockMatchOptions (features, pairs,
+    matcher, thinning, least-squares matching) and of the POS-guided prediction."""
 
+    # features (matching.features.FeatureOptions)
     level: int = option(1, "pyramid level of the features (scan reduced by 2**level)")
     tile_px: int = option(640, "feature tile size at that level (a multiple of 16)")
+    tile_overlap_px: int = option(24, "extra border read around every feature tile (px at the level, a multiple "
+                                      "of 8)")
     max_features: int = option(5000, "SIFT features per image")
     contrast_threshold: float = option(0.01, "SIFT contrast threshold (low for film grain)")
+    edge_threshold: float = option(10.0, "SIFT edge threshold (larger keeps more edge-like features)")
+    sift_sigma: float = option(1.6, "SIFT Gaussian sigma of the first octave (px at the level)")
+    octave_layers: int = option(3, "SIFT layers per octave")
+    mask_margin_mm: float = option(3.0, "film border excluded from features (mm)")
+    fiducial_radius_mm: float = option(4.0, "disc around each fiducial excluded from features (mm)")
+    # pairs (matching.pairs.PairOptions)
     min_overlap: float = option(0.1, "pairs whose predicted footprints overlap more than this fraction")
+    footprint_margin_mm: float = option(5.0, "the footprint outline is the film format shrunk by this margin (mm)")
     spatial_neighbours: int = option(10, "without POS attitudes: pairs with this many nearest centres per image")
     exhaustive_max_images: int = option(200, "without POS positions: every pair is matched up to this many "
                                              "images (quadratic cost); more is an error")
+    # matcher (matching.matchers.MatchOptions)
+    ratio: float = option(0.8, "Lowe's ratio test on descriptor distances")
+    mutual: bool = option(True, "keep only mutual nearest neighbours")
+    root_sift: bool = option(True, "compare RootSIFT (Hellinger) descriptors")
+    geometry: PairGeometry = option(PairGeometry.AUTO, "the pair's geometric model: fundamental, homography or auto "
+                                                       "(homography when it explains as many matches)")
+    ransac_threshold_px: float = option(1.5, "RANSAC inlier threshold (px at the features' pyramid level)")
+    ransac_confidence: float = option(0.9999, "RANSAC confidence")
+    ransac_max_iterations: int = option(5000, "RANSAC iterations at most")
+    planar_ratio: float = option(0.95, "auto geometry: the homography wins when its inliers reach this fraction of "
+                                       "the fundamental matrix's")
+    min_inliers: int = option(15, "a pair with fewer verified matches is reported empty")
+    guided: bool = option(True, "with a POS prediction, compare descriptors only with features near the "
+                                "predicted position")
+    attitude_tolerance_deg: float = option(0.3, "unmodelled POS attitude error allowed by the match prediction "
+                                                "(deg)")
+    position_tolerance_m: float = option(3.0, "unmodelled POS position error (lever arm, GNSS shifts) allowed by "
+                                              "the match prediction (m)")
+    terrain_relief_m: float = option(100.0, "terrain relief around the mean height, for the match prediction (m)")
+    # tracks and thinning (matching.thinning.ThinningOptions)
     grid: tuple[int, int] = option((5, 5), "thinning regions per image (at least the 3 x 3 Gruber positions)")
     per_region: int = option(4, "tie points kept per region")
+    per_region_two_rays: int = option(2, "a 2-ray tie point is kept only in regions holding fewer kept points than "
+                                         "this")
+    min_rays: int = option(2, "tie points with fewer rays are never kept")
+    # least-squares matching (matching.lsm.LsmOptions)
     lsm_half_window_px: int = option(10, "least-squares matching window half-size (scan px)")
     lsm_prefilter_sigma_px: float = option(0.7, "Gaussian smoothing of the scans before least-squares matching "
                                                 "(scan px): grain and aliased detail differ between scans")
@@ -61,6 +105,10 @@ class MatchingConf:
                                           "position (scan px)")
     lsm_min_correlation: float = option(0.85, "least-squares matching drops a point whose final correlation is "
                                               "lower")
+    lsm_min_std_dn: float = option(1.0, "least-squares matching drops a reference patch flatter than this "
+                                        "(grey-value standard deviation)")
+    lsm_correlation_lag_px: int = option(3, "residual autocorrelation up to this lag enters the LSM sigma (scan "
+                                            "px; 0: white noise)")
     lsm_resolution: LsmResolution = option(LsmResolution.NOMINAL, "'measured': each scan's effective pixel is "
                                                                   "measured from its power spectrum and the LSM "
                                                                   "window, prefilter and residual lag are scaled by "
@@ -69,13 +117,6 @@ class MatchingConf:
     max_sigma_px: float = option(0.5, "tie-point observations with a larger LSM sigma are dropped (scan px)")
     min_sigma_px: float = option(0.01, "floor of the tie-point sigma given to the adjustment (scan px): 8-bit "
                                        "scans and interpolation limit LSM to about this")
-    attitude_tolerance_deg: float = option(0.3, "unmodelled POS attitude error allowed by the match prediction "
-                                                "(deg)")
-    position_tolerance_m: float = option(3.0, "unmodelled POS position error (lever arm, GNSS shifts) allowed by "
-                                              "the match prediction (m)")
-    terrain_relief_m: float = option(100.0, "terrain relief around the mean height, for the match prediction")
-    mask_margin_mm: float = option(3.0, "film border excluded from features (mm)")
-    fiducial_radius_mm: float = option(4.0, "disc around each fiducial excluded from features (mm)")
     colmap_database: bool = option(True, "also write the matches as a COLMAP database")
 
     def validate(self) -> None:
@@ -88,15 +129,16 @@ class MatchingConf:
         if not 0.0 < self.lsm_min_correlation <= 1.0:
             raise ValueError(f"lsm_min_correlation must be in (0, 1], got {self.lsm_min_correlation}")
         try:
-            self.lsm_options()
-        except LsmError as e:
-            raise ValueError(f"least-squares matching (lsm_* options): {e}") from None
+            self.block_options()
+        except MatchingError as e:
+            raise ValueError(f"{e}") from None
 
     def lsm_options(self) -> LsmOptions:
         """The least-squares matching options of this stage."""
         return LsmOptions(half_window_px=self.lsm_half_window_px, prefilter_sigma_px=self.lsm_prefilter_sigma_px,
                           max_iterations=self.lsm_max_iterations, tolerance_px=self.lsm_tolerance_px,
-                          max_shift_px=self.lsm_max_shift_px, min_correlation=self.lsm_min_correlation)
+                          max_shift_px=self.lsm_max_shift_px, min_correlation=self.lsm_min_correlation,
+                          min_std_dn=self.lsm_min_std_dn, correlation_lag_px=self.lsm_correlation_lag_px)
 
     def lsm_options_at(self, resolutions: list[Resolution] | None) -> LsmOptions:
         """The LSM options for scans of these measured resolutions: with lsm_resolution 'measured', the
@@ -108,78 +150,51 @@ class MatchingConf:
             raise ValueError("lsm_resolution 'measured' needs the scans' measured resolutions")
         return median_resolution(resolutions).options(base)
 
-
-def pair_options(conf: MatchingConf) -> PairOptions:
-    """The pair selection options of the stage."""
-    return PairOptions(min_overlap=conf.min_overlap, spatial_neighbours=conf.spatial_neighbours,
-                       exhaustive_max_images=conf.exhaustive_max_images)
-
-
-def median_resolution(resolutions: list[Resolution]) -> Resolution:
-    """The block's median scan by effective pixel (the upper one of an even count)."""
-    return sorted(resolutions, key=lambda r: r.factor)[len(resolutions) // 2]
-
-
-class _ScanReader:
-    """The window reader of a scan's view (matching/views.py: flipped for a mirrored inner orientation), opened
-    in the worker process."""
-
-    def __init__(self, path: str, view: ScanView | None = None):
-        self.file = WindowReader(Path(path))
-        self.shape = self.file.shape
-        self.read = (view or ScanView(self.shape[1], False)).reader(self.file, self.shape)
-
-    def __call__(self, row0, col0, height, width):
-        return self.read(row0, col0, height, width)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.file.close()
+    def block_options(self) -> BlockMatchOptions:
+        """The matching options of the whole block."""
+        return BlockMatchOptions(
+            features=FeatureOptions(level=self.level, tile_px=self.tile_px, tile_overlap_px=self.tile_overlap_px,
+                                    max_features=self.max_features, contrast_threshold=self.contrast_threshold,
+                                    edge_threshold=self.edge_threshold, sigma=self.sift_sigma,
+                                    n_octave_layers=self.octave_layers, threads=1),
+            pairs=PairOptions(min_overlap=self.min_overlap, footprint_margin_mm=self.footprint_margin_mm,
+                              spatial_neighbours=self.spatial_neighbours,
+                              exhaustive_max_images=self.exhaustive_max_images),
+            matcher=MatchOptions(ratio=self.ratio, mutual=self.mutual, root_sift=self.root_sift,
+                                 geometry=str(self.geometry.value), ransac_threshold_px=self.ransac_threshold_px,
+                                 ransac_confidence=self.ransac_confidence,
+                                 ransac_max_iterations=self.ransac_max_iterations, planar_ratio=self.planar_ratio,
+                                 min_inliers=self.min_inliers, guided=self.guided),
+            thinning=ThinningOptions(grid=tuple(self.grid), per_region=self.per_region,
+                                     per_region_two_rays=self.per_region_two_rays, min_images=self.min_rays),
+            lsm=self.lsm_options(), measured_resolution=self.lsm_resolution == LsmResolution.MEASURED,
+            max_sigma_px=self.max_sigma_px, min_sigma_px=self.min_sigma_px)
 
 
-@dataclass(frozen=True)
-class _FeatureJob:
-    image: str
-    scan: str
-    transform: object  # adjustment.interior.InteriorOrientation
-    mask: FilmMask
-    options: FeatureOptions
+class _ScanOpener:
+    """Opens a scan in the worker process (picklable): a window reader with .shape, closed on exit."""
+
+    def __init__(self, path: str):
+        self.path = str(path)
+
+    def __call__(self) -> WindowReader:
+        return WindowReader(Path(self.path))
 
 
-def _features(job: _FeatureJob):
-    io = job.transform
-    with _ScanReader(job.scan) as scan:
-        view = ScanView.of(io, scan.shape[1])
-        return extract_features(view.reader(scan, scan.shape), scan.shape, view.transform(io), job.mask,
-                                job.options, job.image)
-
-
-def _match(args):
-    fa, fb, pred, a, b = args
-    return match_pair(fa, fb, MatchOptions(), pred, a, b)
-
-
-def _resolution(scan: str) -> Resolution:
-    with _ScanReader(scan) as r:
-        try:
-            return effective_resolution(r, r.shape)
-        except LsmError as e:
-            raise InputError(f"cannot measure the effective resolution ({e}); set [matching] lsm_resolution = "
-                             "\"nominal\"", scan) from None
-
-
-def _references(args):
-    scan, view, at, lopt = args
-    with _ScanReader(scan, view) as r:
-        return reference_patches(r, at, lopt)
-
-
-def _refine(args):
-    scan, view, jobs, lopt = args
-    with _ScanReader(scan, view) as r:
-        return jobs, refine_points(r, jobs.ref_patches, jobs.colrow_init_px, jobs.affine_init, lopt, shape_px=r.shape)
+def _pos_guide(norm, conf: MatchingConf, ids: list[str]) -> PosGuide | None:
+    """The POS prediction of the pairs and matches (None without POS)."""
+    pos = {r["image"]: r for r in (norm.pos or [])}
+    if not pos:
+        return None
+    zs = [float(g["z_m"]) for g in (norm.gcps or []) if np.isfinite(float(g["z_m"]))]  # xy points: no height
+    C = np.array([[float(pos[i][k]) for k in ("x_m", "y_m", "z_m")] for i in ids])
+    A = np.array([[float(pos[i][k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for i in ids])
+    R = rotation_from_angles(A[:, 0], A[:, 1], A[:, 2], norm.frame.get("angles", "phi_omega_kappa"))
+    return PosGuide(centers_m=C, R=R, z_mean_m=float(np.mean(zs)) if zs else 0.0,
+                    sigma_xyz_m=float(np.median([float(pos[i]["sigma_x_m"]) for i in ids])),
+                    sigma_angle_rad=float(np.median([float(pos[i]["sigma_phi_rad"]) for i in ids])),
+                    terrain_relief_m=conf.terrain_relief_m, position_tolerance_m=conf.position_tolerance_m,
+                    attitude_tolerance_rad=float(np.radians(conf.attitude_tolerance_deg)))
 
 
 def run(ctx: StageContext) -> dict:
@@ -191,91 +206,43 @@ def run(ctx: StageContext) -> dict:
     if len(rows) < 2:
         write_tie_points(ctx, TiePoints.empty())
         return {"n_images": len(rows), "n_tie_points": 0, "note": "fewer than two oriented scans"}
-    cam = norm.camera
-    ids = [r["image"] for r in rows]
+    cam, ids = norm.camera, [r["image"] for r in rows]
+    views = [View(r["image"], _ScanOpener(r["scan"]), transforms[r["image"]], int(r["width_px"])) for r in rows]
     ds = norm.camera_info.get("data_strip_mm")
-    rects = ((ds[0], ds[2], ds[1], ds[3]),) if ds else ()
     mask = FilmMask.from_camera(cam, margin_mm=conf.mask_margin_mm, fiducial_radius_mm=conf.fiducial_radius_mm,
-                                exclude_rects_mm=rects)
-    fopt = FeatureOptions(level=conf.level, tile_px=conf.tile_px, max_features=conf.max_features,
-                          contrast_threshold=conf.contrast_threshold, threads=1)
-    feats = ctx.map(_features, [_FeatureJob(r["image"], r["scan"], transforms[r["image"]], mask, fopt)
-                                for r in rows], "features")
-
-    # pairs from the POS (footprints on the mean terrain height), else spatial / exhaustive
-    pos = {r["image"]: r for r in (norm.pos or [])}
-    zs = [float(g["z_m"]) for g in (norm.gcps or []) if np.isfinite(float(g["z_m"]))]  # xy points: no height
-    z_mean = float(np.mean(zs)) if zs else 0.0
-    if pos:
-        C = np.array([[float(pos[i][k]) for k in ("x_m", "y_m", "z_m")] for i in ids])
-        A = np.array([[float(pos[i][k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for i in ids])
-        R = rotation_from_angles(A[:, 0], A[:, 1], A[:, 2], norm.frame.get("angles", "phi_omega_kappa"))
-        pairs = select_pairs(len(ids), centers_m=C, R=R, camera=cam, z_m=z_mean,
-                             options=pair_options(conf), image_ids=ids)
-        sig_xyz = float(np.median([float(pos[i]["sigma_x_m"]) for i in ids]))
-        sig_ang = float(np.median([float(pos[i]["sigma_phi_rad"]) for i in ids]))
-        height = float(np.median(C[:, 2]) - z_mean)
-        tol = tolerance_from_pos(cam, height, sig_xyz, sig_ang, unmodelled_m=conf.position_tolerance_m,
-                                 unmodelled_rad=np.radians(conf.attitude_tolerance_deg))
-        half = 0.5 * conf.terrain_relief_m
-        preds = [PairPrediction(camera=cam, center_a_m=C[a], R_a=R[a], center_b_m=C[b], R_b=R[b],
-                                z_min_m=z_mean - half, z_max_m=z_mean + half, tolerance_mm=tol)
-                 for a, b in pairs.pairs]
-    else:
-        pairs = select_pairs(len(ids), options=pair_options(conf), image_ids=ids)
-        preds = [None] * len(pairs.pairs)
-    matches = ctx.map(_match, [(feats[a], feats[b], p, int(a), int(b)) for (a, b), p in zip(pairs.pairs, preds)],
-                      "pairs")
-    tracks = assemble_tracks(feats, matches, cam.format_mm, ThinningOptions(grid=tuple(conf.grid),
-                                                                            per_region=conf.per_region))
-    plan = plan_refinement(tracks, feats)
-    scans = [r["scan"] for r in rows]
-    resolutions = ctx.map(_resolution, scans, "effective resolution") if conf.lsm_resolution == "measured" else None
-    lopt = conf.lsm_options_at(resolutions)
-    views = [ScanView.of(transforms[i], int(r["width_px"])) for i, r in zip(ids, rows)]
-    refs = ctx.map(_references, [(scans[i], views[i], plan.reference_positions(i)[1], lopt)
-                                 for i in range(len(ids))], "reference patches")
-    patches = {}
-    for i in range(len(ids)):
-        patches.update({int(k): v for k, v in zip(plan.reference_positions(i)[0], refs[i])})
-    refined = ctx.map(_refine, [(scans[i], views[i], plan.search_jobs(i, patches), lopt) for i in range(len(ids))],
-                      "lsm")
-    tie = collect_tie_points(plan, dict(enumerate(refined)), [v.transform(transforms[i]) for i, v in zip(ids, views)],
-                             max_sigma_px=conf.max_sigma_px)
-    # scan pixels of the original (unflipped) scans
-    colrow = np.array(tie.colrow_px, float).reshape(-1, 2)
-    for k, v in enumerate(views):
-        sel = tie.obs_image == k
-        colrow[sel] = v.scan_from_view(colrow[sel])
-    px_mm = np.array([float(np.mean(transforms[i].scale_um_per_px)) * 1e-3 for i in ids])
-    sigma = np.maximum(tie.sigma_mm, conf.min_sigma_px * px_mm[tie.obs_image])
-    write_tie_points(ctx, TiePoints(point=[f"M{int(t):06d}" for t in tie.obs_track],
-                                    image=[ids[int(i)] for i in tie.obs_image],
-                                    xy_film_mm=np.asarray(tie.xy_film_mm, float).reshape(-1, 2),
-                                    colrow_px=colrow.reshape(-1, 2), sigma_mm=np.asarray(sigma, float),
-                                    lsm_sigma_px=np.asarray(tie.sigma_px, float),
-                                    correlation=np.asarray(tie.correlation, float)))
-    stats = image_statistics(tie, len(ids), cam.format_mm)
+                                exclude_rects_mm=((ds[0], ds[2], ds[1], ds[3]),) if ds else ())
+    try:
+        m = match_block(views, cam, mask, conf.block_options(), ctx.map, _pos_guide(norm, conf, ids))
+    except ResolutionError as e:
+        raise InputError(f"{e}; set [matching] lsm_resolution = \"nominal\"", ctx.project.path) from None
+    t = m.tie
+    write_tie_points(ctx, TiePoints(point=[f"M{int(k):06d}" for k in t.obs_track],
+                                    image=[ids[int(i)] for i in t.obs_image],
+                                    xy_film_mm=np.asarray(t.xy_film_mm, float).reshape(-1, 2),
+                                    colrow_px=m.colrow_scan_px, sigma_mm=m.sigma_mm,
+                                    lsm_sigma_px=np.asarray(t.sigma_px, float),
+                                    correlation=np.asarray(t.correlation, float)))
     if conf.colmap_database:
         from ..colmap_db import write_colmap_database
 
-        shapes = [(int(r["height_px"]), int(r["width_px"])) for r in rows]
-        kps = [v.scan_from_view(f.colrow_px) for f, v in zip(feats, views)]
-        write_colmap_database(matches_db_path(ctx), ids, shapes, kps, matches,
-                              focal_px=[cam.focal_mm * 1e3 / float(np.mean(transforms[i].scale_um_per_px))
-                                        for i in ids])
-    rays = np.bincount(tie.obs_track, minlength=tie.n_tracks) if tie.n_tracks else np.zeros(0, int)
-    return {"n_images": len(ids), "n_pairs": len(pairs.pairs), "pair_method": pairs.method,
-            "n_tie_points": int(tie.n_tracks), "n_observations": int(len(tie.obs_track)),
+        write_colmap_database(matches_db_path(ctx), ids, [(int(r["height_px"]), int(r["width_px"])) for r in rows],
+                              m.keypoints_scan_px(views), m.matches,
+                              focal_px=[cam.focal_mm * 1e3 / float(np.mean(v.io.scale_um_per_px)) for v in views])
+    return _summary(m, ids, conf)
+
+
+def _summary(m: BlockTiePoints, ids: list[str], conf: MatchingConf) -> dict:
+    t, res = m.tie, m.resolutions
+    rays = np.bincount(t.obs_track, minlength=t.n_tracks) if t.n_tracks else np.zeros(0, int)
+    return {"n_images": len(ids), "n_pairs": len(m.pairs.pairs), "pair_method": m.pairs.method,
+            "n_tie_points": int(t.n_tracks), "n_observations": int(len(t.obs_track)),
             "share_3_or_more_rays": float(np.mean(rays >= 3)) if rays.size else 0.0,
-            "median_sigma_px": float(np.median(tie.sigma_px)) if len(tie.sigma_px) else None,
-            "images": stats, "tie_stats": tie.stats,
-            "lsm": {"resolution": conf.lsm_resolution, "half_window_px": lopt.half_window_px,
-                    "prefilter_sigma_px": lopt.prefilter_sigma_px, "correlation_lag_px": lopt.correlation_lag_px,
-                    "effective_pixel_px": ({i: round(float(r.factor), 3) for i, r in zip(ids, resolutions)}
-                                           if resolutions else None),
-                    "median_effective_pixel_px": (float(median_resolution(resolutions).factor)
-                                                  if resolutions else None)}}
+            "median_sigma_px": float(np.median(t.sigma_px)) if len(t.sigma_px) else None,
+            "images": m.image_stats, "tie_stats": t.stats,
+            "lsm": {"resolution": conf.lsm_resolution, "half_window_px": m.lsm.half_window_px,
+                    "prefilter_sigma_px": m.lsm.prefilter_sigma_px, "correlation_lag_px": m.lsm.correlation_lag_px,
+                    "effective_pixel_px": ({i: round(float(r.factor), 3) for i, r in zip(ids, res)} if res else None),
+                    "median_effective_pixel_px": float(median_resolution(res).factor) if res else None}}
 
 
 def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:

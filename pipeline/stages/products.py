@@ -350,57 +350,56 @@ def dsm_figures(fused: FusedDsm) -> dict:
             "height_range_m": [round(v, 3) for v in fused.surface.height_range_m()]}
 
 
-def run_orthophoto(ctx: StageContext) -> dict:
-    """The mosaic (adjusted orientations, and DG for comparison) on the chosen surface."""
-    from ..rasters import read_surface, write_dsm, write_mosaic, write_orthophotos
+def _surface(ctx: StageContext, conf: OrthophotoConf, block, eo, images, frame: GroundFrame, pts, bounds
+             ) -> tuple[FusedDsm, dict]:
+    """The surface to rectify onto (dense DSM, tie-point surface or external DEM) and the dense figures."""
+    from ..rasters import read_surface
 
-    conf: OrthophotoConf = ctx.conf
-    conf_adj = ctx.project.stage_conf("adjustment", AdjustmentConf)
-    norm, block, sets = _orientation_sets(ctx.project, ctx.upstream, conf_adj)
-    frame = ground_frame(norm)
-    images = _oriented_images(norm, block, ctx.upstream, sets["adjusted"])
-    if not images:
-        return {"note": "no oriented scans: nothing to rectify", "files": []}
-    pts = adjusted.read_points(ctx.upstream_dir("adjustment"))
     xyz = pts.crs_xyz[pts.determined()]
-    zr = (float(np.min(xyz[:, 2])), float(np.max(xyz[:, 2])))
-    b = np.array([footprint_bounds(im, zr, frame) for im in images])
-    bounds = (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max())
-    dense = {}
     if conf.surface == "dem":
         dem = (ctx.project.path.parent / conf.dem).resolve()
         if not dem.is_file():
             raise InputError(f"[orthophoto] dem {conf.dem!r} not found ({dem})", ctx.project.path)
         surface, _ = read_surface(dem, bounds, crs=ctx.project.crs)
         try:
-            fused = _dem_dsm(surface)
+            return _dem_dsm(surface), {}
         except GridError as e:
             raise InputError(f"[orthophoto] dem {conf.dem!r}: {e}; give a DEM that covers the block "
                              f"({bounds})", ctx.project.path) from None
-    else:
-        probe = orthophoto_grid(images, surface_from_points(xyz, Grid.covering(bounds, 50.0)),
-                                conf.cell_m or None, frame)
-        cell = conf.surface_cell_m or 8 * probe.cell_m
-        tie_surface = surface_from_points(xyz, Grid.covering(bounds, cell))
-        if conf.surface == "dense":
-            xyz_local = pts.xyz_m[pts.determined()]
-            try:
-                fused, dense = _dense_dsm(ctx, conf, block, sets["adjusted"], images, frame, xyz_local, bounds,
-                                          tie_surface)
-            except (GridError, OrthoError) as e:
-                raise StageError(f"[orthophoto] dense DSM: {e}; set surface = \"tie_points\" in the project's "
-                                 "[orthophoto] table to rectify on the tie points instead") from None
-        else:
-            fused = _points_dsm(xyz, tie_surface)
-    surface = fused.surface
-    paths = orthophoto_paths(ctx)
+    probe = orthophoto_grid(images, surface_from_points(xyz, Grid.covering(bounds, 50.0)), conf.cell_m or None, frame)
+    tie_surface = surface_from_points(xyz, Grid.covering(bounds, conf.surface_cell_m or 8 * probe.cell_m))
+    if conf.surface != "dense":
+        return _points_dsm(xyz, tie_surface), {}
+    try:
+        return _dense_dsm(ctx, conf, block, eo, images, frame, pts.xyz_m[pts.determined()], bounds, tie_surface)
+    except (GridError, OrthoError) as e:
+        raise StageError(f"[orthophoto] dense DSM: {e}; set surface = \"tie_points\" in the project's "
+                         "[orthophoto] table to rectify on the tie points instead") from None
+
+
+def run_orthophoto(ctx: StageContext) -> dict:
+    """The mosaic (adjusted orientations, and DG for comparison) on the chosen surface."""
+    from ..rasters import write_dsm, write_mosaic, write_orthophotos
+
+    conf: OrthophotoConf = ctx.conf
+    norm, block, sets = _orientation_sets(ctx.project, ctx.upstream, ctx.project.stage_conf("adjustment",
+                                                                                             AdjustmentConf))
+    frame = ground_frame(norm)
+    images = _oriented_images(norm, block, ctx.upstream, sets["adjusted"])
+    if not images:
+        return {"note": "no oriented scans: nothing to rectify", "files": []}
+    pts = adjusted.read_points(ctx.upstream_dir("adjustment"))
+    z = pts.crs_xyz[pts.determined(), 2]
+    b = np.array([footprint_bounds(im, (float(z.min()), float(z.max())), frame) for im in images])
+    bounds = (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max())
+    fused, dense = _surface(ctx, conf, block, sets["adjusted"], images, frame, pts, bounds)
+    surface, paths = fused.surface, orthophoto_paths(ctx)
     write_dsm(paths["folder"], paths["dsm_stem"], fused, ctx.project.crs)
     grid = orthophoto_grid(images, surface, conf.cell_m or None, frame)
     write_mosaic(paths["mosaic"], Mosaic(images, grid, surface, frame), ctx.project.crs, seams_path=paths["seams"],
                  workers=conf.workers)
-    stem = paths["dsm_stem"]
-    out = {"dsm": f"{stem}.tif", "dsm_count": f"{stem}_count.tif", "mosaic": paths["mosaic"].name,
-           "seams": paths["seams"].name}
+    out = {"dsm": f"{paths['dsm_stem']}.tif", "dsm_count": f"{paths['dsm_stem']}_count.tif",
+           "mosaic": paths["mosaic"].name, "seams": paths["seams"].name}
     if conf.dg_mosaic and "dg_uncalibrated" in sets:
         dg_images = _oriented_images(norm, block, ctx.upstream, sets.get("dg_calibrated", sets["dg_uncalibrated"]))
         write_mosaic(paths["mosaic_dg"], Mosaic(dg_images, grid, surface, frame), ctx.project.crs,
