@@ -31,13 +31,15 @@ browser:
 	  export DEBIAN_FRONTEND=noninteractive; apt-get install -y -qq chromium >/dev/null 2>&1 || \
 	  { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }; }
 
-# one BLAS thread per process: the suite and the executor's workers share 2 cores (7x faster than oversubscribed)
+# one BLAS thread per process: the suite and the executor's workers share 2 cores (7x faster than oversubscribed);
+# two pytest workers, a test file per worker (the session fixtures, such as the rendered sample, stay shared
+# by the tests of a file): 307 s instead of 530 s on 2 cores
 test: $(STAMP) browser
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile
 
-# the tests not marked slow (about 2 minutes on 2 cores): for the edit-test loop; `make test` runs them all
+# the tests not marked slow (about a minute on 2 cores): for the edit-test loop; `make test` runs them all
 test-fast: $(STAMP) browser
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -m "not slow"
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
 # orthority is a reference tool for the orthophoto benchmark only, in a venv of its own (it pulls opencv-python)
 bench: $(STAMP)
