@@ -123,7 +123,9 @@ class AdjustmentOptions:
     pos_mode: PosMode = _opt(PosMode.UNCALIBRATED, "how the POS enters: uncalibrated (lever arm, boresight, shifts "
                                                    "and drifts estimated), calibrated (corrected with the known "
                                                    "calibration file) or none")
-    pos_calibration: PosCalibration | None = _opt(None, "(set from the calibration file, not in the project file)")
+    pos_calibration: PosCalibration | None = _opt(None, "the known POS calibration (pos_mode = \"calibrated\"; the "
+                                                        "pipeline reads it from [adjustment] calibration)",
+                                                  hidden=True)
     use_gnss: bool = _opt(True, "GNSS antenna positions enter as observations")
     use_imu: bool = _opt(True, "IMU attitudes enter as observations")
     gnss_sigma_m: float | None = _opt(None, "sigma of every GNSS coordinate (m), overriding pos.csv; empty: the "

@@ -25,6 +25,29 @@ def option(default: Any, help: str, **kw):
     return dataclasses.field(default=default, metadata={"help": help, **kw})
 
 
+def group(cls: type, help: str = ""):
+    """A field holding a whole options dataclass of a maths package (e.g. adjustment.options.AdjustmentOptions)
+    whose fields are options of the same table: the stage config contains the maths options instead of
+    inheriting them. Its fields with metadata hidden=True are not options of the table."""
+    return dataclasses.field(default_factory=cls, metadata={"group": True, "help": help})
+
+
+def _is_group(f) -> bool:
+    return bool(f.metadata.get("group"))
+
+
+def _table_fields(cls) -> list:
+    """The options of a table: the config's own fields and its groups' fields (flattened, hidden ones left out)."""
+    out = []
+    for f in dataclasses.fields(cls):
+        if _is_group(f):
+            out += [g for g in _table_fields(f.type if isinstance(f.type, type) else typing.get_type_hints(cls)[f.name])
+                    if not g.metadata.get("hidden")]
+        else:
+            out.append(f)
+    return out
+
+
 def line_of_key(text: str, table: str | None, key: str | None) -> int | None:
     """1-based line of `key` inside `[table]` of a TOML text (or of the table header), for messages."""
     lines = text.splitlines()
@@ -97,21 +120,32 @@ def parse_config(cls, table: dict | None, source: str | Path = "<config>", table
     """Build the frozen dataclass `cls` from a TOML table; unknown keys and bad values raise ConfigError."""
     table = dict(table or {})
     hints = typing.get_type_hints(cls)
-    known = [f.name for f in dataclasses.fields(cls)]
+    known = [f.name for f in _table_fields(cls)]
     prefix = f"[{table_name}] " if table_name else ""
     for key in table:
         if key not in known:
             line = line_of_key(text, table_name, key) if text else None
             raise ConfigError(f"{prefix}unknown option {key!r}; known options: {', '.join(known)}",
                               source, line)
-    values = {}
+    groups = {f.name: hints[f.name] for f in dataclasses.fields(cls) if _is_group(f)}
+    own = {f.name for f in dataclasses.fields(cls) if not _is_group(f)}
+    values: dict = {}
+    parts: dict[str, dict] = {g: {} for g in groups}
     for key, value in table.items():
         line = line_of_key(text, table_name, key) if text else None
+        target = next((g for g, gcls in groups.items() if key not in own and
+                       key in {f.name for f in dataclasses.fields(gcls)}), None)
+        tp = typing.get_type_hints(groups[target])[key] if target else hints[key]
         try:
-            values[key] = _convert(value, hints[key], f"{prefix}{key}")
+            v = _convert(value, tp, f"{prefix}{key}")
         except ConfigError as e:
             raise ConfigError(e.problem, source, line) from None
+        (parts[target] if target else values)[key] = v
     try:
+        prepare = getattr(cls, "group_values", None)
+        for g, gcls in groups.items():
+            gv = prepare(g, dict(parts[g])) if prepare is not None else parts[g]
+            values[g] = gcls(**gv)
         conf = cls(**values)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{prefix}{e}", source, line_of_key(text, table_name, None) if text else None) from None
@@ -138,14 +172,22 @@ def config_to_dict(conf) -> dict:
             return str(v)
         return v
 
-    return {f.name: plain(getattr(conf, f.name)) for f in dataclasses.fields(conf)}
+    out = {}
+    for f in dataclasses.fields(conf):
+        if _is_group(f):
+            sub = getattr(conf, f.name)
+            out.update({g.name: plain(getattr(sub, g.name)) for g in dataclasses.fields(sub)
+                        if not g.metadata.get("hidden")})
+        else:
+            out[f.name] = plain(getattr(conf, f.name))
+    return out
 
 
 def config_key_dict(conf) -> dict:
     """The options that change results, for cache keys: config_to_dict without the fields whose metadata says
     affects_results=False (speed only, e.g. thread counts)."""
     out = config_to_dict(conf)
-    for f in dataclasses.fields(conf):
+    for f in _table_fields(type(conf)):
         if f.metadata.get("affects_results") is False:
             out.pop(f.name, None)
     return out
@@ -153,7 +195,7 @@ def config_key_dict(conf) -> dict:
 
 def describe_config(cls) -> list[tuple[str, Any, str]]:
     """(name, default, help) of every option, for `--help`-style listings and the docs."""
-    return [(f.name, f.default, f.metadata.get("help", "")) for f in dataclasses.fields(cls)]
+    return [(f.name, f.default, f.metadata.get("help", "")) for f in _table_fields(cls)]
 
 
 def _shown(v) -> str:
@@ -180,7 +222,7 @@ def options_reference(tables: dict[str, type | dict[str, str]], hidden: frozense
            "`filmtri options --markdown`). An option left out takes its default.", ""] if markdown else []
     for name, cls in tables.items():
         out += [f"## [{name}]", ""] if markdown else [f"[{name}]"]
-        doc = (cls.__doc__ or "").strip().split("\n")[0] if isinstance(cls, type) else ""
+        doc = " ".join((cls.__doc__ or "").strip().split("\n\n")[0].split()) if isinstance(cls, type) else ""
         if doc and markdown:
             out += [doc, ""]
         if markdown:

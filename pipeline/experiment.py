@@ -8,7 +8,6 @@ needs to meet a map-scale tolerance from an editable table of specifications."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import tomllib
@@ -139,9 +138,9 @@ def control_plans(runner: Runner, tolerances_path: Path | None = None) -> dict:
     table = []
     for plan, n in PLANS:
         for mode in modes:
-            c = dataclasses.replace(conf, control_plan=plan, pos_mode=mode)
             try:  # the stage's options, data snooping and variance components included
-                s = adjust_with_quality(block, options_from_conf(c, cal)).summary()
+                opts = options_from_conf(conf, cal, control_plan=plan, pos_mode=mode)
+                s = adjust_with_quality(block, opts).summary()
             except MathAdjustmentError as e:
                 table.append({"gcps": n, "pos": mode, "plan": plan, "error": str(e),
                               **{k: None for k in COLUMNS[2:]}})

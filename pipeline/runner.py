@@ -212,7 +212,8 @@ class Runner:
             ou, nu = old.get("upstream", {}), comp["upstream"]
             for k in sorted(set(ou) | set(nu)):
                 if ou.get(k) != nu.get(k):
-                    why = [r for r in (states[k].reasons if k in states else []) if not r.startswith("upstream ")]
+                    why = [r for r in (states[k].reasons if k in states else [])
+                           if not r.startswith("upstream ") and r not in reasons]  # (not said twice)
                     reasons.append(f"upstream {k} changed" + (f" ({'; '.join(why)})" if why else ""))
             if not reasons:
                 reasons.append("key changed")

@@ -22,7 +22,7 @@ from adjustment.quality import adjust_with_quality
 
 from ..artifacts.adjusted import write_adjustment
 from ..artifacts.imported import block_from_film_points, load_normalized
-from ..config import option
+from ..config import group, option
 from ..errors import InputError, StageError
 from ..project import Project
 from ..readers import read_pos_calibration
@@ -39,8 +39,9 @@ class ObservationSource(StrEnum):
 
 
 @dataclass(frozen=True, kw_only=True)
-class AdjustmentConf(AdjustmentOptions):
-    """The adjustment's options (adjustment/options.py, every field commented there) plus the stage's own."""
+class AdjustmentConf:
+    """The adjustment's options: the stage's own, and every option of adjustment.options.AdjustmentOptions
+    (contained as `options`, written in the same [adjustment] table)."""
 
     observations: ObservationSource = option(ObservationSource.AUTO, "image observations: auto (the film-mm file, "
                                                                      "the matched tie points, and scan-pixel "
@@ -51,17 +52,17 @@ class AdjustmentConf(AdjustmentOptions):
     calibration: str = option("", "for pos_mode = 'calibrated': a TOML file with the known lever arm, "
                                   "boresight, shifts and drifts (relative to the project file)")
 
-    def __post_init__(self):
-        # the known calibration comes from the `calibration` file when the stage runs, not from the table
-        if str(getattr(self.pos_mode, "value", self.pos_mode)) == "calibrated" and self.pos_calibration is None:
-            object.__setattr__(self, "pos_calibration", PosCalibration())
-            super().__post_init__()
-            object.__setattr__(self, "pos_calibration", None)
-        else:
-            super().__post_init__()
+    options: AdjustmentOptions = group(AdjustmentOptions, "the bundle adjustment's options")
+
+    @staticmethod
+    def group_values(name: str, values: dict) -> dict:
+        """The known calibration comes from the `calibration` file when the stage runs: a placeholder until then."""
+        if str(values.get("pos_mode", "")) == "calibrated":
+            values.setdefault("pos_calibration", PosCalibration())
+        return values
 
     def validate(self) -> None:
-        if self.pos_mode == PosMode.CALIBRATED and not self.calibration:
+        if self.options.pos_mode == PosMode.CALIBRATED and not self.calibration:
             raise ValueError("pos_mode = 'calibrated' needs calibration = 'file.toml' with the known POS "
                              "corrections; or use pos_mode = 'uncalibrated'")
 
@@ -80,12 +81,11 @@ def _inputs(project: Project, conf: AdjustmentConf) -> dict[str, Path]:
     return {"calibration": p} if p else {}
 
 
-def options_from_conf(conf: AdjustmentConf, calibration=None) -> AdjustmentOptions:
-    """The pure-maths options from the stage config (the stage-only fields dropped)."""
-    values = {f.name: getattr(conf, f.name) for f in dataclasses.fields(AdjustmentOptions)}
+def options_from_conf(conf: AdjustmentConf, calibration=None, **changes) -> AdjustmentOptions:
+    """The maths options of the stage config, with the known calibration and any changes applied."""
     if calibration is not None:
-        values["pos_calibration"] = calibration
-    return AdjustmentOptions(**values)
+        changes["pos_calibration"] = calibration
+    return dataclasses.replace(conf.options, **changes) if changes else conf.options
 
 
 def load_block(project: Project, upstream: dict[str, Path], conf: AdjustmentConf):
@@ -117,7 +117,7 @@ def run(ctx: StageContext) -> dict:
     """Adjust the block and write the results."""
     conf: AdjustmentConf = ctx.conf
     norm, block, obs_report = load_block(ctx.project, ctx.upstream, conf)
-    cal = load_calibration(ctx.project, conf, block) if conf.pos_mode == PosMode.CALIBRATED else None
+    cal = load_calibration(ctx.project, conf, block) if conf.options.pos_mode == PosMode.CALIBRATED else None
     try:
         result = adjust_with_quality(block, options_from_conf(conf, cal))
     except MathAdjustmentError as e:

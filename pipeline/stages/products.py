@@ -42,7 +42,7 @@ def _orientation_sets(project: Project, upstream: dict, conf_adj: AdjustmentConf
     block = adjusted.read_block(upstream["adjustment"]).kept()
     sets = {"adjusted": adjusted.read_orientations(upstream["adjustment"]).for_images(block.image_ids)}
     if block.pos is not None:
-        sets["dg_uncalibrated"] = eo_from_block_pos(block, conf_adj.lever_arm_m, (0.0, 0.0, 0.0))
+        sets["dg_uncalibrated"] = eo_from_block_pos(block, conf_adj.options.lever_arm_m, (0.0, 0.0, 0.0))
         cal = load_calibration(project, conf_adj, block, required=False)
         if cal is not None:
             b2 = replace(block, pos=apply_pos_calibration(block.pos, cal))
