@@ -22,78 +22,13 @@ import cv2
 import numpy as np
 
 from adjustment.camera import Camera
-from adjustment.imaging import ReadWindow
+from adjustment.imaging import PixelFilm, ReadWindow
 
 from . import MatchingError
 
 
 class FeatureError(MatchingError):
     """Features cannot be extracted with these inputs (bad transformation, options or window reader)."""
-
-
-class PixelFilm:
-    """The pixel <-> film transformation of one scan, from a matrix, a callable or an interior orientation."""
-
-    def __init__(self, transform):
-        self._matrix = None
-        self._obj = None
-        self._fn = None
-        if isinstance(transform, PixelFilm):
-            self._matrix, self._obj, self._fn = transform._matrix, transform._obj, transform._fn
-        elif hasattr(transform, "film_from_pixel"):
-            self._obj = transform
-        elif callable(transform):
-            self._fn = transform
-        else:
-            m = np.asarray(transform, float)
-            if m.shape == (2, 3):
-                m = np.vstack([m, [0.0, 0.0, 1.0]])
-            if m.shape != (3, 3) or not np.isfinite(m).all() or abs(np.linalg.det(m)) < 1e-18:
-                raise FeatureError(f"pixel -> film transformation must be a 2x3 or 3x3 invertible matrix, a "
-                                   f"callable or an interior orientation; got an array of shape {m.shape}")
-            self._matrix = m
-
-    def film_from_pixel(self, colrow_px: np.ndarray) -> np.ndarray:
-        """Film coordinates (n, 2) mm of scan pixels (n, 2) (col, row)."""
-        c = np.asarray(colrow_px, float).reshape(-1, 2)
-        if self._matrix is not None:
-            h = c @ self._matrix[:, :2].T + self._matrix[:, 2]
-            return h[:, :2] / h[:, 2:3]
-        if self._obj is not None:
-            return np.asarray(self._obj.film_from_pixel(c), float).reshape(-1, 2)
-        return np.asarray(self._fn(c), float).reshape(-1, 2)
-
-    def jacobian(self, colrow_px: np.ndarray, step_px: float = 0.5) -> np.ndarray:
-        """d(x, y)_film_mm / d(col, row)_px, (n, 2, 2), by central differences."""
-        c = np.asarray(colrow_px, float).reshape(-1, 2)
-        ex, ey = np.array([step_px, 0.0]), np.array([0.0, step_px])
-        dx = (self.film_from_pixel(c + ex) - self.film_from_pixel(c - ex)) / (2 * step_px)
-        dy = (self.film_from_pixel(c + ey) - self.film_from_pixel(c - ey)) / (2 * step_px)
-        return np.stack([dx, dy], axis=-1)
-
-    def pixel_from_film(self, xy_film_mm: np.ndarray, iterations: int = 20) -> np.ndarray:
-        """Scan pixels (n, 2) of film coordinates (n, 2) mm: exact for matrices, else Newton iterations."""
-        xy = np.asarray(xy_film_mm, float).reshape(-1, 2)
-        if self._matrix is not None:
-            h = xy @ np.linalg.inv(self._matrix)[:, :2].T + np.linalg.inv(self._matrix)[:, 2]
-            return h[:, :2] / h[:, 2:3]
-        if self._obj is not None and hasattr(self._obj, "pixel_from_film"):
-            return np.asarray(self._obj.pixel_from_film(xy), float).reshape(-1, 2)
-        # Newton from the affine fitted at three pixels
-        base = np.array([[0.0, 0.0], [1000.0, 0.0], [0.0, 1000.0]])
-        f = self.film_from_pixel(base)
-        a = np.column_stack([f[1] - f[0], f[2] - f[0]]) / 1000.0
-        c = (xy - f[0]) @ np.linalg.inv(a).T
-        for _ in range(iterations):
-            r = xy - self.film_from_pixel(c)
-            c = c + np.einsum("nij,nj->ni", np.linalg.inv(self.jacobian(c)), r)
-            if np.abs(r).max(initial=0.0) < 1e-10:
-                break
-        return c
-
-    def pixel_mm(self, colrow_px=(0.0, 0.0)) -> float:
-        """Mean pixel size (mm) at a scan position: sqrt |det J|."""
-        return float(np.sqrt(abs(np.linalg.det(self.jacobian(np.asarray(colrow_px, float))[0]))))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from adjustment.camera import Camera
-from adjustment.imaging import ReadWindow
+from adjustment.imaging import PixelFilm, PixelFilmError, ReadWindow
 
 from .errors import OrthophotoError
 from .grid import Grid, Surface
@@ -48,59 +48,34 @@ _PAD = {Interp.NEAREST: 1, Interp.BILINEAR: 2, Interp.CUBIC: 3, Interp.LANCZOS: 
 # pixel <-> film
 
 
-@dataclass(frozen=True)
-class PixelFilm:
-    """Scan pixels (col, row) <-> film mm; ``affine`` (2, 3) pixel -> film when the transformation is affine."""
-
-    film_from_pixel: Callable[[np.ndarray], np.ndarray]
-    pixel_from_film: Callable[[np.ndarray], np.ndarray]
-    affine: np.ndarray | None = None  # film = affine @ (col, row, 1)
-    affine_inverse: np.ndarray | None = None  # (col, row) = affine_inverse @ (x, y, 1)
-
-
 def affine_pixel_film(matrix) -> PixelFilm:
     """A PixelFilm from a 2x3 affine matrix pixel (col, row, 1) -> film (x, y) mm."""
     m = np.asarray(matrix, float)
     if m.shape != (2, 3) or not np.all(np.isfinite(m)):
         raise OrthoError(f"the pixel->film affine must be a finite 2x3 matrix, got shape {m.shape}")
-    lin = m[:, :2]
-    if abs(np.linalg.det(lin)) < 1e-15:
-        raise OrthoError("the pixel->film affine is singular; check the inner orientation of the image")
-    inv_lin = np.linalg.inv(lin)
-    inv = np.column_stack([inv_lin, -inv_lin @ m[:, 2]])
-    return PixelFilm(film_from_pixel=lambda cr: np.asarray(cr, float) @ lin.T + m[:, 2],
-                     pixel_from_film=lambda xy: np.asarray(xy, float) @ inv_lin.T + inv[:, 2],
-                     affine=m, affine_inverse=inv)
+    try:
+        return PixelFilm(m)
+    except PixelFilmError as e:
+        raise OrthoError(str(e)) from None
 
 
 def as_pixel_film(t: Any, size_px: tuple[int, int] | None = None) -> PixelFilm:
-    """Normalise a pixel<->film transformation: 2x3 affine, an object with film_from_pixel / pixel_from_film
-    (e.g. adjustment.interior.InteriorOrientation) or a pair of callables (film_from_pixel, pixel_from_film).
-
-    A callable transformation that is exactly affine over the scan (checked at its corners and centre) takes
-    the fast affine path.
-    """
+    """Normalise a pixel<->film transformation (adjustment.imaging.PixelFilm): 2x3 affine, an object with
+    film_from_pixel / pixel_from_film (e.g. adjustment.interior.InteriorOrientation) or a pair of callables
+    (film_from_pixel, pixel_from_film). A transformation that is exactly affine over the scan (checked at its
+    corners and centre) takes the fast affine path."""
     if isinstance(t, PixelFilm):
         return t
     if isinstance(t, np.ndarray) or (isinstance(t, (list, tuple)) and len(t) == 2 and not callable(t[0])):
         return affine_pixel_film(t)
-    if hasattr(t, "film_from_pixel") and hasattr(t, "pixel_from_film"):
-        f, g = t.film_from_pixel, t.pixel_from_film
-    elif isinstance(t, (list, tuple)) and len(t) == 2 and all(callable(v) for v in t):
-        f, g = t
-    else:
+    if not ((hasattr(t, "film_from_pixel") and hasattr(t, "pixel_from_film")) or
+            (isinstance(t, (list, tuple)) and len(t) == 2 and all(callable(v) for v in t))):
         raise OrthoError("the pixel<->film transformation must be a 2x3 affine, an object with film_from_pixel "
                          "and pixel_from_film, or a pair of callables (film_from_pixel, pixel_from_film)")
-    w, h = size_px if size_px is not None else (1000, 1000)
-    probe = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [0.5 * (w - 1), 0.5 * (h - 1)],
-                      [0.25 * w, 0.7 * h]], float)
-    xy = np.asarray(f(probe), float)
-    a = np.column_stack([probe, np.ones(len(probe))])
-    coef, *_ = np.linalg.lstsq(a, xy, rcond=None)
-    if np.abs(a @ coef - xy).max() < 1e-9:
-        aff = affine_pixel_film(coef.T)
-        return PixelFilm(f, g, aff.affine, aff.affine_inverse)
-    return PixelFilm(f, g)
+    try:
+        return PixelFilm(t, size_px)
+    except PixelFilmError as e:
+        raise OrthoError(str(e)) from None
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -291,3 +291,33 @@ def test_pair_jobs_are_named_by_their_images():
 
     assert describe_item((Feat("x1"), Feat("x2"), None, 0, 1)) == "pair x1-x2"
     assert describe_item("/data/scans/s01.tif") == "scan s01.tif"
+
+
+# ------------------------------------------------------------------------------------------ shared types
+
+
+def test_one_pixel_film_mapping_and_one_read_window_type():
+    """matching and orthophoto share adjustment.imaging's PixelFilm and ReadWindow; the affine fast path is
+    found for an affine inner orientation and survives pickling (process executors)."""
+    import pickle
+
+    import numpy as np
+
+    import matching.features as mf
+    import matching.lsm as ml
+    import orthophoto.rectify as orr
+    from adjustment.imaging import PixelFilm, ReadWindow
+    from adjustment.interior import TransformModel, fit_interior
+
+    assert mf.PixelFilm is PixelFilm and orr.PixelFilm is PixelFilm
+    assert mf.ReadWindow is ReadWindow and ml.ReadWindow is ReadWindow and orr.ReadWindow is ReadWindow
+    A = np.array([[0.0201, 0.0003, -114.0], [0.0002, -0.0199, 116.0]])
+    cr = np.array([[0.0, 0.0], [11000.0, 0.0], [0.0, 11500.0], [11000.0, 11500.0], [5000.0, 6000.0]])
+    xy = cr @ A[:, :2].T + A[:, 2]
+    io = fit_interior(cr, xy, model=TransformModel.AFFINE, fiducial_ids=[f"F{i}" for i in range(5)], snooping=False)
+    for pf in (PixelFilm(A), orr.as_pixel_film(io, (11000, 11500)), PixelFilm((io.film_from_pixel,
+                                                                                io.pixel_from_film))):
+        back = pickle.loads(pickle.dumps(pf))
+        assert back.affine is not None
+        np.testing.assert_allclose(back.affine, A, atol=1e-9)
+        np.testing.assert_allclose(back.pixel_from_film(back.film_from_pixel(cr)), cr, atol=1e-6)
