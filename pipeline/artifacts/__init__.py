@@ -12,8 +12,12 @@ columns, units and conventions are decided here once (and documented in docs/out
 
 from __future__ import annotations
 
+import csv
 import json
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 SUMMARY = "summary.json"  # every stage: the figures its run returned
 MANIFEST = "manifest.json"  # every stage: key, components, outputs (written by the runner, last)
@@ -32,6 +36,37 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
                    "images/"),
     "report": ("report.html",),
 }
+
+
+@dataclass
+class Table:
+    """A CSV output read back: its columns in file order, numbers as float arrays (NaN where a cell is empty),
+    text as lists of strings."""
+
+    path: Path
+    columns: dict[str, object]
+
+    def __len__(self) -> int:
+        return len(next(iter(self.columns.values()))) if self.columns else 0
+
+    def __getitem__(self, name: str):
+        return self.columns[name]
+
+
+def read_table(path: Path, text: tuple[str, ...] = ()) -> Table:
+    """A CSV output of a stage as a Table; the columns named in `text` stay strings, the others are numbers."""
+    path = Path(path)
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = (rows[0], rows[1:]) if rows else ([], [])
+    cols: dict[str, object] = {}
+    for k, name in enumerate(header):
+        values = [r[k] if k < len(r) else "" for r in body]
+        if name in text:
+            cols[name] = values
+        else:
+            cols[name] = np.array([float(v) if v != "" else np.nan for v in values], float)
+    return Table(path, cols)
 
 
 def read_summary(stage_dir: Path) -> dict:

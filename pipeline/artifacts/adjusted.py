@@ -17,6 +17,7 @@ from adjustment.block import Block, GroundPoints, ImageObservations, PosObservat
 from adjustment.bundle import LINK_STATUS, AdjustmentResult
 from adjustment.rotation import AngleConvention, rotation_from_angles
 
+from . import Table, read_table
 from .imported import camera_from_json, camera_to_json, load_geoid, read_csv
 
 BLOCK = "block.npz"
@@ -141,6 +142,7 @@ class Orientations:
     sigma_angles_rad: np.ndarray
     crs_xyz: np.ndarray  # (n, 3) project CRS (heights as the GCPs')
     convention: AngleConvention
+    frame: dict  # the local frame (import/frame.json) the centres are in
 
     def for_images(self, image_ids: list[str]) -> tuple[np.ndarray, np.ndarray]:
         """(centres (n, 3), rotations (n, 3, 3)) of the given images, in their order."""
@@ -157,8 +159,9 @@ def read_orientations(stage_dir: Path) -> Orientations:
     """orientations.csv with the convention recorded in block.npz."""
     rows = read_csv(Path(stage_dir) / ORIENTATIONS)
     f = lambda keys: np.array([[float(r[k]) for k in keys] for r in rows], float).reshape(-1, len(keys))  # noqa
-    conv = read_block(stage_dir).orientation_convention
-    return Orientations(image_ids=[r["image"] for r in rows], centers_m=f(("x_m", "y_m", "z_m")),
+    ab = read_block(stage_dir)
+    conv = ab.orientation_convention
+    return Orientations(frame=ab.frame, image_ids=[r["image"] for r in rows], centers_m=f(("x_m", "y_m", "z_m")),
                         angles_rad=np.radians(f(("phi_deg", "omega_deg", "kappa_deg"))),
                         sigma_centers_m=f(("sigma_x_m", "sigma_y_m", "sigma_z_m")),
                         sigma_angles_rad=np.radians(f(("sigma_phi_deg", "sigma_omega_deg", "sigma_kappa_deg"))),
@@ -187,6 +190,48 @@ def read_points(stage_dir: Path) -> Points:
     f = lambda keys: np.array([[num(r[k]) for k in keys] for r in rows], float).reshape(-1, len(keys))  # noqa
     return Points(ids=[r["point"] for r in rows], status=[r["status"] for r in rows], xyz_m=f(("x_m", "y_m", "z_m")),
                   sigma_m=f(("sigma_x_m", "sigma_y_m", "sigma_z_m")), crs_xyz=f(("crs_x", "crs_y", "crs_z")))
+
+
+def read_parameters(stage_dir: Path) -> Table:
+    """parameters.csv: parameter, value, sigma, status."""
+    return read_table(Path(stage_dir) / PARAMETERS, text=("parameter", "status"))
+
+
+def read_residuals(stage_dir: Path) -> Table:
+    """residuals.csv: point, image, vx_um, vy_um, sigma_um."""
+    return read_table(Path(stage_dir) / RESIDUALS, text=("point", "image"))
+
+
+def read_pos_residuals(stage_dir: Path) -> Table | None:
+    """pos_residuals.csv (None without POS): image, vx_m .. vkappa_deg."""
+    p = Path(stage_dir) / POS_RESIDUALS
+    return read_table(p, text=("image",)) if p.is_file() else None
+
+
+def read_geodetic_residuals(stage_dir: Path) -> Table | None:
+    """geodetic_residuals.csv (None without geodetic observations)."""
+    p = Path(stage_dir) / GEODETIC_RESIDUALS
+    return read_table(p, text=("kind", "from", "to", "status")) if p.is_file() else None
+
+
+def read_rejected(stage_dir: Path) -> Table | None:
+    """rejected.csv (None without quality control)."""
+    p = Path(stage_dir) / REJECTED
+    return read_table(p, text=("group", "observation", "point", "image", "component", "reason", "unit")) \
+        if p.is_file() else None
+
+
+def read_reliability(stage_dir: Path) -> Table | None:
+    """reliability.csv (None without quality control)."""
+    p = Path(stage_dir) / RELIABILITY
+    return read_table(p, text=("group", "observation", "point", "image", "component", "status", "vce_group",
+                               "unit")) if p.is_file() else None
+
+
+def read_correlation(stage_dir: Path) -> tuple[list[str], np.ndarray]:
+    """correlation.json: the estimated global parameters and their correlation matrix."""
+    d = json.loads((Path(stage_dir) / CORRELATION).read_text())
+    return list(d["parameters"]), np.array(d["correlation"], float).reshape(len(d["parameters"]), -1)
 
 
 def read_check_points(stage_dir: Path) -> list[dict]:

@@ -78,6 +78,13 @@ def write_tables(ctx, image_rows: list[list], fiducial_rows: list[list]) -> None
     ctx.write_csv(FIDUCIALS, FIDUCIALS_HEADER, fiducial_rows)
 
 
+def read_fiducials(stage_dir: Path):
+    """fiducials.csv as a Table (image, fiducial, col_px, row_px, score, used, vx_um, vy_um)."""
+    from . import read_table
+
+    return read_table(Path(stage_dir) / FIDUCIALS, text=("image", "fiducial"))
+
+
 def read_images(stage_dir: Path) -> list[dict]:
     """images.csv as dicts (strings), [] when the stage wrote none."""
     from .imported import read_csv

@@ -32,6 +32,21 @@ def read_comparison(stage_dir: Path) -> dict:
     return json.loads(p.read_text()) if p.is_file() else {}
 
 
+def read_models(stage_dir: Path):
+    """models.csv as a Table (orientation, model, y_parallax_rms_um)."""
+    from . import read_table
+
+    return read_table(Path(stage_dir) / MODELS, text=("orientation", "model"))
+
+
+def read_dense_models(stage_dir: Path):
+    """dense_models.csv as a Table (None without dense matching)."""
+    from . import read_table
+
+    p = Path(stage_dir) / DENSE_MODELS
+    return read_table(p, text=("model",)) if p.is_file() else None
+
+
 def epipolar_folder(ctx) -> Path:
     """The folder of the normalised pairs (<left>__<right>_left.tif, _right.tif and .json)."""
     return ctx.path(EPIPOLAR)

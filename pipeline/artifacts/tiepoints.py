@@ -68,3 +68,13 @@ def read_tie_points(stage_dir: Path) -> TiePoints | None:
 def matches_db_path(ctx) -> Path:
     """Where the COLMAP database of the features and matches goes."""
     return ctx.path(MATCHES_DB)
+
+
+def read_matches_db(stage_dir: Path):
+    """The COLMAP database as pycolmap opens it (pycolmap.Database), or None when the stage wrote none."""
+    p = Path(stage_dir) / MATCHES_DB
+    if not p.is_file():
+        return None
+    import pycolmap
+
+    return pycolmap.Database.open(str(p))

@@ -196,10 +196,9 @@ def run(ctx: StageContext) -> dict:
         raise InputError("inner orientation from fiducials needs a film camera ([camera] kind = 'film')")
     failed = {r["image"]: f"failed: {r['scan_status']}" for r in images if r["scan_status"] != "ok"}
     results = ctx.map(_process, _jobs(ctx, norm, [r for r in images if r["scan_status"] == "ok"]), "fiducials")
-    for res in results:
-        if res["status"] != "ok":
-            failed[res["image"]] = res["status"]
-            ctx.log.warning("%s: %s", res["image"], res["status"])
+    failed.update({res["image"]: res["status"] for res in results if res["status"] != "ok"})
+    for im, why in failed.items():
+        ctx.log.warning("%s: %s", im, why)
     transforms, image_rows, fid_rows, per_image = _tables(results)
     if failed and conf.on_failure == "stop":
         first = next(iter(failed.items()))
