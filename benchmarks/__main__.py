@@ -1,4 +1,5 @@
-"""`make bench`: every benchmark module that exists, one after the other, printing its figures."""
+"""`make bench`: every benchmark module that exists, one after the other, printing its figures; the figures
+each one records (benchmarks/figures.py) go to benchmarks/figures.json and the README's table."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import pkgutil
 import sys
 import time
 from pathlib import Path
+
+from . import figures, readme
 
 
 def main() -> int:
@@ -19,8 +22,11 @@ def main() -> int:
             continue
         print(f"\n=== {name} ===", flush=True)
         t0 = time.time()
+        figures.take()
         importlib.import_module(f"benchmarks.{name}").main()
+        figures.write(name, figures.take())
         print(f"--- {name}: {time.time() - t0:.1f} s", flush=True)
+    readme.main()
     return 0
 
 

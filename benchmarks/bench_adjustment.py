@@ -21,6 +21,7 @@ from adjustment.posmodel import PosCalibration, apply_pos_calibration, eo_from_p
 from adjustment.quality import adjust_with_quality
 from adjustment.rotation import rotation_from_angles
 from adjustment.threads import blas_threads
+from benchmarks.figures import record
 from sample_data.block import (TEST1, TEST2, BlockParams, Terrain, flight_layout, imu_angles, make_camera, multi_ray,
                                simulate_block)
 
@@ -224,6 +225,9 @@ def _row(name, s):
             + " ".join(f(s[f"theoretical_{k}_m"]) for k in ("x", "y", "xy", "z")))
 
 
+RECORDED_VARIANTS = ("uncalibrated + self-cal", "uncalibrated, weighted POS APs")  # the figures kept in JSON
+
+
 def table2(sim, name: str, variants: dict) -> dict:
     """The seed's Table 2 for every control plan and POS variant, with the defaults (data snooping and
     variance components on, weak combinations held by priors); returns the summaries. Each row is followed by
@@ -243,6 +247,10 @@ def table2(sim, name: str, variants: dict) -> dict:
                 continue
             out[(plan, vname)] = s
             print(_row(vname, s) + f"  ({time.perf_counter() - t0:.1f} s)")
+            if vname in RECORDED_VARIANTS:
+                record(f"{name.split(' (')[0].lower().replace(' ', '')}_{plan}_check_rmse_xyz_m",
+                       " / ".join(f"{s[f'check_rmse_{k}_m']:.3f}" for k in "xyz"), "m",
+                       f"{name.split(' (')[0]} {vname}, GCPs {plan}: check RMSE X / Y / Z (QC defaults)")
             ratio = " ".join(f"{s[f'check_rmse_{k}_m'] / s[f'check_expected_{k}_m']:.2f}" for k in "xyz")
             line = f"  {'':34s} practical / theoretical X Y Z {ratio}"
             c4 = out.get(("corners4", vname))
@@ -321,6 +329,7 @@ def _main() -> None:
     print(f"  converge + all covariances: {wall:.3f} s wall, {cpu:.3f} s CPU (target < 1 s); "
           f"{s['iterations']} iterations, sigma0 {s['sigma0_um']:.2f} um")
     print("  phases (s): " + ", ".join(f"{k} {v:.3f}" for k, v in res.timing_s.items()))
+    record("test1_converge_wall_s", wall, "s", "Test 1 block: converge + all covariances (wall, target < 1 s)")
     for e in res.log:
         print(f"    iteration {e['iteration']}: sigma0 {e['sigma0']:.4f}, max correction "
               f"{e['max_correction_sigma']:.2e} sigma ({e['max_d_center_m']:.3g} m, {e['max_d_angle_rad']:.2e} "
@@ -342,6 +351,8 @@ def _main() -> None:
     print(f"  pycolmap {cw:.3f} s wall {cc:.3f} s CPU, {cm[0][2]} iterations, image rms {cm[0][4]:.3f} px")
     print(f"  ratio ours / pycolmap: {w_ro / cw:.2f} (wall), {c_ro / cc:.2f} (CPU); full POS-supported model "
           f"without covariances {w_nc:.3f} s = {w_nc / cw:.2f} x pycolmap")
+    record("test1_reprojection_vs_pycolmap", w_ro / cw, "x",
+           "Test 1 reprojection-only bundle: our wall time / pycolmap's")
 
     # 3. seed Table 2 on the Test 1 and Test 2 layouts
     seed_table2(sim)
@@ -363,6 +374,8 @@ def _main() -> None:
           + ", ".join(f"{k} {v:.1f}" for k, v in rb.timing_s.items()))
     print(f"  check RMSE XY {sb['check_rmse_xy_m']:.3f} m, Z {sb['check_rmse_z_m']:.3f} m (expected "
           f"{sb['check_expected_xy_m']:.3f}, {sb['check_expected_z_m']:.3f})")
+    record("large_block_wall_s", wb, "s", f"large block ({len(b.image_ids)} images, {len(b.point_ids)} points): "
+           "converge + all covariances (wall)")
     C0, A0, X0 = dg_start(b, big.lever_arm_m)
     bb0 = replace(b, approx_centers_m=C0, approx_angles_rad=A0, approx_points_m=X0)
     t0, c0 = time.perf_counter(), time.process_time()

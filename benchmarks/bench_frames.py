@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from adjustment.options import AdjustmentOptions
+from benchmarks.figures import record
 from sample_data.block import TEST2, simulate_block
 from sample_data.geodetic import EarthPlacement, compare_frames
 
@@ -58,6 +59,8 @@ def main() -> None:
                   f"{s['check_rmse_x_m']:14.3f}{s['check_rmse_y_m']:8.3f}{s['check_rmse_z_m']:8.3f}"
                   f"{s['sigma0_um']:11.2f}")
         ratio = runs["projected"].rmse_m[2] / runs["flat"].rmse_m[2]
+        record(f"naive_over_flat_height_{label_c.split(' ')[0]}_{'brown' if 'Brown' in label_c else 'plain'}", ratio,
+               "x", f"TEST2 on the earth, {label_c}: height RMSE naive map plane / flat truth")
         print(f"naive / flat height RMSE: {ratio:.1f}; topocentric / flat: "
               f"{runs['topocentric'].rmse_m[2] / runs['flat'].rmse_m[2]:.4f}")
 

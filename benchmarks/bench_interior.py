@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from benchmarks.figures import record
 from benchmarks.memory import peak_rss
 from sample_data.render import dot_ring_patches
 import rasterio
@@ -153,6 +154,9 @@ def main() -> None:
     print(f"status: {out['status']}; orientation {out['orientation']} (truth rot90)")
     print(f"fiducials: max error {np.nanmax(err):.3f} px, RMS residual {out['rms_um']:.2f} um")
     print(f"seconds per scan: {out['seconds']:.2f} wall, {out['cpu_seconds']:.2f} CPU")
+    record("seconds_per_scan", out["seconds"], "s", f"inner orientation of a {COLS} px scan (wall)")
+    record("peak_rss_mb", out["maxrss_mb"], "MB", f"its peak memory (target < {TARGET_RSS_MB:.0f} MB)")
+    record("fiducial_max_error_px", float(np.nanmax(err)), "px", "largest fiducial position error")
     ok = "OK" if out["maxrss_mb"] < TARGET_RSS_MB else "ABOVE TARGET"
     print(f"peak RSS ({out['rss_source']}): {out['maxrss_mb']:.0f} MB "
           f"(after imports {out['rss_after_imports_mb']:.0f} MB; "

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.figures import record
 from benchmarks.memory import peak_rss_mb
 
 
@@ -422,6 +423,11 @@ def run_big(path: Path, matrix: np.ndarray, level: int) -> dict:
             "peak_mb": peak_rss_mb()}
 
 
+def pa_sigma(prec: dict) -> float:
+    """pycolmap's tie-point sigma0 after the adjustment (px)."""
+    return float(prec["adjusted"]["sigma0_tie_px"])
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its figures."""
     ap = argparse.ArgumentParser(prog="bench_matching")
@@ -460,6 +466,8 @@ def main(argv: list[str] | None = None) -> int:
               f"LSM sigma {ours['median_sigma_px']:.3f} px, vs truth rms {ours['truth_rms_px']:.3f} px "
               f"max {ours['truth_max_px']:.2f} px")
         print("          " + _adjusted_line(ours["adjusted"]))
+        record("seconds_per_image", total / n, "s", f"our tie-point transfer per image ({n} rendered scans)")
+        record("peak_mb", ours["peak_mb"], "MB", "its peak memory")
         if not args.no_colmap:
             col = _in_child(run_pycolmap, tmp / "scans", tmp / "colmap.db", args.colmap_threads)
             cs = col["seconds"]
@@ -478,6 +486,10 @@ def main(argv: list[str] | None = None) -> int:
             ours_fm = s["features"] + s["matching"]
             print(f"speed-up: features + matching {ctotal / ours_fm:.1f} x; whole transfer with tracks and LSM "
                   f"{ctotal / total:.1f} x")
+            record("speedup_vs_pycolmap", ctotal / total, "x",
+                   f"whole tie-point transfer on {n} rendered scans against exhaustive pycolmap")
+            record("tie_sigma0_px", ours["adjusted"]["sigma0_tie_px"], "px",
+                   "tie-point sigma0 after the adjustment (pycolmap's: " f"{pa_sigma(prec):.3f} px)")
             oa, pa = ours["adjusted"], prec["adjusted"]
             ok = (ctotal / total >= 5.0 and oa["sigma0_tie_px"] <= pa["sigma0_tie_px"]
                   and oa["rejected_share"] <= pa["rejected_share"] and ours["peak_mb"] < 2048 and n >= 30)

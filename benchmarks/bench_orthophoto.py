@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.figures import record
 from benchmarks.memory import peak_rss_mb
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -303,6 +304,10 @@ def main() -> None:
                   f"{agree['mean_px']:.3f}, RMS {agree['rms_px']:.3f}, max {agree['max_px']:.3f} ground px; "
                   f"mean |grey difference| {agree['grey_dn']:.2f} DN; footprint overlap {agree['overlap']:.3f}")
             verdicts.append((res, setting, x_wall, x_cpu, agree))
+            record(f"throughput_vs_orthority_{res:.2f}m_{setting.split(' ')[0]}", x_wall, "x",
+                   f"orthophotos at {res:.2f} m, {setting}: our throughput / the faster orthority's (best wall)")
+            record(f"agreement_rms_px_{res:.2f}m_{setting.split(' ')[0]}", agree["rms_px"], "ground px",
+                   f"orthophotos at {res:.2f} m, {setting}: RMS offset from orthority's")
     print(f"target (issue 8): at least {TARGET:g} x orthority's throughput at equal accuracy (< 0.5 ground px)")
     for res, setting, x_wall, x_cpu, agree in verdicts:
         ok = x_wall >= TARGET and agree["rms_px"] < 0.5

@@ -321,3 +321,51 @@ def test_one_pixel_film_mapping_and_one_read_window_type():
         assert back.affine is not None
         np.testing.assert_allclose(back.affine, A, atol=1e-9)
         np.testing.assert_allclose(back.pixel_from_film(back.film_from_pixel(cr)), cr, atol=1e-6)
+
+
+def test_the_readme_figures_are_the_benchmarks_json():
+    """The README's benchmark table is the rendering of benchmarks/figures.json (make bench writes both)."""
+    from benchmarks.figures import FIGURES_JSON, load
+    from benchmarks.readme import current_block, render
+
+    block = current_block((ROOT / "README.md").read_text())
+    assert block is not None, "README.md lost its benchmark-figure markers"
+    assert FIGURES_JSON.is_file(), "benchmarks/figures.json is missing: run make bench"
+    assert block == render(load(FIGURES_JSON)), "README.md is out of date: run python -m benchmarks.readme"
+    assert load(FIGURES_JSON), "benchmarks/figures.json holds no figures"
+
+
+def test_every_table_of_the_adjustment_reads_back(sim_project):
+    """The artifact readers give back what the tables hold: one row per observation, the parameters with
+    their status, a square correlation matrix, the orientations in their frame."""
+    import csv
+
+    import numpy as np
+
+    from pipeline.artifacts import adjusted
+    from pipeline.artifacts.products import read_comparison, read_models
+
+    assert main(["-q", "run", str(sim_project)]) == 0
+    wd = load_project(sim_project, stage_configs()).work_dir
+    a = wd / "adjustment"
+
+    def rows(name):
+        with open(a / name, newline="") as f:
+            return list(csv.DictReader(f))
+
+    res = adjusted.read_residuals(a)
+    assert len(res) == len(rows("residuals.csv")) == len(adjusted.read_block(a).block.observations)
+    assert np.isfinite(res["sigma_um"]).all()
+    par = adjusted.read_parameters(a)
+    assert len(par) == len(rows("parameters.csv")) and all(isinstance(s, str) for s in par["status"])
+    names, corr = adjusted.read_correlation(a)
+    assert corr.shape == (len(names), len(names))
+    assert len(adjusted.read_pos_residuals(a)) == len(rows("pos_residuals.csv"))
+    rel = adjusted.read_reliability(a)
+    assert len(rel) == len(rows("reliability.csv")) and np.nanmax(rel["redundancy"]) <= 1.0 + 1e-9
+    assert adjusted.read_geodetic_residuals(a) is None  # no geodetic.csv in this project
+    eo = adjusted.read_orientations(a)
+    assert eo.frame["kind"] == "projected" and len(eo.image_ids) == len(rows("orientations.csv"))
+    models = read_models(wd / "dg")
+    assert len(models) == sum(len(v.get("y_parallax_rms_um_per_model", {}))
+                              for v in read_comparison(wd / "dg")["orientations"].values())
