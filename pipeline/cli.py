@@ -56,7 +56,7 @@ def cmd_run(args) -> int:
 
 def cmd_status(args) -> int:
     runner = _runner(args.project, True)
-    states = runner.status()
+    states = runner.status(verify=args.verify)
     if args.json:
         print(json.dumps([{"stage": s.name, "state": s.state, "reasons": s.reasons, "key": s.key}
                           for s in states], indent=2))
@@ -108,6 +108,7 @@ def cmd_export(args) -> int:
 
     runner = _runner(args.project, True)
     runner.run(until="adjustment")
+    runner.verify("adjustment")  # an output edited since it was written is not exported
     p = runner.project
     folder = p.stage_dir("adjustment")
     block = adjusted.read_block(folder).block
@@ -187,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
     s = sub.add_parser("status", help="each stage: fresh / stale / missing, and why")
     s.add_argument("project")
+    s.add_argument("--verify", action="store_true", help="compare every output with its recorded sha256 (reads "
+                                                         "every output file)")
     s.set_defaults(func=cmd_status)
     rp = sub.add_parser("report", help="bring every stage up to date and rewrite the HTML report")
     rp.add_argument("project")

@@ -1,5 +1,6 @@
-"""Content hashes of files and JSON values, with a cache keyed by path, size and modification time so that
-large scans are read once, not on every `status`."""
+"""Content hashes of files and JSON values, with a cache keyed by path, size, modification and change times
+and inode, so that large scans are read once, not on every `status`, and an edit is seen even when its
+mtime was restored (the change time cannot be set back)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ def sha256_json(value) -> str:
 
 
 class FileHasher:
-    """sha256 of input files, remembered by (path, size, mtime_ns) in a JSON cache file."""
+    """sha256 of input files, remembered by (path, size, mtime_ns, ctime_ns, inode) in a JSON cache file."""
 
     def __init__(self, cache_path: Path | None):
         self.cache_path = cache_path
@@ -43,10 +44,11 @@ class FileHasher:
         st = os.stat(path)
         key = str(Path(path).resolve())
         hit = self.cache.get(key)
-        if hit and hit[0] == st.st_size and hit[1] == st.st_mtime_ns:
-            return hit[2]
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+        if hit and len(hit) == 5 and hit[:4] == stamp:
+            return hit[4]
         digest = sha256_file(path)
-        self.cache[key] = [st.st_size, st.st_mtime_ns, digest]
+        self.cache[key] = [*stamp, digest]
         self.dirty = True
         return digest
 

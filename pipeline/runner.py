@@ -173,8 +173,20 @@ class Runner:
     def _read_manifest(self, stage: str) -> dict | None:
         return read_manifest(self.project.stage_dir(stage))
 
-    def state(self, stage: Stage, key: str, comp: dict, states: dict[str, StageState]) -> StageState:
-        """The state of one stage given its freshly computed key."""
+    def _output_changed(self, p: Path, info: dict, verify: bool) -> bool:
+        """Whether an output differs from what its manifest recorded: the size always; the content (sha256)
+        with `verify`, or when the file's mtime or inode moved (an edit, or a copied work folder)."""
+        st = p.stat()
+        if st.st_size != info["size"]:
+            return True
+        moved = info.get("mtime_ns") != st.st_mtime_ns or info.get("inode") != st.st_ino
+        if verify or moved:
+            return sha256_file(p) != info["sha256"]
+        return False
+
+    def state(self, stage: Stage, key: str, comp: dict, states: dict[str, StageState],
+              verify: bool = False) -> StageState:
+        """The state of one stage given its freshly computed key (outputs compared by content with verify)."""
         m = self._read_manifest(stage.name)
         if m is None:
             return StageState(stage.name, "missing", ["never run (no manifest)"], key)
@@ -183,7 +195,7 @@ class Runner:
             p = self.project.stage_dir(stage.name) / name
             if not p.is_file():
                 reasons.append(f"output {name} is missing")
-            elif p.stat().st_size != info["size"]:
+            elif self._output_changed(p, info, verify):
                 reasons.append(f"output {name} was modified")
         if m.get("key") != key:
             old = m.get("components", {})
@@ -222,12 +234,20 @@ class Runner:
                 reasons.append(f"upstream {u} is {states[u].state}")
         return StageState(stage.name, "fresh" if not reasons else "stale", reasons, key, m)
 
-    def status(self) -> list[StageState]:
-        """State of every stage, in order."""
+    def status(self, verify: bool = False) -> list[StageState]:
+        """State of every stage, in order; `verify` compares every output with its recorded sha256."""
         states: dict[str, StageState] = {}
         for name, (key, comp) in self.keys().items():
-            states[name] = self.state(self.by_name[name], key, comp, states)
+            states[name] = self.state(self.by_name[name], key, comp, states, verify)
         return list(states.values())
+
+    def verify(self, stage: str) -> None:
+        """Raise a StageError when an output of `stage` (or of its upstream) differs from its manifest."""
+        for s in self.status(verify=True):
+            bad = [r for r in s.reasons if r.startswith("output ")]
+            if bad and (s.name == stage or s.name in self.by_name[stage].upstream):
+                raise StageError(f"stage {s.name}: {'; '.join(bad)} since it was written; rerun it with "
+                                 f"`run --from {s.name}`")
 
     # ------------------------------------------------------------------ running
     def _cleanup_leftovers(self) -> None:
@@ -325,7 +345,9 @@ class Runner:
             for p in sorted(staging.rglob("*")):
                 if p.is_file():
                     rel = p.relative_to(staging).as_posix()
-                    outputs[rel] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
+                    st = p.stat()  # (mtime and inode survive the rename of the folder into place)
+                    outputs[rel] = {"size": st.st_size, "sha256": sha256_file(p), "mtime_ns": st.st_mtime_ns,
+                                    "inode": st.st_ino}
             seconds = time.time() - t0
             manifest = {"stage": stage.name, "key": key, "components": comp, "outputs": outputs,
                         "started_unix": t0, "seconds": round(seconds, 3)}

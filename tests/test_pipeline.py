@@ -37,7 +37,11 @@ def work_dir(project: Path) -> Path:
 def stage_outputs(project: Path) -> dict[str, dict]:
     """sha256 of every output of every stage, from the manifests (timings excluded)."""
     wd = work_dir(project)
-    return {s.name: json.loads((wd / s.name / "manifest.json").read_text())["outputs"] for s in registered()}
+    out = {}
+    for s in registered():
+        files = json.loads((wd / s.name / "manifest.json").read_text())["outputs"]
+        out[s.name] = {k: (v["size"], v["sha256"]) for k, v in files.items()}  # (mtime and inode differ per run)
+    return out
 
 
 def error_line(stderr: str) -> str:
