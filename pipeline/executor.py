@@ -31,6 +31,23 @@ class SerialExecutor(cf.Executor):
         return future
 
 
+PR_SET_PDEATHSIG = 1  # prctl(2) option: the signal a process gets when its parent dies (Linux)
+
+
+def die_with_parent() -> None:
+    """Worker initializer: on Linux the kernel sends SIGTERM to the worker when the pipeline process dies (a
+    SIGKILLed run leaves no workers behind); elsewhere nothing."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        except OSError:  # no glibc (e.g. musl under another name): the workers then end with the pool's pipe
+            pass
+
+
 def make_executor(kind: str = "process", workers: int = 0, address: str = "") -> cf.Executor:
     """An executor of the given kind; workers 0 means one per CPU core."""
     n = workers or os.cpu_count() or 1
@@ -39,7 +56,7 @@ def make_executor(kind: str = "process", workers: int = 0, address: str = "") ->
     if kind == "thread":
         return cf.ThreadPoolExecutor(max_workers=n)
     if kind == "process":
-        return cf.ProcessPoolExecutor(max_workers=n)
+        return cf.ProcessPoolExecutor(max_workers=n, initializer=die_with_parent)
     if kind == "dask":
         try:
             from dask.distributed import Client, LocalCluster

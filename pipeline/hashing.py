@@ -54,6 +54,7 @@ class FileHasher:
 
     def save(self) -> None:
         """Write the cache back (atomically) if it changed and its folder exists."""
-        if self.dirty and self.cache_path is not None and self.cache_path.parent.is_dir():
+        if self.dirty and self.cache_path is not None and self.cache_path.parent.is_dir() and \
+                (self.cache_path.parent / ".filmtri-work").exists():  # never into a folder being cleaned
             write_text_atomic(self.cache_path, json.dumps(self.cache, indent=0, sort_keys=True))
             self.dirty = False

@@ -136,11 +136,64 @@ class StageState:
     manifest: dict | None = None
 
 
+def _ours(p: Path) -> bool:
+    """A file or folder the pipeline itself puts into a work folder."""
+    return p.name in (".file-hashes.json", WORK_MARKER) or (p.name.startswith(".") and (
+        ".partial-" in p.name or ".old-" in p.name or p.name.endswith(".tmp")))
+
+
+class ProjectLock:
+    """One pipeline command at a time per work folder: an exclusive flock on `<work_dir>.lock` (a sibling of
+    the folder, so that clean may delete the folder). The kernel drops the lock when its process dies, so a
+    stale lock of a killed run is simply taken over. A second command waits (saying who holds the lock) or,
+    with wait False, stops with a PipelineError naming the holder."""
+
+    def __init__(self, work_dir: Path, command: str, wait: bool = True, quiet: bool = False):
+        self.path = Path(work_dir).with_name(Path(work_dir).name + ".lock")
+        self.command, self.wait, self.quiet = command, wait, quiet
+        self._f = None
+
+    def __enter__(self):
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(self.path, "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            if not self.wait:
+                f.close()
+                raise PipelineError(f"{self.path.parent}: the work folder is in use by {holder}; wait for it to "
+                                    f"finish (a killed process frees it at once)") from None
+            log.warning("waiting for the work folder, in use by %s", holder)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} ({self.command}, since {time.strftime('%Y-%m-%d %H:%M:%S')})\n")
+        f.flush()
+        self._f = f
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+
+        if self._f is not None:
+            self._f.seek(0)
+            self._f.truncate()
+            fcntl.flock(self._f, fcntl.LOCK_UN)
+            self._f.close()
+            self._f = None
+
+
 class Runner:
     """Computes keys, reports status and runs stages of one project."""
 
-    def __init__(self, project: Project, stages: list[Stage], quiet: bool = False, code_root: Path | None = None):
+    def __init__(self, project: Project, stages: list[Stage], quiet: bool = False, code_root: Path | None = None,
+                 wait_for_lock: bool = True):
         self.project = project
+        self.wait_for_lock = wait_for_lock
         self.stages = stages
         self.by_name = {s.name: s for s in stages}
         self.quiet = quiet
@@ -259,6 +312,8 @@ class Runner:
 
     def _ensure_work_dir(self) -> None:
         wd = self.project.work_dir
+        if wd.exists() and not (wd / WORK_MARKER).exists() and all(_ours(p) for p in wd.iterdir()):
+            (wd / WORK_MARKER).touch()  # left by an interrupted clean: only the pipeline's own files
         if wd.exists() and any(wd.iterdir()) and not (wd / WORK_MARKER).exists():
             raise InputError(f"work_dir {wd} exists and was not made by this pipeline; choose an empty or new "
                              f"folder in [project] work_dir", self.project.path)
@@ -281,7 +336,11 @@ class Runner:
             until: str | None = None, include_last: bool = True) -> list[dict]:
         """Run the selected stages whose key changed or whose outputs are missing; return one record each.
 
-        `until` stops at that stage (included unless include_last is False)."""
+        `until` stops at that stage (included unless include_last is False). Holds the project's lock."""
+        with ProjectLock(self.project.work_dir, "run", self.wait_for_lock, self.quiet):
+            return self._run(from_stage, only, force, until, include_last)
+
+    def _run(self, from_stage, only, force, until, include_last) -> list[dict]:
         selected = self.select(from_stage, only)
         if until is not None:
             names = [s.name for s in self.stages]
@@ -373,7 +432,11 @@ class Runner:
 
     # ------------------------------------------------------------------ cleaning
     def clean(self, stage: str | None = None) -> list[Path]:
-        """Delete one stage's outputs, or the whole work folder; returns what was removed."""
+        """Delete one stage's outputs, or the whole work folder; returns what was removed (holds the lock)."""
+        with ProjectLock(self.project.work_dir, "clean", self.wait_for_lock, self.quiet):
+            return self._clean(stage)
+
+    def _clean(self, stage: str | None) -> list[Path]:
         wd = self.project.work_dir
         if not wd.exists():
             return []

@@ -79,3 +79,83 @@ def test_an_input_edited_with_its_mtime_restored_is_seen(sim_project):
     _edit_one_digit(sim_project.parent / "gcps.csv", keep_mtime=True)
     s = _states(sim_project)
     assert s["import"].state == "stale" and "input gcps changed" in s["import"].reasons
+
+
+# ------------------------------------------------------------------------------------------ lock, clean, workers
+
+
+def test_a_second_command_on_the_same_work_folder_waits_or_names_the_holder(sim_project):
+    from pipeline.errors import PipelineError
+    from pipeline.runner import ProjectLock
+
+    project = load_project(sim_project, stage_configs())
+    with ProjectLock(project.work_dir, "run"):
+        runner = Runner(project, registered(), quiet=True, wait_for_lock=False)
+        try:
+            runner.run()
+        except PipelineError as e:
+            assert f"pid {os.getpid()} (run" in str(e) and "in use by" in str(e)
+        else:
+            raise AssertionError("a second run went ahead while the first held the lock")
+    # the lock is free again: the run goes ahead
+    assert Runner(project, registered(), quiet=True, wait_for_lock=False).run()
+
+
+def test_a_killed_holder_frees_the_lock(sim_project):
+    """A process that holds the lock and is SIGKILLed leaves the lock free (the kernel drops it)."""
+    import signal
+    import time
+
+    project = load_project(sim_project, stage_configs())
+    code = ("import sys, time; from pathlib import Path; from pipeline.runner import ProjectLock\n"
+            f"l = ProjectLock(Path({str(project.work_dir)!r}), 'run').__enter__(); print('held', flush=True); "
+            "time.sleep(60)")
+    p = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait(timeout=10)
+    t0 = time.time()
+    assert Runner(project, registered(), quiet=True, wait_for_lock=False).run()
+    assert time.time() - t0 < 60
+
+
+def test_an_interrupted_clean_leaves_a_usable_work_folder(sim_project):
+    """A clean killed after deleting the marker leaves only the hash cache: the next run adopts the folder."""
+    assert main(["-q", "run", str(sim_project)]) == 0
+    wd = load_project(sim_project, stage_configs()).work_dir
+    import shutil
+
+    for p in wd.iterdir():
+        if p.name != ".file-hashes.json":
+            (shutil.rmtree if p.is_dir() else os.remove)(p)
+    assert [p.name for p in wd.iterdir()] == [".file-hashes.json"]
+    assert main(["-q", "run", str(sim_project)]) == 0
+    assert main(["-q", "clean", str(sim_project)]) == 0 and not wd.exists()
+    # a folder holding anything else is still refused
+    wd.mkdir(parents=True)
+    (wd / "holiday.jpg").write_text("x")
+    assert main(["-q", "run", str(sim_project)]) == 2
+
+
+def _pdeathsig() -> int:
+    import ctypes
+
+    v = ctypes.c_int(0)
+    ctypes.CDLL("libc.so.6").prctl(2, ctypes.byref(v), 0, 0, 0)  # PR_GET_PDEATHSIG
+    return v.value
+
+
+def test_process_workers_die_with_the_pipeline():
+    import signal
+
+    import pytest
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("prctl is Linux's")
+    from pipeline.executor import make_executor
+
+    ex = make_executor("process", 2)
+    try:
+        assert ex.submit(_pdeathsig).result(timeout=60) == int(signal.SIGTERM)
+    finally:
+        ex.shutdown()
