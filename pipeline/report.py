@@ -169,7 +169,7 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
     summaries = {s: read_summary(d) or None for s, d in stage_dirs.items()}
     parts = [f"<h1>Aerial triangulation report: {html.escape(project.name)}</h1>",
              f"<p>Project file {html.escape(str(project.path))}; CRS {html.escape(project.crs)}.</p>"]
-    norm = load_normalized(stage_dirs["import"]) if "import" in stage_dirs else None
+    norm = load_normalized(stage_dirs["import"], project.path.parent) if "import" in stage_dirs else None
     adj = summaries.get("adjustment")
 
     # block overview

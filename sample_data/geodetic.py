@@ -240,7 +240,7 @@ def import_project(project_toml: Path):
 
     project = load_project(project_toml, stage_configs())
     Runner(project, registered(), quiet=True).run(only="import")
-    norm = load_normalized(project.stage_dir("import"))
+    norm = load_normalized(project.stage_dir("import"), project.path.parent)
     return block_from_film_points(norm), norm.frame
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +28,19 @@ GEODETIC = "geodetic.csv"
 FILM_POINTS = "film_points.csv"
 IMAGE_POINTS_PX = "image_points_px.csv"
 FIDUCIALS_MANUAL = "fiducials_manual.csv"
+
+
+def _portable(ctx, path) -> str:
+    """A path as the import stage writes it: relative to the project file's folder, so that the files are found
+    through the project again (a project moved together with its scans, a work folder copied elsewhere)."""
+    return os.path.relpath(Path(path).resolve(), ctx.project.path.parent)
+
+
+def _located(project_dir: Path | None, path: str) -> str:
+    """A path written by _portable, back as an absolute path through the project ("" stays "")."""
+    if not path or project_dir is None or os.path.isabs(path):
+        return path
+    return os.path.normpath(Path(project_dir).resolve() / path)
 
 
 def camera_to_json(cam: Camera) -> dict:
@@ -52,7 +66,7 @@ def write_normalized(ctx, data: dict, conf) -> dict:
                             affine=np.asarray(conversion.geoid.affine), name=conversion.geoid.name)
     ctx.write_json(CAMERA, {
         **camera_to_json(cam), "kind": cam_file.kind, "ppa_mm": list(cam_file.ppa_mm), "mark": cam_file.mark,
-        "template_path": str(cam_file.template_path) if cam_file.template_path else None,
+        "template_path": _portable(ctx, cam_file.template_path) if cam_file.template_path else None,
         "template_pixel_um": cam_file.template_pixel_um,
         "data_strip_mm": list(cam_file.data_strip_mm) if cam_file.data_strip_mm else None})
 
@@ -76,7 +90,7 @@ def write_normalized(ctx, data: dict, conf) -> dict:
                                   "sigma_omega_rad", "sigma_kappa_rad"], rows)
     scans = data["scans"]
     ctx.write_csv(IMAGES, ["image", "scan", "width_px", "height_px", "scan_status", "time_s", "strip"],
-                  [[im, str(scans[im]["path"]) if im in scans else "", scans.get(im, {}).get("width", 0),
+                  [[im, _portable(ctx, scans[im]["path"]) if im in scans else "", scans.get(im, {}).get("width", 0),
                     scans.get(im, {}).get("height", 0), scans.get(im, {}).get("status", "no scan"),
                     time_of.get(im, ""), strip_of.get(im, "")] for im in images])
     if gcps is not None:
@@ -158,17 +172,23 @@ def camera_from_json(d: dict) -> Camera:
                   pixel_pitch_um=d["pixel_pitch_um"], sensor_px=tuple(d["sensor_px"]) if d["sensor_px"] else None)
 
 
-def load_normalized(folder: Path) -> Normalized:
-    """Load the import stage's outputs from its folder."""
+def load_normalized(folder: Path, project_dir: Path | None = None) -> Normalized:
+    """Load the import stage's outputs from its folder; the scan and template paths are resolved against the
+    project file's folder `project_dir` (left relative without it)."""
     folder = Path(folder)
     cam = json.loads((folder / CAMERA).read_text())
+    if cam.get("template_path"):
+        cam["template_path"] = _located(project_dir, cam["template_path"])
+    images = read_csv(folder / IMAGES)
+    for r in images:
+        r["scan"] = _located(project_dir, r["scan"])
 
     def opt(name):
         p = folder / name
         return read_csv(p) if p.is_file() else None
 
     return Normalized(folder=folder, frame=json.loads((folder / FRAME).read_text()),
-                      camera=camera_from_json(cam), camera_info=cam, images=read_csv(folder / IMAGES),
+                      camera=camera_from_json(cam), camera_info=cam, images=images,
                       pos=opt(POS), gcps=opt(GCPS), film_points=opt(FILM_POINTS),
                       image_points_px=opt(IMAGE_POINTS_PX), fiducials_manual=opt(FIDUCIALS_MANUAL),
                       geodetic=opt(GEODETIC))

@@ -90,7 +90,7 @@ def options_from_conf(conf: AdjustmentConf, calibration=None, **changes) -> Adju
 
 def load_block(project: Project, upstream: dict[str, Path], conf: AdjustmentConf):
     """The normalised inputs, the adjustment's Block and a report of the observations used."""
-    norm = load_normalized(upstream["import"])
+    norm = load_normalized(upstream["import"], project.path.parent)
     extra, obs_report = image_observations(upstream, norm, conf.observations)
     block = block_from_film_points(norm, extra, film=conf.observations != "scans")
     if len(block.observations) == 0:

@@ -187,7 +187,7 @@ def _tables(results: list[dict]) -> tuple[dict, list, list, dict]:
 def run(ctx: StageContext) -> dict:
     """Inner orientation of every scan."""
     conf: InnerOrientationConf = ctx.conf
-    norm = load_normalized(ctx.upstream_dir("import"))
+    norm = load_normalized(ctx.upstream_dir("import"), ctx.project.path.parent)
     images = [r for r in norm.images if r["scan"]]
     if not images:
         inner.write_transforms(ctx, {})

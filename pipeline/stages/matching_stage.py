@@ -200,7 +200,7 @@ def _pos_guide(norm, conf: MatchingConf, ids: list[str]) -> PosGuide | None:
 def run(ctx: StageContext) -> dict:
     """Tie points of the block."""
     conf: MatchingConf = ctx.conf
-    norm = load_normalized(ctx.upstream_dir("import"))
+    norm = load_normalized(ctx.upstream_dir("import"), ctx.project.path.parent)
     transforms = inner.read_transforms(ctx.upstream_dir("inner_orientation"))
     rows = [r for r in norm.images if r["image"] in transforms]
     if len(rows) < 2:

@@ -38,7 +38,7 @@ from .adjustment_stage import AdjustmentConf, load_calibration
 def _orientation_sets(project: Project, upstream: dict, conf_adj: AdjustmentConf):
     """The normalised inputs, the block the adjustment adjusted (without the observations it rejected), and
     the orientation sets: adjusted, DG uncalibrated and (with a known calibration) DG calibrated."""
-    norm = load_normalized(upstream["import"])
+    norm = load_normalized(upstream["import"], project.path.parent)
     block = adjusted.read_block(upstream["adjustment"]).kept()
     sets = {"adjusted": adjusted.read_orientations(upstream["adjustment"]).for_images(block.image_ids)}
     if block.pos is not None:
