@@ -147,7 +147,9 @@ def load_project(path: str | Path, stage_configs: dict[str, type]) -> Project:
     path = Path(path).resolve()
     if not path.is_file():
         raise InputError("project file not found; give the path of a project.toml", path)
-    text = path.read_text(encoding="utf-8")
+    from .readers import read_utf8
+
+    text = read_utf8(path)
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

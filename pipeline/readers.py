@@ -76,6 +76,9 @@ class Table:
         return self.lines[row]
 
 
+MAX_LINE_CHARS = 100_000  # below the csv module's field limit (131,072): a longer line is not one of our tables
+
+
 def read_table(path: Path, required: list[str]) -> Table:
     """Read a CSV file (one header row, '#' comment lines); check the required columns and row lengths."""
     path = Path(path)
@@ -92,6 +95,10 @@ def read_table(path: Path, required: list[str]) -> Table:
         rows.append((lineno, line))
     if not rows:
         raise InputError("the file is empty; it needs a header row and data rows", path)
+    long = next((r for r in rows if len(r[1]) > MAX_LINE_CHARS), None)
+    if long is not None:
+        raise InputError(f"a line of {len(long[1]):,} characters: is this a CSV table of the documented columns? "
+                         "(lines are limited to 100,000 characters)", path, long[0])
     parsed = list(csv.reader([r[1] for r in rows], skipinitialspace=True))
     header = [h.strip() for h in parsed[0]]
     header_line = rows[0][0]
@@ -143,11 +150,22 @@ class CameraFile:
     data_strip_mm: tuple[float, float, float, float] | None = None  # film-mm rectangle of the data strip
 
 
+def read_utf8(path: Path, encoding: str = "utf-8") -> str:
+    """A text file, or an InputError naming the line of the first byte that is not UTF-8."""
+    data = Path(path).read_bytes()
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        raise InputError(f"byte 0x{data[e.start]:02x} is not UTF-8 text ({e.reason}); save the file as UTF-8",
+                         path, line) from None
+
+
 def _toml(path: Path) -> tuple[dict, str]:
     path = Path(path)
     if not path.is_file():
         raise InputError("file not found; check the path in the project file", path)
-    text = path.read_text(encoding="utf-8")
+    text = read_utf8(path)
     try:
         return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as e:
@@ -165,6 +183,12 @@ def _pair(d: dict, key: str, path: Path, text: str, table: str, default=None) ->
     if (not isinstance(v, (list, tuple)) or len(v) != 2
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
         raise InputError(f"[{table}] {key} must be two numbers, got {v!r}", path, line_of_key(text, table, key))
+    if not all(math.isfinite(float(x)) for x in v):
+        raise InputError(f"[{table}] {key} must be two finite numbers, got {v!r}", path,
+                         line_of_key(text, table, key))
+    if key == "format_mm" and not all(float(x) > 0 for x in v):
+        raise InputError(f"[{table}] format_mm must be two positive lengths (mm), got {v!r}", path,
+                         line_of_key(text, table, key))
     return float(v[0]), float(v[1])
 
 
@@ -192,7 +216,7 @@ def read_camera(path: Path) -> CameraFile:
         raise InputError(f"[camera] kind must be 'film' or 'digital', got {kind!r}", path,
                          line_of_key(text, "camera", "kind"))
     f = cam.get("focal_length_mm")
-    if not isinstance(f, (int, float)) or isinstance(f, bool) or not f > 0:
+    if not isinstance(f, (int, float)) or isinstance(f, bool) or not f > 0 or not math.isfinite(f):
         raise InputError(f"[camera] focal_length_mm must be a positive number, got {f!r}", path,
                          line_of_key(text, "camera", "focal_length_mm"))
     ppa = _pair(cam, "ppa_mm", path, text, "camera", (0.0, 0.0))
@@ -217,9 +241,10 @@ def read_camera(path: Path) -> CameraFile:
             raise InputError(f"[distortion] {e}", path, line_of_key(text, "distortion", "radius_mm")) from None
     if "radial_k" in dist:
         k = dist["radial_k"]
-        if not isinstance(k, list) or not 1 <= len(k) <= 3:
-            raise InputError("[distortion] radial_k must be a list of 1 to 3 numbers", path,
-                             line_of_key(text, "distortion", "radial_k"))
+        if not isinstance(k, list) or not 1 <= len(k) <= 3 or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in k):
+            raise InputError(f"[distortion] radial_k must be a list of 1 to 3 finite numbers (k1, k2, k3 in mm^-2, "
+                             f"mm^-4, mm^-6), got {k!r}", path, line_of_key(text, "distortion", "radial_k"))
         radial_k = tuple(float(x) for x in list(k) + [0.0] * (3 - len(k)))
     dec = _pair(dist, "decentering_p", path, text, "distortion", (0.0, 0.0))
 

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
+import numpy as np
+
 from adjustment.rotation import AngleConvention
 from adjustment.strips import detect_strips
 
@@ -139,6 +141,10 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
                 if not (-0.5 <= xy[0] <= w - 0.5 and -0.5 <= xy[1] <= h - 0.5):
                     raise InputError(f"({xy[0]:.1f}, {xy[1]:.1f}) px lies outside scan {im!r} ({w} x {h} px)",
                                      img_px.path, img_px.lines[i])
+    if pos is not None:
+        _check_attitudes(pos)
+    if film is not None:
+        _check_film_points(film, cam.camera.format_mm)
     geodetic = read_geodetic(project.inputs.geodetic) if project.inputs.geodetic else None
     if geodetic is not None:
         # its points must be measured (manually) or surveyed: automatic tie points get their ids later
@@ -167,6 +173,39 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
     return {"conversion": conversion, "local": local, "strips": strips, "strip_report": strip_report,
             "camera": cam, "scans": scans, "images": images, "pos": pos, "gcps": gcps, "image_points": img_px,
             "film_points": film, "fiducials": fids, "geodetic": geodetic}
+
+
+MAX_TILT_DEG = 30.0  # vertical aerial frames: phi / omega (roll / pitch) beyond this are not attitudes of one
+FILM_MARGIN_MM = 10.0  # film measurements may lie this far outside the nominal format (fiducials, data strip)
+
+
+def _check_attitudes(pos) -> None:
+    """Every attitude within a full turn and the tilts (phi, omega or roll, pitch) of a vertical frame."""
+    a = np.degrees(np.asarray(pos.angles_rad, float))
+    bad = np.flatnonzero(np.any(np.abs(a) > 360.0, axis=1))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(f"image {pos.image_ids[i]!r}: an attitude angle of {np.abs(a[i]).max():g} deg exceeds a "
+                         f"full turn; check the angle columns and their unit", pos.path, pos.lines[i])
+    tilt = np.abs(((a[:, :2] + 180.0) % 360.0) - 180.0)
+    bad = np.flatnonzero(np.any(tilt > MAX_TILT_DEG, axis=1))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(f"image {pos.image_ids[i]!r}: tilt {tilt[i].max():.1f} deg (of the first two attitude "
+                         f"angles) is not a vertical frame's (at most {MAX_TILT_DEG:g} deg); are the columns in the "
+                         f"right order and unit?", pos.path, pos.lines[i])
+
+
+def _check_film_points(film, format_mm) -> None:
+    """Film measurements inside the format (plus a margin)."""
+    lim = 0.5 * np.asarray(format_mm, float) + FILM_MARGIN_MM
+    bad = np.flatnonzero(~np.all(np.abs(film.xy) <= lim, axis=1))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(f"film point {film.point_ids[i]!r} in image {film.image_ids[i]!r} at "
+                         f"({film.xy[i, 0]:g}, {film.xy[i, 1]:g}) mm lies outside the {format_mm[0]:g} x "
+                         f"{format_mm[1]:g} mm format; film coordinates are mm from the principal point",
+                         film.path, film.lines[i])
 
 
 def run(ctx: StageContext) -> dict:

@@ -204,7 +204,9 @@ class OrthophotoConf:
             raise ValueError(f"dense_block_size must be a positive odd number, got {self.dense_block_size}")
         if self.dense_max_pixels < 10_000:
             raise ValueError(f"dense_max_pixels must be at least 10000, got {self.dense_max_pixels}")
-        for name, ok, need in (("dsm_cell_m", self.dsm_cell_m >= 0, ">= 0"),
+        for name, ok, need in (("cell_m", self.cell_m >= 0, ">= 0"),
+                               ("surface_cell_m", self.surface_cell_m >= 0, ">= 0"),
+                               ("dsm_cell_m", self.dsm_cell_m >= 0, ">= 0"),
                                ("dense_speckle_px", self.dense_speckle_px >= 0, ">= 0"),
                                ("dense_min_models", self.dense_min_models >= 1, ">= 1")):
             if not ok:
