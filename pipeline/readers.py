@@ -671,8 +671,9 @@ def read_pos_calibration(path: Path, n_groups: int | None = None):
 
     def vec(key, scale=1.0):
         v = d.get(key, [0.0, 0.0, 0.0])
-        if not isinstance(v, list) or len(v) != 3:
-            raise InputError(f"{key} must be three numbers", path, line_of_key(text, None, key))
+        if not isinstance(v, list) or len(v) != 3 or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+            raise InputError(f"{key} must be three finite numbers, got {v!r}", path, line_of_key(text, None, key))
         return tuple(float(x) * scale for x in v)
 
     def rows(key, scale=1.0):
@@ -680,6 +681,8 @@ def read_pos_calibration(path: Path, n_groups: int | None = None):
             return None
         try:
             a = np.array(d[key], float) * scale
+            if not np.all(np.isfinite(a)):
+                raise ValueError("not finite")
         except (TypeError, ValueError):
             raise InputError(f"{key} must be a list of [x, y, z] rows", path, line_of_key(text, None, key)) from None
         if a.ndim != 2 or a.shape[1] != 3 or (n_groups is not None and a.shape[0] != n_groups):

@@ -53,6 +53,20 @@ CASES = {
     "tilt 45 deg": (lambda d: _csv_cell(d / "pos.csv", 3, "omega_deg", "45"), "pos.csv:3:", "not a vertical frame"),
     "film point off the format": (lambda d: _csv_cell(d / "observations_film.csv", 2, "x_mm", "1e12"),
                                   "observations_film.csv:2:", "outside the 230 x 230 mm format"),
+    "missing DEM": (lambda d: (d / "project.toml").write_text((d / "project.toml").read_text()
+                                                              + '\n[orthophoto]\nsurface = "dem"\ndem = "none.tif"\n'),
+                    "project.toml", "[orthophoto] dem 'none.tif' not found"),
+    "DEM not a raster": (lambda d: ((d / "dem.tif").write_text("not a raster"),
+                                    (d / "project.toml").write_text((d / "project.toml").read_text()
+                                                                    + '\n[orthophoto]\nsurface = "dem"\n'
+                                                                      'dem = "dem.tif"\n')),
+                         "dem.tif", "cannot be opened as a raster"),
+    "calibration with strings": (lambda d: ((d / "cal.toml").write_text('lever_arm_m = ["a", 0, 0]\n'),
+                                            (d / "project.toml").write_text((d / "project.toml").read_text()
+                                                                            + '\n[adjustment]\npos_mode = '
+                                                                              '"calibrated"\ncalibration = '
+                                                                              '"cal.toml"\n')),
+                                 "cal.toml", "lever_arm_m"),
     "negative orthophoto cell": (lambda d: (d / "project.toml").write_text((d / "project.toml").read_text()
                                                                            + "\n[orthophoto]\ncell_m = -2\n"),
                                  "project.toml", "cell_m must be >= 0"),

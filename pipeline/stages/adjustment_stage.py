@@ -131,5 +131,13 @@ def run(ctx: StageContext) -> dict:
     return summary
 
 
-STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation", "matching"), run=run, inputs=_inputs,
-              version="4", description="POS-supported self-calibrating bundle block adjustment with quality control")
+def _validate(project: Project, conf: AdjustmentConf) -> None:
+    """Before anything is written: the calibration file of pos_mode = "calibrated" exists and reads."""
+    path = _calibration_path(project, conf)
+    if path is not None:
+        read_pos_calibration(path, None)
+
+
+STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation", "matching"), run=run,
+              inputs=_inputs, version="4", validate=_validate,
+              description="POS-supported self-calibrating bundle block adjustment with quality control")

@@ -217,5 +217,35 @@ def _inputs(project: Project, conf: InnerOrientationConf) -> dict[str, Path]:
     return {}  # reads the import stage's normalised tables and the scans it lists (hashed by import)
 
 
+def _validate(project: Project, conf: InnerOrientationConf) -> None:
+    """Before anything is written: the fiducial mark (or template) can be used, the fiducials are distinct, and
+    every readable scan's pixel size is known (from its TIFF tags or scan_pixel_um)."""
+    from ..readers import read_camera
+    from ..scans import probe_scan
+
+    if not project.inputs.scans:
+        return
+    cam = read_camera(project.inputs.camera)
+    if cam.kind != "film":
+        return
+    info = {"mark": cam.mark, "template_path": str(cam.template_path) if cam.template_path else None,
+            "template_pixel_um": cam.template_pixel_um}
+    try:
+        _mark(info)
+    except InputError as e:
+        raise InputError(f"{e.problem}; fix the [fiducials] mark of the camera file", project.inputs.camera) from None
+    xy = np.asarray(cam.camera.fiducials_mm, float)
+    if len(np.unique(np.round(xy, 6), axis=0)) < len(xy):
+        raise InputError("[fiducials] xy_mm lists the same position twice; every fiducial needs its own",
+                         project.inputs.camera)
+    if conf.scan_pixel_um:
+        return
+    for p in project.inputs.scans:
+        if probe_scan(p)["status"] == "ok" and not _pixel_um_from_tags(Path(p)):
+            raise InputError(f"scan {Path(p).stem}: no resolution tag in the TIFF; give [inner_orientation] "
+                             f"scan_pixel_um (e.g. 12.5, 15, 21 or 25)", p)
+
+
 STAGE = Stage(name="inner_orientation", config=InnerOrientationConf, upstream=("import",), run=run,
-              inputs=_inputs, version="1", description="fiducial detection and pixel -> film transformation")
+              inputs=_inputs, version="1", description="fiducial detection and pixel -> film transformation",
+              validate=_validate)

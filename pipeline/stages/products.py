@@ -432,6 +432,24 @@ def _ortho_inputs(project: Project, conf: OrthophotoConf) -> dict[str, Path]:
 
 DG_STAGE = Stage(name="dg", config=DgConf, upstream=("import", "inner_orientation", "adjustment"), run=run_dg,
                  inputs=_no_inputs, version="3", description="direct-georeferencing stereo models vs adjusted")
+def _validate_ortho(project: Project, conf: OrthophotoConf) -> None:
+    """Before anything is written: the external DEM of surface = "dem" exists and opens as a raster."""
+    if conf.surface != "dem":
+        return
+    p = (project.path.parent / conf.dem).resolve()
+    if not p.is_file():
+        raise InputError(f"[orthophoto] dem {conf.dem!r} not found ({p}); give the DEM's path relative to the "
+                         f"project file", project.path)
+    import rasterio
+
+    try:
+        with rasterio.open(p):
+            pass
+    except (rasterio.errors.RasterioIOError, OSError) as e:
+        raise InputError(f"[orthophoto] dem: cannot be opened as a raster ({str(e).splitlines()[0][:120]}); give a "
+                         f"GeoTIFF", p) from None
+
+
 ORTHO_STAGE = Stage(name="orthophoto", config=OrthophotoConf, upstream=("import", "inner_orientation", "adjustment"),
                     run=run_orthophoto, inputs=_ortho_inputs, version="6",
-                    description="orthophotos and mosaic (COG)")
+                    description="orthophotos and mosaic (COG)", validate=_validate_ortho)
