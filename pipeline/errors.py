@@ -36,6 +36,19 @@ class InputError(PipelineError, ValueError):
         super().__init__(f"{where}{message}")
 
 
+def missing_file(path: str | Path) -> InputError:
+    """The error for an input path that is not a readable file: a folder, a dangling link, or nothing."""
+    import os
+
+    path = Path(path)
+    if path.is_dir():
+        return InputError("is a folder, not a file; give the file's path in the project file", path)
+    if path.is_symlink():
+        return InputError(f"is a link to {os.readlink(path)!r}, which does not exist; fix the link or the path",
+                          path)
+    return InputError("file not found; check the path in the project file", path)
+
+
 class ConfigError(InputError):
     """A project or stage option is unknown or has a wrong value."""
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from adjustment.camera import Camera, radial_k_from_table
 
-from .errors import InputError
+from .errors import InputError, missing_file
 
 ANGLE_UNITS = {"deg": math.pi / 180.0, "rad": 1.0, "gon": math.pi / 200.0}
 
@@ -83,7 +83,7 @@ def read_table(path: Path, required: list[str]) -> Table:
     """Read a CSV file (one header row, '#' comment lines); check the required columns and row lengths."""
     path = Path(path)
     if not path.is_file():
-        raise InputError("file not found; check the path in the project file", path)
+        raise missing_file(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as e:
@@ -164,7 +164,7 @@ def read_utf8(path: Path, encoding: str = "utf-8") -> str:
 def _toml(path: Path) -> tuple[dict, str]:
     path = Path(path)
     if not path.is_file():
-        raise InputError("file not found; check the path in the project file", path)
+        raise missing_file(path)
     text = read_utf8(path)
     try:
         return tomllib.loads(text), text
@@ -377,7 +377,7 @@ def read_pos_eo_export(path: Path, angle_unit: str = "deg") -> PosTable:
     Angles are in `angle_unit` (deg, rad or gon); lines before the header and '#' lines are skipped."""
     path = Path(path)
     if not path.is_file():
-        raise InputError("file not found; check the path in the project file", path)
+        raise missing_file(path)
     if angle_unit not in ANGLE_UNITS:
         raise InputError(f"angle unit must be one of {', '.join(ANGLE_UNITS)}, got {angle_unit!r}", path)
     lines = path.read_text(encoding="utf-8-sig", errors="replace").splitlines()

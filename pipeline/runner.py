@@ -26,7 +26,7 @@ from .artifacts import MANIFEST, SUMMARY, read_manifest
 from .atomic import write_json_atomic, write_text_atomic
 from .codehash import CodeHasher
 from .config import config_key_dict
-from .errors import InputError, PipelineError, StageError, stage_failure
+from .errors import InputError, PipelineError, StageError, missing_file, stage_failure
 from .executor import make_executor, map_with_progress
 from .hashing import FileHasher, sha256_file, sha256_json
 from .project import Project
@@ -207,7 +207,7 @@ class Runner:
         inputs = {}
         for name, p in sorted(files.items()):
             if not Path(p).is_file():
-                raise InputError(f"input {name!r} of stage {stage.name!r} not found", p)
+                raise missing_file(p)
             inputs[name] = self.hasher(Path(p))
         return {"stage": stage.name, "version": stage.version, "config": config_key_dict(conf),
                 "inputs": inputs, "code": self.code.closure(stage.code_roots()),

@@ -67,6 +67,9 @@ CASES = {
                                                                               '"calibrated"\ncalibration = '
                                                                               '"cal.toml"\n')),
                                  "cal.toml", "lever_arm_m"),
+    "camera is a folder": (lambda d: ((d / "camdir").mkdir(),
+                                      _sub(d / "project.toml", r'^camera = "camera.toml"$', 'camera = "camdir"')),
+                           "camdir", "is a folder, not a file"),
     "negative orthophoto cell": (lambda d: (d / "project.toml").write_text((d / "project.toml").read_text()
                                                                            + "\n[orthophoto]\ncell_m = -2\n"),
                                  "project.toml", "cell_m must be >= 0"),

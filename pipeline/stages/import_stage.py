@@ -136,6 +136,8 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
                                  f"{', ...' if len(images) > 4 else ''}", table.path, table.lines[i])
     if img_px is not None:
         for i, (im, xy) in enumerate(zip(img_px.image_ids, img_px.xy)):
+            if im in scans and scans[im]["status"] != "ok":
+                continue  # the scan is excluded by name (inner orientation) and the block goes on without it
             if im in scans:
                 h, w = scans[im]["height"], scans[im]["width"]
                 if not (-0.5 <= xy[0] <= w - 0.5 and -0.5 <= xy[1] <= h - 0.5):
