@@ -166,3 +166,38 @@ def test_sample_products(sample_project):
         assert ds.crs.to_epsg() == 32632 and ds.overviews(1) and ds.profile["tiled"] and ds.nodata == 0
         a = ds.read(1, out_shape=(ds.height // 8, ds.width // 8))
         assert (a > 0).mean() > 0.8  # the block is covered
+
+
+# ------------------------------------------------------------------------------------------ relocation
+# (here, beside the other sample tests: the same test worker reuses the rendered sample and its run)
+
+
+def test_a_project_moved_with_its_work_folder_stays_fresh_and_reads_its_own_scans(sample_project, tmp_path):
+    """No absolute path in the import's tables: the sample (scans, project, work folder) moved elsewhere is
+    fresh, and its stages read the moved scans (the originals deleted)."""
+    import json
+    import shutil
+
+    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
+    work = Path(out["work_dir"])
+    root = sample_project.parent.parent  # holds sample/ and work/
+    assert work == root / "work"
+    dest = tmp_path / "moved"
+    shutil.copytree(root, dest, symlinks=True)
+    for p in (dest / "work").rglob("*.csv"):
+        assert str(root) not in p.read_text(), p
+    moved = dest / sample_project.relative_to(root)
+    from pipeline.project import load_project
+    from pipeline.runner import Runner
+    from pipeline.stages import registered, stage_configs
+
+    runner = Runner(load_project(moved, stage_configs()), registered(), quiet=True)
+    states = runner.status()
+    assert all(s.state == "fresh" for s in states), {s.name: s.reasons for s in states}
+    from pipeline.artifacts.imported import load_normalized
+
+    norm = load_normalized(runner.project.stage_dir("import"), runner.project.path.parent)
+    scans = [r["scan"] for r in norm.images if r["scan"]]
+    assert scans and all(s.startswith(str(dest)) and Path(s).is_file() for s in scans)
+    # a stage rerun in the moved project reads the moved scans
+    assert runner.run(only="inner_orientation", force=True)[0]["ran"]

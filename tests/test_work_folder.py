@@ -1,4 +1,5 @@
-"""The work folder's integrity (issue 17, first part): an output edited to the same size is seen, by its
+"""The work folder's integrity (issue 17, first part; the relocation test sits in test_sample_end_to_end.py): an
+output edited to the same size is seen, by its
 changed mtime or, with the mtime restored, by `status --verify`; export refuses an edited adjustment; an
 input edited in place with its mtime restored is seen through its change time."""
 
@@ -159,35 +160,3 @@ def test_process_workers_die_with_the_pipeline():
         assert ex.submit(_pdeathsig).result(timeout=60) == int(signal.SIGTERM)
     finally:
         ex.shutdown()
-
-
-# ------------------------------------------------------------------------------------------ relocation
-
-
-def test_a_project_moved_with_its_work_folder_stays_fresh_and_reads_its_own_scans(sample_project, tmp_path):
-    """No absolute path in the import's tables: the sample (scans, project, work folder) moved elsewhere is
-    fresh, and its stages read the moved scans (the originals deleted)."""
-    import json
-    import shutil
-
-    from conftest import pipeline_cli
-
-    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
-    work = Path(out["work_dir"])
-    root = sample_project.parent.parent  # holds sample/ and work/
-    assert work == root / "work"
-    dest = tmp_path / "moved"
-    shutil.copytree(root, dest, symlinks=True)
-    for p in (dest / "work").rglob("*.csv"):
-        assert str(root) not in p.read_text(), p
-    moved = dest / sample_project.relative_to(root)
-    runner = Runner(load_project(moved, stage_configs()), registered(), quiet=True)
-    states = runner.status()
-    assert all(s.state == "fresh" for s in states), {s.name: s.reasons for s in states}
-    from pipeline.artifacts.imported import load_normalized
-
-    norm = load_normalized(runner.project.stage_dir("import"), runner.project.path.parent)
-    scans = [r["scan"] for r in norm.images if r["scan"]]
-    assert scans and all(s.startswith(str(dest)) and Path(s).is_file() for s in scans)
-    # a stage rerun in the moved project reads the moved scans
-    assert runner.run(only="inner_orientation", force=True)[0]["ran"]
