@@ -102,6 +102,16 @@ def median_resolution(resolutions: list[Resolution]) -> Resolution:
     return sorted(resolutions, key=lambda r: r.factor)[len(resolutions) // 2]
 
 
+def lsm_options_for(options: BlockMatchOptions, resolutions: list[Resolution] | None) -> LsmOptions:
+    """The LSM options of the block: with measured_resolution, options.lsm's sizes scaled by the block's median
+    effective pixel (Resolution.options); else options.lsm as given."""
+    if not options.measured_resolution:
+        return options.lsm
+    if not resolutions:
+        raise LsmError("measured_resolution needs the scans' measured resolutions")
+    return median_resolution(resolutions).options(options.lsm)
+
+
 # ------------------------------------------------------------------------------------------ workers
 
 
@@ -182,7 +192,7 @@ def match_block(views: list[View], camera: Camera, mask: FilmMask, options: Bloc
     tracks = assemble_tracks(feats, matches, camera.format_mm, options.thinning)
     plan = plan_refinement(tracks, feats)
     resolutions = map_fn(_resolution, list(views), "effective resolution") if options.measured_resolution else None
-    lopt = median_resolution(resolutions).options(options.lsm) if resolutions else options.lsm
+    lopt = lsm_options_for(options, resolutions)
     refs = map_fn(_references, [(views[i], plan.reference_positions(i)[1], lopt) for i in range(n)],
                   "reference patches")
     patches = {}

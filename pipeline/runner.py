@@ -136,6 +136,19 @@ class StageState:
     manifest: dict | None = None
 
 
+def _changes(old: dict, new: dict, added: str, removed: str, changed: str) -> list[str]:
+    """The reasons a dict of digests (inputs, code) differs from the manifest's, each key in its template."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        if k not in old:
+            out.append(added.format(k))
+        elif k not in new:
+            out.append(removed.format(k))
+        elif old[k] != new[k]:
+            out.append(changed.format(k))
+    return out
+
+
 def _ours(p: Path) -> bool:
     """A file or folder the pipeline itself puts into a work folder."""
     return p.name in (".file-hashes.json", WORK_MARKER) or (p.name.startswith(".") and (
@@ -258,22 +271,10 @@ class Runner:
             for k in sorted(set(oc) | set(nc)):
                 if oc.get(k) != nc.get(k):
                     reasons.append(f"option {k}: {oc.get(k)!r} -> {nc.get(k)!r}")
-            oi, ni = old.get("inputs", {}), comp["inputs"]
-            for k in sorted(set(oi) | set(ni)):
-                if k not in oi:
-                    reasons.append(f"new input {k}")
-                elif k not in ni:
-                    reasons.append(f"input {k} removed")
-                elif oi[k] != ni[k]:
-                    reasons.append(f"input {k} changed")
-            oc, nc = old.get("code", {}), comp["code"]
-            for k in sorted(set(oc) | set(nc)):
-                if k not in oc:
-                    reasons.append(f"runs new code {k}")
-                elif k not in nc:
-                    reasons.append(f"no longer runs {k}")
-                elif oc[k] != nc[k]:
-                    reasons.append(f"code of {k} changed")
+            reasons += _changes(old.get("inputs", {}), comp["inputs"], "new input {}", "input {} removed",
+                                "input {} changed")
+            reasons += _changes(old.get("code", {}), comp["code"], "runs new code {}", "no longer runs {}",
+                                "code of {} changed")
             ou, nu = old.get("upstream", {}), comp["upstream"]
             for k in sorted(set(ou) | set(nu)):
                 if ou.get(k) != nu.get(k):
@@ -287,18 +288,31 @@ class Runner:
                 reasons.append(f"upstream {u} is {states[u].state}")
         return StageState(stage.name, "fresh" if not reasons else "stale", reasons, key, m)
 
-    def status(self, verify: bool = False) -> list[StageState]:
-        """State of every stage, in order; `verify` compares every output with its recorded sha256."""
+    def status(self, verify: bool | set[str] = False) -> list[StageState]:
+        """State of every stage, in order; `verify` (True, or a set of stage names) compares those stages'
+        outputs with their recorded sha256."""
         states: dict[str, StageState] = {}
         for name, (key, comp) in self.keys().items():
-            states[name] = self.state(self.by_name[name], key, comp, states, verify)
+            check = verify if isinstance(verify, bool) else name in verify
+            states[name] = self.state(self.by_name[name], key, comp, states, check)
         return list(states.values())
 
+    def _with_upstream(self, stage: str) -> set[str]:
+        out, todo = set(), [stage]
+        while todo:
+            s = todo.pop()
+            if s not in out:
+                out.add(s)
+                todo.extend(self.by_name[s].upstream)
+        return out
+
     def verify(self, stage: str) -> None:
-        """Raise a StageError when an output of `stage` (or of its upstream) differs from its manifest."""
-        for s in self.status(verify=True):
+        """Raise a StageError when an output of `stage` or of a stage upstream of it differs from its manifest
+        (only those stages' outputs are read)."""
+        wanted = self._with_upstream(stage)
+        for s in self.status(verify=wanted):
             bad = [r for r in s.reasons if r.startswith("output ")]
-            if bad and (s.name == stage or s.name in self.by_name[stage].upstream):
+            if bad and s.name in wanted:
                 raise StageError(f"stage {s.name}: {'; '.join(bad)} since it was written; rerun it with "
                                  f"`run --from {s.name}`")
 

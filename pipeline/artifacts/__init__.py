@@ -39,9 +39,10 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
 
 
 @dataclass
-class Table:
+class OutputTable:
     """A CSV output read back: its columns in file order, numbers as float arrays (NaN where a cell is empty),
-    text as lists of strings."""
+    text as lists of strings. (Unlike pipeline.readers.Table, which checks the user's input tables, NaN and inf
+    are values here.)"""
 
     path: Path
     columns: dict[str, object]
@@ -53,8 +54,8 @@ class Table:
         return self.columns[name]
 
 
-def read_table(path: Path, text: tuple[str, ...] = ()) -> Table:
-    """A CSV output of a stage as a Table; the columns named in `text` stay strings, the others are numbers."""
+def read_output_table(path: Path, text: tuple[str, ...] = ()) -> OutputTable:
+    """A CSV output of a stage as a OutputTable; the columns named in `text` stay strings, the others are numbers."""
     path = Path(path)
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
@@ -66,7 +67,7 @@ def read_table(path: Path, text: tuple[str, ...] = ()) -> Table:
             cols[name] = values
         else:
             cols[name] = np.array([float(v) if v != "" else np.nan for v in values], float)
-    return Table(path, cols)
+    return OutputTable(path, cols)
 
 
 def read_summary(stage_dir: Path) -> dict:

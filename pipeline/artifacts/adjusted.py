@@ -17,7 +17,7 @@ from adjustment.block import Block, GroundPoints, ImageObservations, PosObservat
 from adjustment.bundle import LINK_STATUS, AdjustmentResult
 from adjustment.rotation import AngleConvention, rotation_from_angles
 
-from . import Table, read_table
+from . import OutputTable, read_output_table
 from .imported import camera_from_json, camera_to_json, load_geoid, read_csv
 
 BLOCK = "block.npz"
@@ -91,13 +91,18 @@ class AdjustedBlock:
         return replace(self.block, observations=obs)
 
 
+def _meta(z, stage_dir: Path) -> dict:
+    meta = json.loads(str(z["meta"]))
+    if meta.get("format") != _BLOCK_FORMAT:
+        raise ValueError(f"{Path(stage_dir) / BLOCK}: format {meta.get('format')} is not {_BLOCK_FORMAT}; rerun the "
+                         "adjustment stage")
+    return meta
+
+
 def read_block(stage_dir: Path) -> AdjustedBlock:
     """The adjustment stage's block.npz."""
     z = np.load(Path(stage_dir) / BLOCK, allow_pickle=False)
-    meta = json.loads(str(z["meta"]))
-    if meta.get("format") != _BLOCK_FORMAT:
-        raise ValueError(f"{stage_dir / BLOCK}: format {meta.get('format')} is not {_BLOCK_FORMAT}; rerun the "
-                         "adjustment stage")
+    meta = _meta(z, stage_dir)
     conv = AngleConvention(meta["convention"])
     obs = ImageObservations(image_index=z["obs_image_index"], point_index=z["obs_point_index"],
                             xy_film_mm=z["obs_xy_film_mm"], sigma_mm=z["obs_sigma_mm"])
@@ -159,9 +164,10 @@ def read_orientations(stage_dir: Path) -> Orientations:
     """orientations.csv with the convention recorded in block.npz."""
     rows = read_csv(Path(stage_dir) / ORIENTATIONS)
     f = lambda keys: np.array([[float(r[k]) for k in keys] for r in rows], float).reshape(-1, len(keys))  # noqa
-    ab = read_block(stage_dir)
-    conv = ab.orientation_convention
-    return Orientations(frame=ab.frame, image_ids=[r["image"] for r in rows], centers_m=f(("x_m", "y_m", "z_m")),
+    with np.load(Path(stage_dir) / BLOCK, allow_pickle=False) as z:  # (only its meta member is read)
+        meta = _meta(z, stage_dir)
+    conv = AngleConvention(meta["orientation_convention"])
+    return Orientations(frame=meta["frame"], image_ids=[r["image"] for r in rows], centers_m=f(("x_m", "y_m", "z_m")),
                         angles_rad=np.radians(f(("phi_deg", "omega_deg", "kappa_deg"))),
                         sigma_centers_m=f(("sigma_x_m", "sigma_y_m", "sigma_z_m")),
                         sigma_angles_rad=np.radians(f(("sigma_phi_deg", "sigma_omega_deg", "sigma_kappa_deg"))),
@@ -192,39 +198,39 @@ def read_points(stage_dir: Path) -> Points:
                   sigma_m=f(("sigma_x_m", "sigma_y_m", "sigma_z_m")), crs_xyz=f(("crs_x", "crs_y", "crs_z")))
 
 
-def read_parameters(stage_dir: Path) -> Table:
+def read_parameters(stage_dir: Path) -> OutputTable:
     """parameters.csv: parameter, value, sigma, status."""
-    return read_table(Path(stage_dir) / PARAMETERS, text=("parameter", "status"))
+    return read_output_table(Path(stage_dir) / PARAMETERS, text=("parameter", "status"))
 
 
-def read_residuals(stage_dir: Path) -> Table:
+def read_residuals(stage_dir: Path) -> OutputTable:
     """residuals.csv: point, image, vx_um, vy_um, sigma_um."""
-    return read_table(Path(stage_dir) / RESIDUALS, text=("point", "image"))
+    return read_output_table(Path(stage_dir) / RESIDUALS, text=("point", "image"))
 
 
-def read_pos_residuals(stage_dir: Path) -> Table | None:
+def read_pos_residuals(stage_dir: Path) -> OutputTable | None:
     """pos_residuals.csv (None without POS): image, vx_m .. vkappa_deg."""
     p = Path(stage_dir) / POS_RESIDUALS
-    return read_table(p, text=("image",)) if p.is_file() else None
+    return read_output_table(p, text=("image",)) if p.is_file() else None
 
 
-def read_geodetic_residuals(stage_dir: Path) -> Table | None:
+def read_geodetic_residuals(stage_dir: Path) -> OutputTable | None:
     """geodetic_residuals.csv (None without geodetic observations)."""
     p = Path(stage_dir) / GEODETIC_RESIDUALS
-    return read_table(p, text=("kind", "from", "to", "status")) if p.is_file() else None
+    return read_output_table(p, text=("kind", "from", "to", "status")) if p.is_file() else None
 
 
-def read_rejected(stage_dir: Path) -> Table | None:
+def read_rejected(stage_dir: Path) -> OutputTable | None:
     """rejected.csv (None without quality control)."""
     p = Path(stage_dir) / REJECTED
-    return read_table(p, text=("group", "observation", "point", "image", "component", "reason", "unit")) \
+    return read_output_table(p, text=("group", "observation", "point", "image", "component", "reason", "unit")) \
         if p.is_file() else None
 
 
-def read_reliability(stage_dir: Path) -> Table | None:
+def read_reliability(stage_dir: Path) -> OutputTable | None:
     """reliability.csv (None without quality control)."""
     p = Path(stage_dir) / RELIABILITY
-    return read_table(p, text=("group", "observation", "point", "image", "component", "status", "vce_group",
+    return read_output_table(p, text=("group", "observation", "point", "image", "component", "status", "vce_group",
                                "unit")) if p.is_file() else None
 
 

@@ -79,10 +79,10 @@ def write_tables(ctx, image_rows: list[list], fiducial_rows: list[list]) -> None
 
 
 def read_fiducials(stage_dir: Path):
-    """fiducials.csv as a Table (image, fiducial, col_px, row_px, score, used, vx_um, vy_um)."""
-    from . import read_table
+    """fiducials.csv as a OutputTable (image, fiducial, col_px, row_px, score, used, vx_um, vy_um)."""
+    from . import read_output_table
 
-    return read_table(Path(stage_dir) / FIDUCIALS, text=("image", "fiducial"))
+    return read_output_table(Path(stage_dir) / FIDUCIALS, text=("image", "fiducial"))
 
 
 def read_images(stage_dir: Path) -> list[dict]:

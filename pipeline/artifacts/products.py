@@ -33,18 +33,18 @@ def read_comparison(stage_dir: Path) -> dict:
 
 
 def read_models(stage_dir: Path):
-    """models.csv as a Table (orientation, model, y_parallax_rms_um)."""
-    from . import read_table
+    """models.csv as a OutputTable (orientation, model, y_parallax_rms_um)."""
+    from . import read_output_table
 
-    return read_table(Path(stage_dir) / MODELS, text=("orientation", "model"))
+    return read_output_table(Path(stage_dir) / MODELS, text=("orientation", "model"))
 
 
 def read_dense_models(stage_dir: Path):
-    """dense_models.csv as a Table (None without dense matching)."""
-    from . import read_table
+    """dense_models.csv as a OutputTable (None without dense matching)."""
+    from . import read_output_table
 
     p = Path(stage_dir) / DENSE_MODELS
-    return read_table(p, text=("model",)) if p.is_file() else None
+    return read_output_table(p, text=("model",)) if p.is_file() else None
 
 
 def epipolar_folder(ctx) -> Path:

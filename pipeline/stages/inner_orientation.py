@@ -220,8 +220,9 @@ def _inputs(project: Project, conf: InnerOrientationConf) -> dict[str, Path]:
 def _validate(project: Project, conf: InnerOrientationConf) -> None:
     """Before anything is written: the fiducial mark (or template) can be used, the fiducials are distinct, and
     every readable scan's pixel size is known (from its TIFF tags or scan_pixel_um)."""
+    from rasterio.errors import RasterioIOError
+
     from ..readers import read_camera
-    from ..scans import probe_scan
 
     if not project.inputs.scans:
         return
@@ -241,7 +242,11 @@ def _validate(project: Project, conf: InnerOrientationConf) -> None:
     if conf.scan_pixel_um:
         return
     for p in project.inputs.scans:
-        if probe_scan(p)["status"] == "ok" and not _pixel_um_from_tags(Path(p)):
+        try:  # (the header only: an unreadable scan is the import's to report, and is excluded by name)
+            px = _pixel_um_from_tags(Path(p))
+        except (RasterioIOError, OSError, ValueError):
+            continue
+        if not px:
             raise InputError(f"scan {Path(p).stem}: no resolution tag in the TIFF; give [inner_orientation] "
                              f"scan_pixel_um (e.g. 12.5, 15, 21 or 25)", p)
 

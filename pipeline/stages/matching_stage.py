@@ -13,8 +13,8 @@ import numpy as np
 
 from adjustment.rotation import rotation_from_angles
 from matching import MatchingError
-from matching.block import (BlockMatchOptions, BlockTiePoints, PosGuide, ResolutionError, View, match_block,
-                            median_resolution)
+from matching.block import (BlockMatchOptions, BlockTiePoints, PosGuide, ResolutionError, View, lsm_options_for,
+                            match_block, median_resolution)
 from matching.features import FeatureOptions, FilmMask
 from matching.lsm import LsmOptions, Resolution
 from matching.matchers import MatchOptions
@@ -143,12 +143,7 @@ class MatchingConf:
     def lsm_options_at(self, resolutions: list[Resolution] | None) -> LsmOptions:
         """The LSM options for scans of these measured resolutions: with lsm_resolution 'measured', the
         lsm_* sizes scaled by the median effective pixel of the block (Resolution.options); else as given."""
-        base = self.lsm_options()
-        if self.lsm_resolution != "measured":
-            return base
-        if not resolutions:
-            raise ValueError("lsm_resolution 'measured' needs the scans' measured resolutions")
-        return median_resolution(resolutions).options(base)
+        return lsm_options_for(self.block_options(), resolutions)
 
     def block_options(self) -> BlockMatchOptions:
         """The matching options of the whole block."""
