@@ -71,7 +71,7 @@ def convert_inputs(crs: str, conf, pos, gcps, geoid_path: Path | None) -> tuple[
             gcps.xyz if gcps is not None else np.zeros((1, 3)))
         if pos is not None and pos.position_kind == "geodetic":
             raise InputError("local_frame = 'projected' needs POS positions in the project CRS (x_m, y_m, z_m); "
-                             "use local_frame = 'topocentric' for lat/lon", pos.path, 1)
+                             "use local_frame = 'topocentric' for lat/lon", pos.path, pos.header_line)
         c = ref.mean(axis=0)
         origin = np.array([np.round(c[0], -2), np.round(c[1], -2), 0.0])
 
@@ -128,7 +128,8 @@ def convert_inputs(crs: str, conf, pos, gcps, geoid_path: Path | None) -> tuple[
             else:
                 if pos.position_kind == "geodetic":
                     raise InputError("phi/omega/kappa with lat/lon positions are ambiguous (which mapping frame?); "
-                                     "give roll/pitch/heading, or x_m/y_m/z_m in the project CRS", pos.path, 1)
+                                     "give roll/pitch/heading, or x_m/y_m/z_m in the project CRS", pos.path,
+                                     pos.header_line)
                 out["pos_angles"] = np.column_stack(frame.local_from_grid_angles(
                     lat, lon, a[:, 0], a[:, 1], a[:, 2], conf.pos_angles))
         if gcps is not None:

@@ -26,6 +26,7 @@ class Table:
     header: list[str]
     columns: dict[str, list[str]]
     lines: list[int]
+    header_line: int = 1  # the header's line in the file (comment lines may come first)
 
     def __len__(self) -> int:
         return len(self.lines)
@@ -46,7 +47,8 @@ class Table:
         """A column as finite floats; empty cells take `default` when one is given."""
         if name not in self.columns:
             if default is None:
-                raise InputError(f"missing column {name!r}; the header has {', '.join(self.header)}", self.path, 1)
+                raise InputError(f"missing column {name!r}; the header has {', '.join(self.header)}", self.path,
+                                 self.header_line)
             return np.full(len(self), float(default))
         out = np.empty(len(self))
         for i, (v, line) in enumerate(zip(self.columns[name], self.lines)):
@@ -121,7 +123,7 @@ def read_table(path: Path, required: list[str]) -> Table:
         lines.append(lineno)
     if not lines:
         raise InputError("no data rows below the header", path, header_line)
-    return Table(path, header, columns, lines)
+    return Table(path, header, columns, lines, header_line)
 
 
 def _unique(table: Table, values: list, what: str) -> None:
@@ -148,6 +150,69 @@ class CameraFile:
     template_pixel_um: float | None = None
     ppa_mm: tuple[float, float] = (0.0, 0.0)
     data_strip_mm: tuple[float, float, float, float] | None = None  # film-mm rectangle of the data strip
+
+
+FILM_MARGIN_MM = 10.0  # film positions may lie this far outside the nominal format (fiducials, data strip)
+MAX_RADIAL_FRACTION = 0.2  # radial distortion beyond 20 % of the radius is not a lens's (a unit mistake)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_fiducial_positions(xy: np.ndarray, fmt, path: Path, line: int | None) -> None:
+    """Finite, distinct fiducial positions on (or just beside) the format."""
+    if not np.all(np.isfinite(xy)):
+        raise InputError("[fiducials] xy_mm must hold finite numbers (film mm)", path, line)
+    for i in range(len(xy)):
+        for j in range(i):
+            if np.hypot(*(xy[i] - xy[j])) < 1e-3:
+                raise InputError(f"[fiducials] xy_mm gives fiducials {j + 1} and {i + 1} the same position "
+                                 f"({xy[i, 0]:g}, {xy[i, 1]:g}) mm; copy every fiducial's own coordinates from the "
+                                 f"calibration report", path, line)
+    if fmt is not None:
+        lim = np.asarray(fmt, float) / 2 + FILM_MARGIN_MM
+        off = np.flatnonzero(np.any(np.abs(xy) > lim, axis=1))
+        if off.size:
+            k = int(off[0])
+            raise InputError(f"[fiducials] fiducial {k + 1} at ({xy[k, 0]:g}, {xy[k, 1]:g}) mm lies outside the "
+                             f"{fmt[0]:g} x {fmt[1]:g} mm format; give the positions in film mm from the format "
+                             f"centre", path, line)
+    if len(xy) >= 3:
+        c = xy - xy.mean(axis=0)
+        if np.linalg.svd(c, compute_uv=False)[1] < 1e-3:
+            raise InputError("[fiducials] xy_mm: the fiducials lie on one line; an affine transformation needs "
+                             "them spread over the format", path, line)
+
+
+def _check_mark(mark: dict, path: Path, line: int | None) -> None:
+    """The fiducial mark description is one the detector can draw (shape, polarity, positive sizes)."""
+    from matching.fiducials.marks import DrawnMark, MarkDescriptionError
+
+    try:
+        DrawnMark(**mark)
+    except TypeError as e:
+        raise InputError(f"[fiducials] mark: {e}; keys are shape, diameter_mm, line_mm, polarity, dot_mm", path,
+                         line) from None
+    except (MarkDescriptionError, ValueError) as e:
+        raise InputError(f"[fiducials] {e}", path, line) from None
+
+
+def _check_distortion(radial_k, fmt, path: Path, line: int | None) -> None:
+    """Radial distortion that a lens can have over the format: below MAX_RADIAL_FRACTION of the radius and a
+    radius mapping that keeps increasing (else film points cannot be corrected)."""
+    k1, k2, k3 = radial_k
+    if fmt is None or not any(radial_k):
+        return
+    r = np.linspace(0.0, float(np.hypot(*fmt)) / 2, 200)
+    dr = k1 * r**3 + k2 * r**5 + k3 * r**7
+    slope = 1 + 3 * k1 * r**2 + 5 * k2 * r**4 + 7 * k3 * r**6
+    worst = float(np.max(np.abs(dr[1:]) / r[1:]))
+    if worst > MAX_RADIAL_FRACTION or np.any(slope <= 0):
+        raise InputError(f"[distortion] radial_k {list(radial_k)} moves a point at the format corner by "
+                         f"{dr[-1]:.3g} mm (radius {r[-1]:.1f} mm), not a lens's distortion; the coefficients are in "
+                         f"mm^-2, mm^-4, mm^-6 (a calibration in normalised or um units must be converted)", path,
+                         line)
 
 
 def read_utf8(path: Path, encoding: str = "utf-8") -> str:
@@ -247,6 +312,8 @@ def read_camera(path: Path) -> CameraFile:
                              f"mm^-4, mm^-6), got {k!r}", path, line_of_key(text, "distortion", "radial_k"))
         radial_k = tuple(float(x) for x in list(k) + [0.0] * (3 - len(k)))
     dec = _pair(dist, "decentering_p", path, text, "distortion", (0.0, 0.0))
+    _check_distortion(radial_k, fmt, path, line_of_key(text, "distortion", "radial_k" if "radial_k" in dist
+                                                       else "radius_mm"))
 
     fid_ids: tuple[str, ...] = ()
     fid_xy = np.zeros((0, 2))
@@ -278,13 +345,28 @@ def read_camera(path: Path) -> CameraFile:
         fid_ids = tuple(str(i) for i in ids)
         if len(set(fid_ids)) != len(fid_ids):
             raise InputError("[fiducials] ids has duplicates", path, line_of_key(text, "fiducials", "ids"))
-        mark = dict(fids.get("mark", {}))
+        _check_fiducial_positions(fid_xy, fmt, path, line_of_key(text, "fiducials", "xy_mm"))
+        mark = fids.get("mark", {})
+        if not isinstance(mark, dict):
+            raise InputError("[fiducials] mark must be a table, e.g. { shape = \"dot_ring\", diameter_mm = 1.6 }",
+                             path, line_of_key(text, "fiducials", "mark"))
+        mark = dict(mark)
+        if mark:
+            _check_mark(mark, path, line_of_key(text, "fiducials", "mark"))
         if "data_strip_mm" in fids:
             ds = fids["data_strip_mm"]
-            if not isinstance(ds, list) or len(ds) != 4 or not all(isinstance(v, (int, float)) for v in ds):
-                raise InputError("[fiducials] data_strip_mm must be [x_min, x_max, y_min, y_max] in film mm", path,
-                                 line_of_key(text, "fiducials", "data_strip_mm"))
+            line = line_of_key(text, "fiducials", "data_strip_mm")
+            if not isinstance(ds, list) or len(ds) != 4 or not all(_is_number(v) for v in ds):
+                raise InputError(f"[fiducials] data_strip_mm must be [x_min, x_max, y_min, y_max] in film mm, got "
+                                 f"{ds!r}", path, line)
             data_strip = tuple(float(v) for v in ds)
+            x0, x1, y0, y1 = data_strip
+            if not (x0 < x1 and y0 < y1):
+                raise InputError(f"[fiducials] data_strip_mm {list(data_strip)} is not a rectangle: it needs "
+                                 f"x_min < x_max and y_min < y_max (film mm)", path, line)
+            if fmt is not None and max(abs(v) for v in data_strip) > 0.75 * max(fmt):
+                raise InputError(f"[fiducials] data_strip_mm {list(data_strip)} lies beyond the film of a {fmt[0]:g} "
+                                 f"x {fmt[1]:g} mm format; give it in film mm from the format centre", path, line)
         if "template" in fids:
             template_path = (path.parent / fids["template"]).resolve()
             if not template_path.is_file():
@@ -332,6 +414,7 @@ class PosTable:
     strip: np.ndarray | None
     sigma_xyz_m: np.ndarray | None
     sigma_angle_rad: np.ndarray | None
+    header_line: int = 1  # the header's line in the file
 
 
 def _angle_columns(table: Table, names: tuple[str, str, str]) -> tuple[np.ndarray, str] | None:
@@ -340,14 +423,14 @@ def _angle_columns(table: Table, names: tuple[str, str, str]) -> tuple[np.ndarra
         cols = [(u, f"{n}_{u}") for u in ANGLE_UNITS if f"{n}_{u}" in table.columns]
         if len(cols) > 1:
             raise InputError(f"angle {n!r} is given twice ({', '.join(c for _, c in cols)}); keep one",
-                             table.path, 1)
+                             table.path, table.header_line)
         found.append(cols[0] if cols else None)
     if all(c is None for c in found):
         return None
     if any(c is None for c in found):
         missing = [n for n, c in zip(names, found) if c is None]
         raise InputError(f"attitude columns incomplete: missing {', '.join(missing)} (with _deg, _rad or _gon)",
-                         table.path, 1)
+                         table.path, table.header_line)
     values = np.column_stack([table.numbers(col) * ANGLE_UNITS[u] for u, col in found])
     units = {u for u, _ in found}
     if units == {"rad"} and np.abs(values).max() > 2 * math.pi:
@@ -436,7 +519,7 @@ def read_pos_eo_export(path: Path, angle_unit: str = "deg") -> PosTable:
     return PosTable(path=path, lines=rows_at, image_ids=ids, time_s=np.array(times), position=position,
                     position_kind="geodetic" if geodetic else "projected", angles_rad=angles,
                     angle_kind="phi_omega_kappa" if att[0] == "phi" else "roll_pitch_heading", strip=None,
-                    sigma_xyz_m=None, sigma_angle_rad=None)
+                    sigma_xyz_m=None, sigma_angle_rad=None, header_line=header_at + 1)
 
 
 def read_pos(path: Path) -> PosTable:
@@ -456,14 +539,16 @@ def read_pos(path: Path) -> PosTable:
             raise InputError(f"lat_deg {position[bad[0], 0]} is beyond +/-90: are lat_deg and lon_deg swapped?",
                              t.path, t.line_of(bad[0]))
     else:
-        raise InputError("no position columns: give x_m,y_m,z_m (project CRS) or lat_deg,lon_deg,h_m", t.path, 1)
+        raise InputError("no position columns: give x_m,y_m,z_m (project CRS) or lat_deg,lon_deg,h_m", t.path,
+                         t.header_line)
     opk = _angle_columns(t, ("phi", "omega", "kappa"))
     rph = _angle_columns(t, ("roll", "pitch", "heading"))
     if opk and rph:
-        raise InputError("both phi/omega/kappa and roll/pitch/heading columns are given; keep one set", t.path, 1)
+        raise InputError("both phi/omega/kappa and roll/pitch/heading columns are given; keep one set", t.path,
+                         t.header_line)
     if not opk and not rph:
         raise InputError("no attitude columns: give phi,omega,kappa or roll,pitch,heading with _deg/_rad/_gon",
-                         t.path, 1)
+                         t.path, t.header_line)
     angles, _ = opk or rph
     strip = t.integers("strip") if t.has("strip") else None
     sigma_xyz = None
@@ -484,7 +569,7 @@ def read_pos(path: Path) -> PosTable:
     return PosTable(path=t.path, lines=t.lines, image_ids=ids, time_s=time_s, position=position,
                     position_kind=kind, angles_rad=angles,
                     angle_kind="phi_omega_kappa" if opk else "roll_pitch_heading", strip=strip,
-                    sigma_xyz_m=sigma_xyz, sigma_angle_rad=sigma_ang)
+                    sigma_xyz_m=sigma_xyz, sigma_angle_rad=sigma_ang, header_line=t.header_line)
 
 
 # ----------------------------------------------------------------------------------------------------------

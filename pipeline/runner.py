@@ -366,8 +366,10 @@ class Runner:
         keyed = self.keys()
         states: dict[str, StageState] = {}
         records = []
-        for s in self.stages:  # validate before anything is written: a broken project writes nothing
-            if s.name in selected and s.validate is not None:
+        # validate every stage, also those not selected, before anything is written: a project that will fail
+        # for its inputs fails at once and writes nothing
+        for s in self.stages:
+            if s.validate is not None:
                 s.validate(self.project, self.project.stage_conf(s.name, s.config))
         self._ensure_work_dir()
         self._cleanup_leftovers()

@@ -14,17 +14,30 @@ def probe_scan(path: Path) -> dict:
     from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 
     info = {"path": Path(path), "width": 0, "height": 0, "bands": 0, "dtype": "", "status": "ok"}
+    size = Path(path).stat().st_size if Path(path).exists() else 0
+    if size == 0:
+        info["status"] = "unreadable: the file is empty (0 bytes); copy or export the scan again"
+        return info
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NotGeoreferencedWarning)
             with rasterio.open(path) as ds:
                 info.update(width=ds.width, height=ds.height, bands=ds.count, dtype=ds.dtypes[0])
+    except (RasterioIOError, OSError, ValueError) as e:
+        info["status"] = f"unreadable: not an image GDAL can open ({str(e).splitlines()[0][:160]})"
+        return info
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(path) as ds:
                 # read one small window at the far corner: a truncated file fails here, not later
                 w = min(16, ds.width)
                 h = min(16, ds.height)
                 ds.read(1, window=((ds.height - h, ds.height), (ds.width - w, ds.width)))
-    except (RasterioIOError, OSError, ValueError) as e:
-        info["status"] = f"unreadable: {str(e).splitlines()[0][:200]}"
+    except (RasterioIOError, OSError, ValueError):
+        info["status"] = (f"unreadable: truncated or damaged (its {info['width']} x {info['height']} px header is "
+                          f"readable, the pixels at the far corner are not; {size:,} bytes); copy or export the scan "
+                          f"again")
     return info
 
 

@@ -53,6 +53,9 @@ def test_bad_scans_are_excluded_by_name_and_the_block_continues(sample_project, 
     assert io["n_ok"] == 5 and sorted(io["excluded"]) == ["s01_0001", "s01_0002"]
     assert "unreadable" in io["failed"]["s01_0001"] and "failed" in io["failed"]["s01_0002"]
     assert stages["import"]["unreadable_scans"].keys() == {"s01_0001"}
+    # the console says so at the import, and why (not GDAL's "see previous exception")
+    warned = [ln for ln in p.stderr.splitlines() if "WARNING pipeline.import" in ln]
+    assert len(warned) == 1 and "s01_0001" in warned[0] and "truncated or damaged" in warned[0], p.stderr[-2000:]
     # the adjustment went on with the other scans' measurements
     adj = stages["adjustment"]
     assert adj["observations"]["scan_pixel_unused"] > 0 and adj["observations"]["scan_pixel_measurements"] > 0

@@ -17,8 +17,8 @@ from ..config import config_to_dict, option
 from ..errors import InputError
 from ..localframe import convert_inputs
 from ..project import Project
-from ..readers import (read_camera, read_film_points, read_gcps, read_geodetic, read_image_points_px,
-                       read_manual_fiducials, read_pos, read_pos_eo_export)
+from ..readers import (FILM_MARGIN_MM, read_camera, read_film_points, read_gcps, read_geodetic,
+                       read_image_points_px, read_manual_fiducials, read_pos, read_pos_eo_export)
 from ..runner import Stage, StageContext
 from ..scans import probe_scan
 
@@ -145,6 +145,8 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
                                      img_px.path, img_px.lines[i])
     if pos is not None:
         _check_attitudes(pos)
+        _check_pos_heights(pos)
+        _check_times(pos)
     if film is not None:
         _check_film_points(film, cam.camera.format_mm)
     geodetic = read_geodetic(project.inputs.geodetic) if project.inputs.geodetic else None
@@ -159,6 +161,8 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
                                      f"film_points; measure it in at least two images or remove the row",
                                      geodetic.path, geodetic.lines[i])
     conversion, local = convert_inputs(project.crs, conf, pos, gcps, project.inputs.geoid)
+    if pos is not None and gcps is not None:
+        _check_above_ground(pos, gcps, local, conf)
     strips, strip_report = None, None
     if pos is not None:
         if pos.strip is not None:
@@ -178,7 +182,75 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
 
 
 MAX_TILT_DEG = 30.0  # vertical aerial frames: phi / omega (roll / pitch) beyond this are not attitudes of one
-FILM_MARGIN_MM = 10.0  # film measurements may lie this far outside the nominal format (fiducials, data strip)
+MIN_HEIGHT_M = -600.0  # below every place on earth (Dead Sea shore -430 m, geoid down to -106 m)
+
+
+def _check_pos_heights(pos) -> None:
+    """No camera below every place on earth (a sign, unit or datum mistake in the height column)."""
+    z = np.asarray(pos.position, float)[:, 2]
+    bad = np.flatnonzero(~(z > MIN_HEIGHT_M))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(f"image {pos.image_ids[i]!r}: camera height {z[i]:g} m is below every place on earth "
+                         f"(at most {-MIN_HEIGHT_M:g} m below sea level); check the height column's sign, unit and "
+                         f"datum", pos.path, pos.lines[i])
+
+
+def _check_times(pos) -> None:
+    """Every exposure has its own time (the POS drift model and the automatic strips order the images by it)."""
+    t = np.asarray(pos.time_s, float)
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(f"image {pos.image_ids[i]!r}: time_s must be a finite number, got {t[i]}", pos.path,
+                         pos.lines[i])
+    first: dict[float, int] = {}
+    for i, ti in enumerate(t.tolist()):
+        j = first.setdefault(ti, i)
+        if j != i:
+            same = int(np.count_nonzero(t == ti))
+            raise InputError(f"images {pos.image_ids[j]!r} (line {pos.lines[j]}) and {pos.image_ids[i]!r} have the "
+                             f"same time_s {ti:g}{f' ({same} rows share it)' if same > 2 else ''}; every exposure "
+                             f"needs its own time (s), as the POS export gives it", pos.path, pos.lines[i])
+
+
+def _check_above_ground(pos, gcps, local: dict, conf) -> None:
+    """Every camera above the ground control it flies over: the flying height over the lowest surveyed height
+    (both in the computation frame, after the height conversions) must be positive, and no camera of a strip
+    given in the file may lie farther from the strip's median height than the strip's flying height (one height
+    row wrong: at or below the ground, or twice as high as its strip)."""
+    surveyed = gcps.surveyed[:, 2] if gcps.surveyed is not None else np.ones(len(gcps.ids), bool)
+    if not surveyed.any() or "gcp_xyz" not in local:
+        return
+    gz = np.asarray(local["gcp_xyz"], float)[surveyed, 2]
+    cz = np.asarray(local["pos_xyz"], float)[:, 2]
+    low = int(np.argmin(gz))
+    gid = str(np.asarray(gcps.ids)[surveyed][low])
+    ground = float(np.median(gz))
+    below = np.flatnonzero(cz <= gz[low])
+    if below.size:
+        i = int(below[0])
+        raise InputError(f"image {pos.image_ids[i]!r}: the camera ({cz[i]:.1f} m) is not above the lowest surveyed "
+                         f"point {gid!r} ({gz[low]:.1f} m) in the computation frame; check the camera "
+                         f"height, and that [import] pos_heights ({conf.pos_heights}) and gcp_heights "
+                         f"({conf.gcp_heights}) name the heights' datums", pos.path, pos.lines[i])
+    if pos.strip is None:
+        return
+    strips = np.asarray(pos.strip)
+    for s in np.unique(strips):
+        idx = np.flatnonzero(strips == s)
+        if idx.size < 3:
+            continue
+        med = float(np.median(cz[idx]))
+        if med <= ground:
+            continue
+        dev = np.abs(cz[idx] - med)
+        k = int(np.argmax(dev))
+        if dev[k] > med - ground:
+            i = int(idx[k])
+            raise InputError(f"image {pos.image_ids[i]!r}: camera height {cz[i]:.1f} m is {dev[k]:.0f} m from its "
+                             f"strip's median {med:.1f} m, more than the strip's flying height ({med - ground:.0f} m "
+                             f"over the median ground control); check the height of this row", pos.path, pos.lines[i])
 
 
 def _check_attitudes(pos) -> None:
@@ -213,6 +285,9 @@ def _check_film_points(film, format_mm) -> None:
 def run(ctx: StageContext) -> dict:
     """Validate and normalise the project's inputs."""
     data = read_project_inputs(ctx.project, ctx.conf)
+    for image, info in data["scans"].items():
+        if info["status"] != "ok":  # excluded by name from the inner orientation on; the block goes on
+            ctx.log.warning("scan %s (%s) cannot be used and is left out: %s", image, info["path"], info["status"])
     summary = write_normalized(ctx, data, ctx.conf)
     summary["config"] = config_to_dict(ctx.conf)
     return summary

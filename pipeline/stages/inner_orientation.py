@@ -218,8 +218,9 @@ def _inputs(project: Project, conf: InnerOrientationConf) -> dict[str, Path]:
 
 
 def _validate(project: Project, conf: InnerOrientationConf) -> None:
-    """Before anything is written: the fiducial mark (or template) can be used, the fiducials are distinct, and
-    every readable scan's pixel size is known (from its TIFF tags or scan_pixel_um)."""
+    """Before anything is written: the fiducial template image (if any) reads, and every readable scan's pixel
+    size is known (from its TIFF tags or scan_pixel_um). The mark description and the fiducial positions are
+    checked where the camera file is read (pipeline.readers.read_camera)."""
     from rasterio.errors import RasterioIOError
 
     from ..readers import read_camera
@@ -235,10 +236,6 @@ def _validate(project: Project, conf: InnerOrientationConf) -> None:
         _mark(info)
     except InputError as e:
         raise InputError(f"{e.problem}; fix the [fiducials] mark of the camera file", project.inputs.camera) from None
-    xy = np.asarray(cam.camera.fiducials_mm, float)
-    if len(np.unique(np.round(xy, 6), axis=0)) < len(xy):
-        raise InputError("[fiducials] xy_mm lists the same position twice; every fiducial needs its own",
-                         project.inputs.camera)
     if conf.scan_pixel_um:
         return
     for p in project.inputs.scans:
