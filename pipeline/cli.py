@@ -11,7 +11,7 @@ from pathlib import Path
 
 from .artifacts import read_summary
 from .artifacts.products import report_path
-from .errors import InputError, PipelineError
+from .errors import InputError, PipelineError, os_failure
 from .project import load_project
 from .runner import Runner
 from .stages import registered, stage_configs
@@ -245,6 +245,16 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exception(e, file=sys.stderr)
         print(f"error: {e.where()}{_one_line(e)}", file=sys.stderr)
         return 2 if isinstance(e, InputError) else 1
+    except OSError as e:
+        if args.debug:
+            traceback.print_exception(e, file=sys.stderr)
+        known = os_failure(e)
+        if known is not None:  # permissions, a read-only or full disk: the user's to fix
+            print(f"error: {_one_line(known)}", file=sys.stderr)
+            return 2
+        print(f"error: internal error ({type(e).__name__}: {_one_line(e)}); rerun with --debug for the traceback "
+              f"and report it", file=sys.stderr)
+        return 1
     except Exception as e:  # a bug outside the stages: still one line, the traceback with --debug
         if args.debug:
             traceback.print_exception(e, file=sys.stderr)

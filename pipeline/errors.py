@@ -49,6 +49,27 @@ def missing_file(path: str | Path) -> InputError:
     return InputError("file not found; check the path in the project file", path)
 
 
+def os_failure(e: OSError) -> InputError | None:
+    """The one-line error for a file-system failure a user can fix (permissions, a read-only or full disk), or
+    None for any other OSError."""
+    import errno
+
+    path = e.filename if e.filename is not None else None
+    fixes = {
+        errno.EACCES: "permission denied; make it readable (inputs) or writable (the work folder and its parent) "
+                      "for this user, or set [project] work_dir to a folder you can write",
+        errno.EPERM: "operation not permitted (an immutable or protected file?); fix its permissions or set "
+                     "[project] work_dir to a folder you can write",
+        errno.EROFS: "the file system is read-only; set [project] work_dir to a folder on a writable disk",
+        errno.ENOSPC: "no space left on the device; free some space or set [project] work_dir to another disk",
+        errno.EDQUOT: "disk quota exceeded; free some space or set [project] work_dir to another disk",
+    }
+    fix = fixes.get(e.errno)
+    if fix is None:
+        return None
+    return InputError(fix, path)
+
+
 class ConfigError(InputError):
     """A project or stage option is unknown or has a wrong value."""
 
@@ -78,6 +99,8 @@ def stage_failure(stage: str, e: Exception) -> PipelineError:
     item = getattr(e, "filmtri_item", None)
     if isinstance(e, PipelineError):
         out = e
+    elif isinstance(e, OSError) and os_failure(e) is not None:
+        out = os_failure(e)
     elif isinstance(e, maths_roots()):
         out = StageError(str(e))
     else:

@@ -47,7 +47,13 @@ class FileHasher:
         stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
         if hit and len(hit) == 5 and hit[:4] == stamp:
             return hit[4]
-        digest = sha256_file(path)
+        try:
+            digest = sha256_file(path)
+        except PermissionError:
+            from .errors import InputError
+
+            raise InputError("cannot be read (permission denied); make it readable for this user (e.g. chmod a+r) "
+                             "or remove it from the project", path) from None
         self.cache[key] = [*stamp, digest]
         self.dirty = True
         return digest
@@ -56,5 +62,8 @@ class FileHasher:
         """Write the cache back (atomically) if it changed and its folder exists."""
         if self.dirty and self.cache_path is not None and self.cache_path.parent.is_dir() and \
                 (self.cache_path.parent / ".filmtri-work").exists():  # never into a folder being cleaned
-            write_text_atomic(self.cache_path, json.dumps(self.cache, indent=0, sort_keys=True))
+            try:
+                write_text_atomic(self.cache_path, json.dumps(self.cache, indent=0, sort_keys=True))
+            except OSError:  # a read-only work folder: the cache is only a cache
+                return
             self.dirty = False

@@ -169,8 +169,12 @@ class ProjectLock:
     def __enter__(self):
         import fcntl
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        f = open(self.path, "a+")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            f = open(self.path, "a+")
+        except PermissionError:
+            raise InputError("cannot create or open the work folder's lock file for writing (permission denied); "
+                             "set [project] work_dir to a folder you can write", self.path) from None
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -331,8 +335,12 @@ class Runner:
         if wd.exists() and any(wd.iterdir()) and not (wd / WORK_MARKER).exists():
             raise InputError(f"work_dir {wd} exists and was not made by this pipeline; choose an empty or new "
                              f"folder in [project] work_dir", self.project.path)
-        wd.mkdir(parents=True, exist_ok=True)
-        (wd / WORK_MARKER).touch()
+        try:
+            wd.mkdir(parents=True, exist_ok=True)
+            (wd / WORK_MARKER).touch()
+        except PermissionError:
+            raise InputError("cannot create or write the work folder (permission denied); make it writable for this "
+                             "user or set [project] work_dir to a folder you can write", wd) from None
 
     def select(self, from_stage: str | None, only: str | None) -> list[str]:
         """Names of the stages a run considers."""
@@ -403,7 +411,11 @@ class Runner:
         project = self.project
         token = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         staging = project.staging_dir(stage.name, token)
-        staging.mkdir(parents=True)
+        try:
+            staging.mkdir(parents=True)
+        except PermissionError:
+            raise InputError("the work folder is not writable (permission denied); make it writable for this user or "
+                             "set [project] work_dir to a folder you can write", project.work_dir) from None
         conf = project.stage_conf(stage.name, stage.config)
         upstream = {u: project.stage_dir(u) for u in stage.upstream}
         ex = project.executor
