@@ -322,9 +322,30 @@ class Runner:
 
     # ------------------------------------------------------------------ running
     def _cleanup_leftovers(self) -> None:
-        if not self.project.work_dir.is_dir():
+        """Finish or undo the swaps of killed runs, then remove their folders (under the project lock, so
+        their owners are dead). A staging folder holding its manifest (written last) is a finished result
+        whose rename into place was cut short: it is adopted, never discarded. A stage folder missing with
+        only its retired predecessor left is restored (the runner's key check then decides if it is fresh)."""
+        wd = self.project.work_dir
+        if not wd.is_dir():
             return
-        for p in self.project.work_dir.iterdir():
+        for s in self.stages:
+            final = self.project.stage_dir(s.name)
+
+            def newest(kind: str) -> list[Path]:
+                return sorted((p for p in wd.glob(f".{s.name}.{kind}-*") if p.is_dir()),
+                              key=lambda p: p.stat().st_mtime_ns, reverse=True)
+
+            finished = [p for p in newest("partial") if (p / MANIFEST).is_file()]
+            if finished:
+                if final.exists():
+                    os.replace(final, self.project.retired_dir(s.name, "adopt-" + uuid.uuid4().hex[:8]))
+                os.replace(finished[0], final)
+                log.info("%s: adopted the finished result of an interrupted run", s.name)
+            elif not final.exists() and newest("old"):
+                os.replace(newest("old")[0], final)
+                log.info("%s: restored the previous result left by an interrupted run", s.name)
+        for p in wd.iterdir():
             if p.is_dir() and p.name.startswith(".") and (".partial-" in p.name or ".old-" in p.name):
                 shutil.rmtree(p, ignore_errors=True)
 

@@ -160,3 +160,32 @@ def test_process_workers_die_with_the_pipeline():
         assert ex.submit(_pdeathsig).result(timeout=60) == int(signal.SIGTERM)
     finally:
         ex.shutdown()
+
+
+def test_a_kill_between_the_renames_of_the_swap_keeps_the_finished_result(sim_project):
+    """The swap renames the old stage folder away, then the finished staging folder into place. Killed between
+    the two, the finished result (its manifest is written last) is adopted by the next run, not recomputed."""
+    import shutil
+
+    project = load_project(sim_project, stage_configs())
+    runner = Runner(project, registered(), quiet=True)
+    runner.run()
+    wd = project.work_dir
+    final = project.stage_dir("adjustment")
+    before = {p.relative_to(final): p.read_bytes() for p in final.rglob("*") if p.is_file()}
+    # the state of a kill after the first rename: the previous result retired, the new one still staged
+    shutil.copytree(final, project.retired_dir("adjustment", "0dead"))
+    os.replace(final, project.staging_dir("adjustment", "0dead"))
+    records = {r["stage"]: r for r in Runner(project, registered(), quiet=True).run()}
+    assert records["adjustment"]["ran"] is False and not records["dg"]["ran"], records
+    after = {p.relative_to(final): p.read_bytes() for p in final.rglob("*") if p.is_file()}
+    assert after == before
+    assert not [p for p in wd.iterdir() if ".partial-" in p.name or ".old-" in p.name]
+    # killed before the staging folder was finished (no manifest): the previous result is restored
+    staging = project.staging_dir("adjustment", "1dead")
+    staging.mkdir()
+    (staging / "orientations.csv").write_text("half written")
+    os.replace(final, project.retired_dir("adjustment", "1dead"))
+    records = {r["stage"]: r for r in Runner(project, registered(), quiet=True).run()}
+    assert records["adjustment"]["ran"] is False, records
+    assert {p.relative_to(final): p.read_bytes() for p in final.rglob("*") if p.is_file()} == before
