@@ -30,6 +30,14 @@ from ..runner import Stage, StageContext
 from .observations import image_observations
 
 
+class Screening(StrEnum):
+    """What the gross-error screening before the adjustment does with its findings."""
+
+    WARN = "warn"
+    STOP = "stop"
+    OFF = "off"
+
+
 class ObservationSource(StrEnum):
     """Which image observations the adjustment takes."""
 
@@ -51,6 +59,11 @@ class AdjustmentConf:
                                                                      "scan-pixel measurements only)")
     calibration: str = option("", "for pos_mode = 'calibrated': a TOML file with the known lever arm, "
                                   "boresight, shifts and drifts (relative to the project file)")
+    screening: Screening = option(Screening.WARN, "gross-error screening of the POS and the surveyed points before "
+                                                  "the adjustment (docs/adjustment.md): warn (findings are printed, "
+                                                  "kept in summary.json and lead the message if the adjustment "
+                                                  "fails), stop (a gross error stops the stage before the "
+                                                  "adjustment, exit 2) or off")
 
     options: AdjustmentOptions = group(AdjustmentOptions, "the bundle adjustment's options")
 
@@ -118,17 +131,68 @@ def run(ctx: StageContext) -> dict:
     conf: AdjustmentConf = ctx.conf
     norm, block, obs_report = load_block(ctx.project, ctx.upstream, conf)
     cal = load_calibration(ctx.project, conf, block) if conf.options.pos_mode == PosMode.CALIBRATED else None
+    _check_approximations(ctx.project, block)
+    screening = _screen(ctx, conf, block, cal)
     try:
         result = adjust_with_quality(block, options_from_conf(conf, cal))
     except MathAdjustmentError as e:
+        if screening is not None and screening.findings:
+            # the gross errors the screening found are the likely cause: named first, as bad input (exit 2)
+            found = screening.gross or screening.findings
+            where = ctx.project.inputs.gcps if found[0].kind == "gcp" else ctx.project.inputs.pos
+            raise InputError("adjustment failed, most likely from what the screening before it found: "
+                             + "; ".join(f.message for f in found) + f" (the adjustment: {e})",
+                             where or ctx.project.path) from None
         raise StageError(f"adjustment failed: {e}") from None
     write_adjustment(ctx, result, norm, block)
     summary = result.summary()
+    if screening is not None:
+        summary["screening"] = screening.summary()
     summary.pop("timing_s", None)  # timings live in the manifest: outputs stay reproducible
     summary["observations"] = obs_report
     summary["frame"] = norm.frame
     summary["angle_convention"] = str(result.convention.value)
     return summary
+
+
+def _check_approximations(project: Project, block) -> None:
+    """Every image has an approximate orientation: a POS row, or 3+ surveyed points measured in it (resection)."""
+    import numpy as np
+
+    has_pos = np.zeros(len(block.image_ids), bool)
+    if block.pos is not None:
+        has_pos[np.asarray(block.pos.image_index, int)] = True
+    surveyed = np.isin(block.observations.point_index, np.asarray(block.ground.point_index, int))
+    per_image = np.bincount(block.observations.image_index[surveyed], minlength=len(block.image_ids))
+    lacking = np.flatnonzero(~has_pos & (per_image < 3))
+    if lacking.size:
+        i = int(lacking[0])
+        raise InputError(f"image {block.image_ids[i]!r} has no approximate orientation: no POS row and "
+                         f"{per_image[i]} surveyed point(s) measured in it ({lacking.size} image(s) like it); give "
+                         f"its POS (approximate positions and attitudes in [inputs] pos) or measure 3 or more GCPs "
+                         f"in it ([inputs] image_points or film_points)", project.path)
+
+
+def _screen(ctx: StageContext, conf: AdjustmentConf, block, cal):
+    """The gross-error screening of the POS and the surveyed points (adjustment.screening), reported."""
+    if conf.screening == Screening.OFF or block.pos is None:
+        return None
+    from adjustment.screening import screen_block
+
+    o = conf.options
+    lever = cal.lever_arm_m if cal is not None and cal.lever_arm_m is not None else o.lever_arm_m
+    bore = cal.boresight_rad if cal is not None and cal.boresight_rad is not None else None
+    result = screen_block(block, lever, bore, block.convention)
+    for f in result.findings:
+        ctx.log.warning("screening: %s", f.message)
+    gross = result.gross
+    if gross and conf.screening == Screening.STOP:
+        inputs = ctx.project.inputs
+        where = inputs.gcps if gross[0].kind == "gcp" else inputs.pos
+        more = f" ({len(gross) - 1} more in the log)" if len(gross) > 1 else ""
+        raise InputError(f"{gross[0].message}{more}; or set [adjustment] screening = \"warn\" to adjust anyway",
+                         where or ctx.project.path)
+    return result
 
 
 def _validate(project: Project, conf: AdjustmentConf) -> None:
