@@ -75,6 +75,12 @@ CASES = {
                                                                               '"calibrated"\ncalibration = '
                                                                               '"cal.toml"\n')),
                                  "cal.toml", "lever_arm_m"),
+    "calibration with too few strip rows": (lambda d: ((d / "cal.toml").write_text(
+        'grouping = "strip"\n' + "".join(f"{k} = [[0, 0, 0], [0, 0, 0]]\n" for k in (
+            "gnss_shift_m", "gnss_drift_m_s", "imu_shift_deg", "imu_drift_deg_s"))),
+        (d / "project.toml").write_text((d / "project.toml").read_text() + '\n[adjustment]\npos_mode = "calibrated"\n'
+                                        'calibration = "cal.toml"\n')),
+        "cal.toml", "the calibration has 2 strip rows but pos.csv has 3 strips"),
     "camera is a folder": (lambda d: ((d / "camdir").mkdir(),
                                       _sub(d / "project.toml", r'^camera = "camera.toml"$', 'camera = "camdir"')),
                            "camdir", "is a folder, not a file"),

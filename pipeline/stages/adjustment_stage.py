@@ -196,10 +196,26 @@ def _screen(ctx: StageContext, conf: AdjustmentConf, block, cal):
 
 
 def _validate(project: Project, conf: AdjustmentConf) -> None:
-    """Before anything is written: the calibration file of pos_mode = "calibrated" exists and reads."""
+    """Before anything is written: the calibration file of pos_mode = "calibrated" exists and reads, and its
+    strip rows match the strips of a pos file with a strip column (automatic strips are counted at run time)."""
     path = _calibration_path(project, conf)
-    if path is not None:
-        read_pos_calibration(path, None)
+    if path is None:
+        return
+    cal = read_pos_calibration(path, None)
+    if conf.options.pos_mode != PosMode.CALIBRATED or project.inputs.pos is None or cal.gnss_shift_m is None or \
+            cal.grouping.value != "strip":
+        return
+    from ..readers import read_pos
+    from .import_stage import ImportConf
+
+    if project.stage_conf("import", ImportConf).pos_format != "csv":
+        return
+    pos = read_pos(project.inputs.pos)
+    if pos.strip is not None:
+        strips = sorted({int(v) for v in pos.strip})
+        if len(cal.gnss_shift_m) != len(strips):
+            raise InputError(f"the calibration has {len(cal.gnss_shift_m)} strip rows but {project.inputs.pos.name} "
+                             f"has {len(strips)} strips ({strips}); give one row per strip, in strip order", path)
 
 
 STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation", "matching"), run=run,
