@@ -37,6 +37,13 @@ def _drop_column(path: Path, column: str, comment: str = "") -> None:
     path.write_text("\n".join(([comment] if comment else []) + out) + "\n")
 
 
+def _swap_cells(path: Path, a: int, b: int, column: str) -> None:
+    rows = [r.split(",") for r in path.read_text().splitlines()]
+    k = rows[0].index(column)
+    rows[a - 1][k], rows[b - 1][k] = rows[b - 1][k], rows[a - 1][k]
+    path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+
+
 def _bytes(path: Path, old: bytes, new: bytes) -> None:
     data = path.read_bytes()
     assert old in data
@@ -92,6 +99,8 @@ CASES = {
                              "more than the strip's flying height"),
     "all times equal": (lambda d: [_csv_cell(d / "pos.csv", k, "time_s", "5") for k in range(2, 20)], "pos.csv:3:",
                         "have the same time_s 5"),
+    "two times exchanged in a strip": (lambda d: _swap_cells(d / "pos.csv", 3, 5, "time_s"), "pos.csv:",
+                                       "although it was exposed later"),
     "ppbs nan": (lambda d: _sub(d / "camera.toml", r"^ppa_mm = (.*)$", r"ppa_mm = \1\nppbs_mm = [nan, 0.0]"),
                  "camera.toml:6:", "ppbs_mm must be two finite numbers"),
     "identical fiducials": (lambda d: _sub(d / "camera.toml", r"^xy_mm = .*$",

@@ -163,6 +163,8 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
     conversion, local = convert_inputs(project.crs, conf, pos, gcps, project.inputs.geoid)
     if pos is not None and gcps is not None:
         _check_above_ground(pos, gcps, local, conf)
+    if pos is not None and pos.strip is not None:
+        _check_time_order(pos, local["pos_xyz"])
     strips, strip_report = None, None
     if pos is not None:
         if pos.strip is not None:
@@ -212,6 +214,33 @@ def _check_times(pos) -> None:
             raise InputError(f"images {pos.image_ids[j]!r} (line {pos.lines[j]}) and {pos.image_ids[i]!r} have the "
                              f"same time_s {ti:g}{f' ({same} rows share it)' if same > 2 else ''}; every exposure "
                              f"needs its own time (s), as the POS export gives it", pos.path, pos.lines[i])
+
+
+def _check_time_order(pos, xyz: np.ndarray) -> None:
+    """Within every strip of the file, the exposures ordered by time progress along the strip: a time that puts
+    an image out of its place (a typo, two times exchanged) would bend the POS drift model."""
+    strips = np.asarray(pos.strip)
+    t = np.asarray(pos.time_s, float)
+    for s in np.unique(strips):
+        idx = np.flatnonzero(strips == s)
+        if idx.size < 3:
+            continue
+        idx = idx[np.argsort(t[idx], kind="stable")]
+        xy = np.asarray(xyz, float)[idx, :2]
+        axis = xy[-1] - xy[0]
+        length = float(np.hypot(*axis))
+        if length == 0:
+            continue
+        along = (xy - xy[0]) @ (axis / length)
+        steps = np.diff(along)
+        spacing = float(np.median(np.abs(steps)))
+        back = np.flatnonzero(steps < -0.5 * spacing)
+        if back.size:
+            k = int(back[0]) + 1  # the image that falls behind its predecessor in time order
+            i, j = int(idx[k]), int(idx[k - 1])
+            raise InputError(f"image {pos.image_ids[i]!r} (time_s {t[i]:g}) lies {-steps[k - 1]:.0f} m behind image "
+                             f"{pos.image_ids[j]!r} (time_s {t[j]:g}) along strip {s}, although it was exposed later; "
+                             f"check the two rows' time_s (or strip)", pos.path, pos.lines[i])
 
 
 def _check_above_ground(pos, gcps, local: dict, conf) -> None:
