@@ -50,6 +50,10 @@ class Stage:
     validate: Callable[[Project, Any], None] | None = None  # reads inputs in memory, raises InputError
     # the first-party modules the stage runs (the modules they import are followed); empty: run's module
     code: tuple[str, ...] = ()
+    # the outputs of an upstream stage this stage reads: {upstream: (file, ...)}; an upstream not named here is
+    # read whole. The key holds the content digests of exactly these files, so an upstream that reruns with
+    # these files unchanged leaves this stage fresh (adding a GCP measurement does not rerun the matching).
+    reads: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     def code_roots(self) -> tuple[str, ...]:
         """The modules whose code (and imports) go into the key."""
@@ -218,7 +222,18 @@ class Runner:
         self.code = CodeHasher(code_root)
 
     # ------------------------------------------------------------------ keys and status
-    def _components(self, stage: Stage, keys: dict[str, str]) -> dict:
+    def _upstream_digest(self, stage: Stage, upstream: str, states: dict[str, StageState]) -> str:
+        """What the key holds of an upstream stage: the digest of the outputs this stage reads when the upstream
+        is fresh; else "pending" with the upstream's new key (the stage is then stale until the upstream ran)."""
+        st = states.get(upstream)
+        if st is None or st.state != "fresh" or st.manifest is None:
+            return f"pending {st.key if st is not None else ''}"
+        outputs = st.manifest.get("outputs", {})
+        names = stage.reads.get(upstream)
+        chosen = sorted(outputs) if names is None else sorted(names)
+        return sha256_json({n: outputs[n]["sha256"] if n in outputs else None for n in chosen})
+
+    def _components(self, stage: Stage, states: dict[str, StageState]) -> dict:
         conf = self.project.stage_conf(stage.name, stage.config)
         files = stage.inputs(self.project, conf)
         inputs = {}
@@ -228,17 +243,12 @@ class Runner:
             inputs[name] = self.hasher(Path(p))
         return {"stage": stage.name, "version": stage.version, "config": config_key_dict(conf),
                 "inputs": inputs, "code": self.code.closure(stage.code_roots()),
-                "upstream": {u: keys[u] for u in stage.upstream}}
+                "upstream": {u: self._upstream_digest(stage, u, states) for u in stage.upstream}}
 
-    def keys(self) -> dict[str, tuple[str, dict]]:
-        """(key, components) of every stage, in order."""
-        keys: dict[str, str] = {}
-        out = {}
-        for s in self.stages:
-            comp = self._components(s, keys)
-            keys[s.name] = sha256_json(comp)
-            out[s.name] = (keys[s.name], comp)
-        return out
+    def key(self, stage: Stage, states: dict[str, StageState]) -> tuple[str, dict]:
+        """(key, components) of a stage, given the states of the stages before it."""
+        comp = self._components(stage, states)
+        return sha256_json(comp), comp
 
     def _read_manifest(self, stage: str) -> dict | None:
         return read_manifest(self.project.stage_dir(stage))
@@ -296,9 +306,10 @@ class Runner:
         """State of every stage, in order; `verify` (True, or a set of stage names) compares those stages'
         outputs with their recorded sha256."""
         states: dict[str, StageState] = {}
-        for name, (key, comp) in self.keys().items():
-            check = verify if isinstance(verify, bool) else name in verify
-            states[name] = self.state(self.by_name[name], key, comp, states, check)
+        for s in self.stages:
+            key, comp = self.key(s, states)
+            check = verify if isinstance(verify, bool) else s.name in verify
+            states[s.name] = self.state(s, key, comp, states, check)
         return list(states.values())
 
     def _with_upstream(self, stage: str) -> set[str]:
@@ -392,7 +403,6 @@ class Runner:
             last = names.index(until) + (1 if include_last else 0)
             selected = [n for n in selected if names.index(n) < last]
         forced = set(selected) if (force or from_stage) else set()
-        keyed = self.keys()
         states: dict[str, StageState] = {}
         records = []
         # validate every stage, also those not selected, before anything is written: a project that will fail
@@ -404,7 +414,7 @@ class Runner:
         self._cleanup_leftovers()
         try:
             for s in self.stages:
-                key, comp = keyed[s.name]
+                key, comp = self.key(s, states)  # after the upstream stages ran: their new outputs' digests
                 st = self.state(s, key, comp, states)
                 if s.name not in selected:
                     states[s.name] = st

@@ -201,3 +201,35 @@ def test_a_project_moved_with_its_work_folder_stays_fresh_and_reads_its_own_scan
     assert scans and all(s.startswith(str(dest)) and Path(s).is_file() for s in scans)
     # a stage rerun in the moved project reads the moved scans
     assert runner.run(only="inner_orientation", force=True)[0]["ran"]
+
+
+def test_a_new_gcp_measurement_reruns_the_import_and_the_adjustment_not_the_matching(sample_project, tmp_path):
+    """Cache keys per input (issue 18): the matching and the inner orientation read the scans, the camera and
+    the POS of the import, not its image measurements, so a GCP measurement added to a finished project reruns
+    the import and the adjustment onwards only."""
+    import json
+    import shutil
+
+    from pipeline.project import load_project
+    from pipeline.runner import Runner
+    from pipeline.stages import registered, stage_configs
+
+    json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
+    root = sample_project.parent.parent
+    dest = tmp_path / "added"
+    shutil.copytree(root, dest, symlinks=True)
+    project = dest / sample_project.relative_to(root)
+    table = project.parent / "gcp_image_px.csv"
+    lines = table.read_text().splitlines(keepends=True)
+    first = next(i for i, ln in enumerate(lines) if not ln.startswith("#")) + 1
+    measurement = lines.pop(first)  # the project as if this measurement had never been made
+    table.write_text("".join(lines))
+    runner = Runner(load_project(project, stage_configs()), registered(), quiet=True)
+    ran = {r["stage"]: r["ran"] for r in runner.run(until="adjustment")}
+    assert ran == {"import": True, "inner_orientation": False, "matching": False, "adjustment": True}, ran
+    lines.insert(first, measurement)  # now the user adds it
+    table.write_text("".join(lines))
+    ran = {r["stage"]: r["ran"] for r in runner.run(until="adjustment")}
+    assert ran == {"import": True, "inner_orientation": False, "matching": False, "adjustment": True}, ran
+    states = {s.name: s.state for s in runner.status()}
+    assert states["matching"] == states["adjustment"] == "fresh" and states["dg"] == "stale", states

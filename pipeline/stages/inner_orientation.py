@@ -250,4 +250,4 @@ def _validate(project: Project, conf: InnerOrientationConf) -> None:
 
 STAGE = Stage(name="inner_orientation", config=InnerOrientationConf, upstream=("import",), run=run,
               inputs=_inputs, version="1", description="fiducial detection and pixel -> film transformation",
-              validate=_validate)
+              validate=_validate, reads={"import": ("camera.json", "images.csv", "fiducials_manual.csv")})

@@ -176,16 +176,22 @@ class _ScanOpener:
         return WindowReader(Path(self.path))
 
 
-def _pos_guide(norm, conf: MatchingConf, ids: list[str]) -> PosGuide | None:
+def _pos_guide(norm, conf: MatchingConf, ids: list[str], where=None) -> PosGuide | None:
     """The POS prediction of the pairs and matches (None without POS)."""
     pos = {r["image"]: r for r in (norm.pos or [])}
     if not pos:
         return None
     zs = [float(g["z_m"]) for g in (norm.gcps or []) if np.isfinite(float(g["z_m"]))]  # xy points: no height
     C = np.array([[float(pos[i][k]) for k in ("x_m", "y_m", "z_m")] for i in ids])
+    ground = float(np.mean(zs)) if zs else 0.0
+    if not np.median(C[:, 2]) - ground > 0:
+        raise InputError(f"the cameras (median height {np.median(C[:, 2]):.1f} m) are not above the ground "
+                         f"({ground:.1f} m, {'the mean GCP height' if zs else 'height 0: no GCP heights'}) in the "
+                         f"computation frame; check the height columns and [import] pos_heights / gcp_heights",
+                         where)
     A = np.array([[float(pos[i][k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for i in ids])
     R = rotation_from_angles(A[:, 0], A[:, 1], A[:, 2], norm.frame.get("angles", "phi_omega_kappa"))
-    return PosGuide(centers_m=C, R=R, z_mean_m=float(np.mean(zs)) if zs else 0.0,
+    return PosGuide(centers_m=C, R=R, z_mean_m=ground,
                     sigma_xyz_m=float(np.median([float(pos[i]["sigma_x_m"]) for i in ids])),
                     sigma_angle_rad=float(np.median([float(pos[i]["sigma_phi_rad"]) for i in ids])),
                     terrain_relief_m=conf.terrain_relief_m, position_tolerance_m=conf.position_tolerance_m,
@@ -207,7 +213,8 @@ def run(ctx: StageContext) -> dict:
     mask = FilmMask.from_camera(cam, margin_mm=conf.mask_margin_mm, fiducial_radius_mm=conf.fiducial_radius_mm,
                                 exclude_rects_mm=((ds[0], ds[2], ds[1], ds[3]),) if ds else ())
     try:
-        m = match_block(views, cam, mask, conf.block_options(), ctx.map, _pos_guide(norm, conf, ids))
+        guide = _pos_guide(norm, conf, ids, ctx.project.inputs.pos)
+        m = match_block(views, cam, mask, conf.block_options(), ctx.map, guide)
     except ResolutionError as e:
         raise InputError(f"{e}; set [matching] lsm_resolution = \"nominal\"", ctx.project.path) from None
     t = m.tie
@@ -245,4 +252,6 @@ def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:
 
 
 STAGE = Stage(name="matching", config=MatchingConf, upstream=("import", "inner_orientation"), run=run,
-              inputs=_inputs, version="5", description="automatic tie-point transfer")
+              inputs=_inputs, version="5", description="automatic tie-point transfer",
+              # the scans, the camera, the POS and the GCP heights (the approximate ground): not the measurements
+              reads={"import": ("camera.json", "images.csv", "frame.json", "pos.csv", "gcps.csv")})
