@@ -196,8 +196,13 @@ class Factor:
         self.scale = 1.0 / np.sqrt(d)
         As = sp.csc_matrix(A.multiply(self.scale[:, None]).multiply(self.scale[None, :]))
         self.n = A.shape[0]
-        self.lu = splu(As, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options=dict(SymmetricMode=True))
+        try:
+            self.lu = splu(As, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options=dict(SymmetricMode=True))
+        except RuntimeError as e:  # superLU: "Factor is exactly singular"
+            raise RankDefectError(f"the {what} is singular ({e}): some unknowns are not determined by the "
+                                  f"observations (a datum defect, or images or points without enough rays); "
+                                  f"add control or POS, or remove the weakly connected images") from None
         # with unit diagonal, every pivot of a well-posed SPD matrix is in (0, 1]; a tiny one is a rank defect
         piv = np.abs(self.lu.U.diagonal())
         self.min_pivot = float(piv.min()) if piv.size else 1.0

@@ -183,3 +183,15 @@ def test_blas_threads_are_limited_inside_and_restored_after():
     assert [int(get()) for _, _, get in libs] == before
     with blas_threads(None):
         assert [int(get()) for _, _, get in libs] == before
+
+
+def test_an_exactly_singular_matrix_is_a_rank_defect_not_a_runtime_error():
+    """superLU's "Factor is exactly singular" (seen from the rank-defect diagnosis on real blocks) becomes the
+    adjustment's own RankDefectError, which the stage reports in one line."""
+    import scipy.sparse as sp
+
+    from adjustment.errors import RankDefectError
+    from adjustment.solver import Factor
+
+    with pytest.raises(RankDefectError, match="is singular"):
+        Factor(sp.csc_matrix(np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 2.0]])))
