@@ -101,9 +101,11 @@ class StageContext:
         write_text_atomic(p, text)
         return p
 
-    def write_csv(self, name: str, header: list[str], rows: Iterable[Iterable]) -> Path:
-        """Write a CSV output (floats with full precision)."""
+    def write_csv(self, name: str, header: list[str], rows: Iterable[Iterable], comment: str = "") -> Path:
+        """Write a CSV output (floats with full precision), after `comment` lines starting with '# '."""
         buf = io.StringIO()
+        for line in comment.splitlines():
+            buf.write(f"# {line}\n")
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(header)
         for row in rows:

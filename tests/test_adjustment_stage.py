@@ -17,7 +17,7 @@ from pipeline.stages import registered, stage_configs
 
 def _rows(path):
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        return list(csv.DictReader(ln for ln in f if not ln.startswith("#")))
 
 
 def test_adjustment_stage_against_truth(sim_project, small_sim):

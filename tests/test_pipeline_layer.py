@@ -351,7 +351,7 @@ def test_every_table_of_the_adjustment_reads_back(sim_project):
 
     def rows(name):
         with open(a / name, newline="") as f:
-            return list(csv.DictReader(f))
+            return list(csv.DictReader(ln for ln in f if not ln.startswith("#")))
 
     res = adjusted.read_residuals(a)
     assert len(res) == len(rows("residuals.csv")) == len(adjusted.read_block(a).block.observations)

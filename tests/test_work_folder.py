@@ -24,12 +24,13 @@ def _states(project: Path, verify: bool = False) -> dict:
 
 
 def _edit_one_digit(path: Path, keep_mtime: bool) -> None:
-    """Change one digit of a CSV's second line (same size), optionally restoring the mtime."""
+    """Change one digit of a CSV's first data row (same size), optionally restoring the mtime."""
     st = path.stat()
     lines = path.read_text().splitlines(keepends=True)
-    row = lines[1]
+    n = next(i for i, ln in enumerate(lines) if not ln.startswith("#")) + 1  # (after comments and the header)
+    row = lines[n]
     k = next(i for i in range(len(row) - 1, 0, -1) if row[i].isdigit())
-    lines[1] = row[:k] + str((int(row[k]) + 1) % 10) + row[k + 1:]
+    lines[n] = row[:k] + str((int(row[k]) + 1) % 10) + row[k + 1:]
     path.write_text("".join(lines))
     assert path.stat().st_size == st.st_size
     if keep_mtime:

@@ -58,7 +58,7 @@ def read_output_table(path: Path, text: tuple[str, ...] = ()) -> OutputTable:
     """A CSV output of a stage as a OutputTable; the columns named in `text` stay strings, the others are numbers."""
     path = Path(path)
     with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+        rows = [r for r in csv.reader(f) if not (r and r[0].startswith("#"))]
     header, body = (rows[0], rows[1:]) if rows else ([], [])
     cols: dict[str, object] = {}
     for k, name in enumerate(header):

@@ -259,12 +259,18 @@ def write_adjustment(ctx, r: AdjustmentResult, norm, block: Block) -> None:
     heights = norm.frame.get("gcp_heights", "orthometric")
     crs_c = projected_from_local(norm.frame, r.centers_m, geoid, heights)
     deg = np.degrees
+    conv = str(getattr(r.convention, "value", r.convention))
+    order = "R = R_phi(Y) R_omega(X) R_kappa(Z)" if conv == "phi_omega_kappa" else "R = R_omega(X) R_phi(Y) R_kappa(Z)"
+    comment = (f"adjusted exterior orientations; angles in the {conv} convention ({order}, camera to object, "
+               f"docs/frames.md)\n"
+               f"x_m, y_m, z_m: the local {norm.frame.get('kind', '')} computation frame (import/frame.json); "
+               f"crs_x, crs_y, crs_z: the project CRS {norm.frame.get('crs', '')}")
     ctx.write_csv(ORIENTATIONS,
                   ["image", "x_m", "y_m", "z_m", "phi_deg", "omega_deg", "kappa_deg", "sigma_x_m", "sigma_y_m",
                    "sigma_z_m", "sigma_phi_deg", "sigma_omega_deg", "sigma_kappa_deg", "crs_x", "crs_y", "crs_z"],
                   [[im, *map(float, r.centers_m[i]), *map(float, deg(r.angles_rad[i])),
                     *map(float, r.sigma_centers_m[i]), *map(float, deg(r.sigma_angles_rad[i])),
-                    *map(float, crs_c[i])] for i, im in enumerate(r.image_ids)])
+                    *map(float, crs_c[i])] for i, im in enumerate(r.image_ids)], comment=comment)
     crs_p = projected_from_local(norm.frame, np.nan_to_num(r.points_m), geoid, heights)
     ctx.write_csv(POINTS, ["point", "status", "x_m", "y_m", "z_m", "sigma_x_m", "sigma_y_m", "sigma_z_m",
                            "crs_x", "crs_y", "crs_z"],

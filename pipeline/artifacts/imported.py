@@ -142,9 +142,19 @@ def write_normalized(ctx, data: dict, conf) -> dict:
 
 
 def read_csv(path: Path) -> list[dict]:
-    """A CSV file as a list of dicts (strings)."""
+    """A CSV file as a list of dicts (strings); comment lines before the header ('# ...') are skipped."""
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        return list(csv.DictReader(_after_comments(f)))
+
+
+def _after_comments(lines):
+    """The lines of a file from the first one that is not a '#' comment."""
+    started = False
+    for line in lines:
+        if not started and line.startswith("#"):
+            continue
+        started = True
+        yield line
 
 
 @dataclass
