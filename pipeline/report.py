@@ -164,7 +164,8 @@ td:first-child{text-align:left}figure{display:inline-block;margin:0.5em}img{max-
 h2{border-bottom:2px solid #468;padding-bottom:2px}.warn{color:#a40}"""
 
 
-def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict]) -> tuple[str, dict]:
+def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict],
+                 experiment: dict | None = None) -> tuple[str, dict]:
     """HTML text and the gathered summary of every stage present."""
     summaries = {s: read_summary(d) or None for s, d in stage_dirs.items()}
     parts = [f"<h1>Aerial triangulation report: {html.escape(project.name)}</h1>",
@@ -355,6 +356,9 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
                          f"{100 * d['filled_share']:.1f} % filled; {html.escape(d['count_meaning'])} (dsm_count.tif): "
                          f"mean {_fmt(d['count_mean'], 2)}, max {d['count_max']}.</p>")
 
+    if experiment and experiment.get("table"):
+        parts.append(_control_plans(experiment))
+
     # timings
     parts.append("<h2>Stages</h2>")
     parts.append(_table(["stage", "seconds", "key"],
@@ -367,6 +371,25 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
     doc = f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{html.escape(project.name)} report</title>" \
           f"<style>{CSS}</style></head><body>{body}{check}</body></html>"
     return doc, {"stages": summaries, "timings_s": {s: m.get("seconds") for s, m in manifests.items()}}
+
+
+def _control_plans(experiment: dict) -> str:
+    """The control-plan experiment (seed Table 2 on this block): one row per control plan and POS variant."""
+    rows = []
+    for r in experiment["table"]:
+        if r.get("error"):
+            rows.append([r["gcps"], r["pos"], r["plan"], "failed: " + html.escape(str(r["error"])[:120])] + [""] * 8)
+            continue
+        rows.append([r["gcps"], r["pos"], r["plan"], _fmt(r.get("sigma0_um"), 2), r.get("n_check"),
+                     *(_fmt(r.get(k), 3) for k in ("check_rmse_x_m", "check_rmse_y_m", "check_rmse_z_m",
+                                                  "check_max_xy_m", "check_max_z_m", "theoretical_xy_m",
+                                                  "theoretical_z_m"))])
+    rec = "".join(f"<p>{html.escape(r['text'])}</p>" for r in experiment.get("recommendation", []))
+    return ("<h2>Control-plan experiment</h2><p>The adjustment stage's options (data snooping and variance "
+            "components included) with 4, 2, 1 and 0 GCPs, the other surveyed points as check points "
+            "(<code>experiment control-plans</code>; metres, sigma0 in film um).</p>"
+            + _table(["GCPs", "POS", "plan", "sigma0 um", "check points", "RMSE X", "RMSE Y", "RMSE Z", "max XY",
+                      "max Z", "theoretical XY", "theoretical Z"], rows) + rec)
 
 
 def _f(v: str, d: int = 3):

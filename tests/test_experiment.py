@@ -61,3 +61,16 @@ def test_control_plans_reproduce_the_seed_pattern(tmp_path):
     assert "with the undetermined datum removed" in text
     assert (folder / "table.txt").is_file() and (folder / "tolerances.toml").is_file()
     assert len(out["recommendation"]) == 2
+    # the experiment runs the stage's adjustment: with the stage set to one of its plans the stage's sigma0 is
+    # the experiment's (QC included), and the report of that run holds the experiment's table
+    project.write_text(project.read_text().replace("[adjustment]\n", "[adjustment]\ncontrol_plan = \"corners4\"\n"))
+    p = subprocess.run([sys.executable, "-m", "pipeline", "--json", "run", str(project)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    work = Path(json.loads(p.stdout)["work_dir"])
+    stage = json.loads((work / "adjustment" / "summary.json").read_text())
+    assert stage["sigma0_um"] == pytest.approx(table[(4, "uncalibrated")]["sigma0_um"], rel=1e-6)
+    assert stage["check_rmse_z_m"] == pytest.approx(table[(4, "uncalibrated")]["check_rmse_z_m"], rel=1e-6)
+    report = (work / "report" / "report.html").read_text()
+    assert "<h2>Control-plan experiment</h2>" in report
+    assert report.count("<td>corners4</td>") == 2 and report.count("<td>none</td>") == 2
