@@ -33,9 +33,12 @@ def _shift(path: Path, row: int, column: str, by: float) -> str:
 
 
 def _swap(path: Path, a: int, b: int) -> tuple[str, str]:
-    """Exchange the POS values of data rows a and b (the image names stay): two rows given the wrong names."""
+    """Exchange data rows a and b but for their image names: two exposures given each other's names (the time
+    and strip go with the row, so the time order along the strips stays right)."""
     h, rows = _rows(path)
-    for c in ("x_m", "y_m", "z_m", "phi_deg", "omega_deg", "kappa_deg"):
+    for c in h:
+        if c == "image":
+            continue
         k = h.index(c)
         rows[a][k], rows[b][k] = rows[b][k], rows[a][k]
     _write(path, h, rows)
