@@ -32,7 +32,8 @@ class PairOptions:
     """Options of pair selection; overlaps are fractions of the smaller footprint's area."""
 
     min_overlap: float = 0.1  # keep pairs whose footprints overlap more than this fraction
-    footprint_margin_mm: float = 5.0  # the outline is the film format shrunk by this margin (mm)
+    # the outline is the film format shrunk by this margin (mm); None: 5 mm, at most 5 % of the shorter side
+    footprint_margin_mm: float | None = None
     points_per_edge: int = 4  # outline points per format edge on a DEM (on a plane the corners suffice)
     cell_m: float | None = None  # grid cell of the spatial index; default the median footprint extent
     dem_iterations: int = 12  # fixed-point iterations of the ray-DEM intersection
@@ -67,13 +68,25 @@ class PairSelection:
         return np.bincount(self.pairs.ravel(), minlength=n_images)
 
 
-def film_outline_mm(camera: Camera, margin_mm: float = 5.0, points_per_edge: int = 4) -> np.ndarray:
+DEFAULT_FOOTPRINT_MARGIN_MM = 5.0
+
+
+def footprint_margin(camera: Camera, margin_mm: float | None) -> float:
+    """The footprint margin (mm): the given one, or 5 mm at most 5 % of the format's shorter side (a film
+    frame's 5 mm; 0.23 mm on a 6.17 x 4.63 mm drone sensor)."""
+    if margin_mm is not None:
+        return float(margin_mm)
+    return min(DEFAULT_FOOTPRINT_MARGIN_MM, 0.05 * float(min(camera.format_mm)))
+
+
+def film_outline_mm(camera: Camera, margin_mm: float | None = None, points_per_edge: int = 4) -> np.ndarray:
     """Counter-clockwise outline (k, 2) of the film format shrunk by margin_mm, film frame (mm)."""
+    margin_mm = footprint_margin(camera, margin_mm)
     hx = 0.5 * camera.format_mm[0] - margin_mm
     hy = 0.5 * camera.format_mm[1] - margin_mm
     if hx <= 0 or hy <= 0:
         raise PairSelectionError(f"footprint margin {margin_mm} mm leaves nothing of the {camera.format_mm} mm "
-                                 "format; use a smaller footprint_margin_mm")
+                                 "format; use a smaller footprint margin ([matching] footprint_margin_mm)")
     t = np.linspace(-1.0, 1.0, points_per_edge + 1)[:-1]
     bottom = np.column_stack([t * hx, np.full_like(t, -hy)])
     right = np.column_stack([np.full_like(t, hx), t * hy])
@@ -84,7 +97,7 @@ def film_outline_mm(camera: Camera, margin_mm: float = 5.0, points_per_edge: int
 
 def ground_footprints(centers_m: np.ndarray, R: np.ndarray, camera: Camera, z_m: float = 0.0,
                       dem: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-                      margin_mm: float = 5.0, points_per_edge: int = 4, dem_iterations: int = 12,
+                      margin_mm: float | None = None, points_per_edge: int = 4, dem_iterations: int = 12,
                       image_ids: list[str] | None = None) -> np.ndarray:
     """Ground polygons (n, k, 2) in local X, Y (m): the format outline's rays cut with Z = z_m or the DEM."""
     centers_m = np.asarray(centers_m, float).reshape(-1, 3)

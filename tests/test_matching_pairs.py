@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from adjustment.rotation import rotation_from_angles
-from matching.pairs import (PairOptions, PairSelectionError, clip_convex, convex_hull, ground_footprints,
-                            polygon_area, select_pairs)
+from matching.pairs import (PairOptions, PairSelectionError, clip_convex, convex_hull, footprint_margin,
+                            ground_footprints, polygon_area, select_pairs)
 from sample_data.block import TEST1, simulate_block
 
 
@@ -83,7 +83,7 @@ def test_footprint_on_dem_and_plane_agree_for_flat_dem(sim_test1):
     dem = ground_footprints(centers[:5], R[:5], cam, dem=lambda x, y: np.full(np.shape(x), 50.0))
     np.testing.assert_allclose(dem, flat, atol=1e-9)
     # a nadir image's footprint is the format at photo scale, less the margin
-    side = (cam.format_mm[0] - 2 * PairOptions().footprint_margin_mm) * 1e-3 * TEST1.photo_scale
+    side = (cam.format_mm[0] - 2 * footprint_margin(cam, PairOptions().footprint_margin_mm)) * 1e-3 * TEST1.photo_scale
     area = abs(polygon_area(convex_hull(flat[0])))
     assert area == pytest.approx(side**2, rel=0.06)
 
@@ -113,3 +113,20 @@ def test_bad_attitude_names_the_image(sim_test1):
     ids = sim_test1.block.image_ids
     with pytest.raises(PairSelectionError, match=ids[3]):
         select_pairs(len(centers), centers_m=centers, R=R, camera=sim_test1.block.camera, z_m=50.0, image_ids=ids)
+
+
+def test_the_default_footprint_margin_scales_with_small_formats():
+    """5 mm on a film frame, 5 % of the shorter side on a small sensor (5 mm left nothing of a drone's 6.17 x
+    4.63 mm format); a given margin is used as it is, and one that leaves nothing names the option."""
+    from dataclasses import replace
+
+    from adjustment.camera import Camera
+    from matching.pairs import film_outline_mm
+
+    film = Camera(name="film", focal_mm=153.0, format_mm=(230.0, 230.0))
+    drone = replace(film, focal_mm=4.5, format_mm=(6.17, 4.63))
+    assert footprint_margin(film, None) == 5.0 and footprint_margin(drone, None) == pytest.approx(0.2315)
+    assert np.abs(film_outline_mm(drone)).max(axis=0) == pytest.approx([3.085 - 0.2315, 2.315 - 0.2315])
+    assert footprint_margin(drone, 1.0) == 1.0
+    with pytest.raises(PairSelectionError, match=r"\[matching\] footprint_margin_mm"):
+        film_outline_mm(drone, 3.0)

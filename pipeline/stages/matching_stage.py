@@ -65,7 +65,8 @@ class MatchingConf:
     fiducial_radius_mm: float = option(4.0, "disc around each fiducial excluded from features (mm)")
     # pairs (matching.pairs.PairOptions)
     min_overlap: float = option(0.1, "pairs whose predicted footprints overlap more than this fraction")
-    footprint_margin_mm: float = option(5.0, "the footprint outline is the film format shrunk by this margin (mm)")
+    footprint_margin_mm: float | None = option(None, "the footprint outline is the format shrunk by this margin "
+                                                     "(mm); empty: 5 mm, at most 5 % of the format's shorter side")
     spatial_neighbours: int = option(10, "without POS attitudes: pairs with this many nearest centres per image")
     exhaustive_max_images: int = option(200, "without POS positions: every pair is matched up to this many "
                                              "images (quadratic cost); more is an error")
