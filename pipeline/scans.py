@@ -8,6 +8,9 @@ from pathlib import Path
 import numpy as np
 
 
+END_MARKERS = {".jpg": b"\xff\xd9", ".jpeg": b"\xff\xd9", ".png": b"IEND"}
+
+
 def probe_scan(path: Path) -> dict:
     """Size, type and readability of a scan from its header; status 'ok' or the reason it cannot be used."""
     import rasterio
@@ -25,6 +28,17 @@ def probe_scan(path: Path) -> dict:
                 info.update(width=ds.width, height=ds.height, bands=ds.count, dtype=ds.dtypes[0])
     except (RasterioIOError, OSError, ValueError) as e:
         info["status"] = f"unreadable: not an image GDAL can open ({str(e).splitlines()[0][:160]})"
+        return info
+    end_marker = END_MARKERS.get(Path(path).suffix.lower())
+    if end_marker is not None:
+        # JPEG and PNG decode sequentially (a corner read decodes the whole image): their end marker says
+        # whether the file is complete, at the cost of reading its last kilobyte
+        with open(path, "rb") as f:
+            f.seek(max(0, size - 1024))
+            tail = f.read()
+        if end_marker not in tail:
+            info["status"] = (f"unreadable: truncated (no end-of-image marker; {size:,} bytes); copy or export the "
+                              f"scan again")
         return info
     try:
         with warnings.catch_warnings():

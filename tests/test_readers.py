@@ -98,3 +98,20 @@ def test_gcp_fixed_and_roles(tmp_path):
     g = read_gcps(p)
     np.testing.assert_array_equal(g.sigma_xyz_m, 0.0)
     assert g.is_check.tolist() == [False, True]
+
+
+def test_probe_scan_finds_truncated_jpeg_and_png_from_their_end_marker(tmp_path):
+    """JPEG and PNG decode sequentially, so the import checks their end marker instead of decoding them."""
+    import cv2
+
+    from pipeline.scans import probe_scan
+
+    img = (np.random.default_rng(1).random((300, 400)) * 255).astype(np.uint8)
+    for suffix in (".jpg", ".png"):
+        good = tmp_path / f"good{suffix}"
+        cv2.imwrite(str(good), img)
+        info = probe_scan(good)
+        assert info["status"] == "ok" and (info["width"], info["height"]) == (400, 300)
+        cut = tmp_path / f"cut{suffix}"
+        cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+        assert probe_scan(cut)["status"].startswith("unreadable: truncated (no end-of-image marker")

@@ -91,13 +91,13 @@ def _inputs(project: Project, conf: ImportConf) -> dict[str, Path]:
 def read_project_inputs(project: Project, conf: ImportConf) -> dict:
     """Read and cross-check every input in memory; raises InputError naming the file and line."""
     cam = read_camera(project.inputs.camera)
-    scans = {}
+    scan_paths: dict[str, Path] = {}
     for p in project.inputs.scans:
         image = p.stem
-        if image in scans:
-            raise InputError(f"two scans have the image id {image!r} ({scans[image]['path'].name}, {p.name}); "
+        if image in scan_paths:
+            raise InputError(f"two scans have the image id {image!r} ({scan_paths[image].name}, {p.name}); "
                              f"image ids are the file names without suffix and must be unique", p)
-        scans[image] = probe_scan(p)
+        scan_paths[image] = p
     if project.inputs.pos is None:
         pos = None
     elif conf.pos_format == "eo_export":
@@ -112,8 +112,8 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
         if project.inputs.fiducials else None
 
     # the image list: the scans when there are any, else every image that has POS or measurements
-    if scans:
-        images = list(scans)
+    if scan_paths:
+        images = list(scan_paths)
     else:
         images = list(dict.fromkeys((pos.image_ids if pos else []) + (film.image_ids if film else [])))
     known = set(images)
@@ -134,6 +134,15 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
             if im not in known:
                 raise InputError(f"unknown image {im!r}; images are {', '.join(images[:4])}"
                                  f"{', ...' if len(images) > 4 else ''}", table.path, table.lines[i])
+    if pos is not None:
+        _check_attitudes(pos)
+        _check_pos_heights(pos)
+        _check_times(pos)
+    if film is not None:
+        _check_film_points(film, cam.camera.format_mm)
+    # the scans last, when every table is known to be right (headers only; the far corner of a TIFF, the end
+    # marker of a JPEG or PNG)
+    scans = {image: probe_scan(p) for image, p in scan_paths.items()}
     if img_px is not None:
         for i, (im, xy) in enumerate(zip(img_px.image_ids, img_px.xy)):
             if im in scans and scans[im]["status"] != "ok":
@@ -143,12 +152,6 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
                 if not (-0.5 <= xy[0] <= w - 0.5 and -0.5 <= xy[1] <= h - 0.5):
                     raise InputError(f"({xy[0]:.1f}, {xy[1]:.1f}) px lies outside scan {im!r} ({w} x {h} px)",
                                      img_px.path, img_px.lines[i])
-    if pos is not None:
-        _check_attitudes(pos)
-        _check_pos_heights(pos)
-        _check_times(pos)
-    if film is not None:
-        _check_film_points(film, cam.camera.format_mm)
     geodetic = read_geodetic(project.inputs.geodetic) if project.inputs.geodetic else None
     if geodetic is not None:
         # its points must be measured (manually) or surveyed: automatic tie points get their ids later
