@@ -330,7 +330,8 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
         parts.append("<h2>Direct georeferencing versus adjustment</h2>")
         parts.append("<p>Stereo models of consecutive images of each strip, built from the POS alone (with and "
                      "without the known calibration) and from the adjusted orientations: y-parallax at the tie "
-                     "points and the space intersection of the check points.</p>")
+                     "points and the space intersection of the check points in every model that sees them (a "
+                     "check point in three models counts three times).</p>")
         rows = []
         for name, r in dg.items():
             c = r.get("check_points", {})
@@ -339,7 +340,7 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
             rows.append([name, r.get("n_models"), r.get("n_y_parallax"), r.get("y_parallax_rms_um"),
                          r.get("y_parallax_max_abs_um"), c.get("n"), *rmse, c.get("rmse_xy_m"), *mx])
         parts.append(_table(["orientations", "models", "y-parallax points", "y-parallax RMS um", "y-parallax max um",
-                             "check points",
+                             "check-point intersections",
                              "RMSE X", "RMSE Y", "RMSE Z", "RMSE XY", "max X", "max Y", "max Z"], rows))
     ortho = summaries.get("orthophoto")
     if ortho and ortho.get("grid"):
