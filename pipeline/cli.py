@@ -9,6 +9,7 @@ import sys
 import traceback
 from pathlib import Path
 
+from .atomic import write_json_atomic
 from .artifacts import read_summary
 from .artifacts.products import report_path
 from .errors import InputError, PipelineError, os_failure
@@ -119,8 +120,23 @@ def cmd_export(args) -> int:
     pts = adjusted.read_points(folder)
     pat = {q: k for k, q in enumerate(pts.ids)}
     points = np.array([pts.xyz_m[pat[q]] if q in pat else np.full(3, np.nan) for q in block.point_ids]).reshape(-1, 3)
+    frame = eo.frame
+    where = args.frame or ("crs" if frame.get("kind") == "projected" else "local")
+    if where == "crs":
+        if frame.get("kind") != "projected":
+            raise InputError(f"the block was adjusted in a {frame.get('kind')} frame (import/frame.json): in the "
+                             f"CRS its rotations and the earth curvature would need a rigorous transformation; "
+                             f"export with --frame local (frame.json, written beside, defines the frame)")
+        from dataclasses import replace
+
+        shift = np.asarray(frame["origin_m"], float)  # the naive frame: the CRS shifted to its origin
+        centers, points = centers + shift, points + shift
+        block = replace(block, ground=replace(block.ground, xyz_m=np.asarray(block.ground.xyz_m, float) + shift))
     out = Path(args.out) if args.out else p.work_dir / "exports" / args.format
     out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "frame.json", {**frame, "export_frame": where,
+                                           "note": "coordinates of this export: the project CRS" if where == "crs"
+                                           else "coordinates of this export: the local frame described here"})
     if args.format == "patb":
         written = exchange.export_patb(out, block, centers, angles, conv)
     elif args.format == "bingo":
@@ -130,7 +146,9 @@ def cmd_export(args) -> int:
     if args.json:
         print(json.dumps({k: str(v) for k, v in written.items()}))
     elif not args.quiet:
-        print(f"{args.format} export of the adjusted block (local frame, film mm) in {out}")
+        print(f"{args.format} export of the adjusted block "
+              f"({'project CRS ' + str(frame.get('crs')) if where == 'crs' else 'local frame, see frame.json'}; "
+              f"image coordinates in film mm) in {out}")
     return 0
 
 
@@ -205,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("project")
     xp.add_argument("--format", choices=("patb", "bingo", "colmap"), required=True)
     xp.add_argument("--out", help="folder to write (default work/<project>/exports/<format>)")
+    xp.add_argument("--frame", choices=("crs", "local"),
+                    help="object coordinates in the project CRS (default for a projected computation frame) or in "
+                         "the local computation frame (default for a topocentric one); frame.json says which")
     xp.set_defaults(func=cmd_export)
     cm = sub.add_parser("camera", help="a camera.toml from a calibration report (USGS report text, or a "
                                        "camera_model_intrinsics.csv)")
