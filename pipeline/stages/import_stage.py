@@ -243,8 +243,8 @@ def _check_time_order(pos, xyz: np.ndarray) -> None:
             i, j = int(idx[k]), int(idx[k - 1])
             raise InputError(f"image {pos.image_ids[i]!r} (time_s {t[i]:g}) lies {-steps[k - 1]:.0f} m behind image "
                              f"{pos.image_ids[j]!r} (time_s {t[j]:g}) along strip {s}, although it was exposed later; "
-                             f"check the two rows' time_s and strip, and that their positions are not each other's", pos.path,
-                             pos.lines[i])
+                             f"check the two rows' time_s and strip, and that their positions are not each "
+                             f"other's", pos.path, pos.lines[i])
 
 
 def _check_above_ground(pos, gcps, local: dict, conf) -> None:
