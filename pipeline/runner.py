@@ -235,14 +235,19 @@ class Runner:
         chosen = sorted(outputs) if names is None else sorted(names)
         return sha256_json({n: outputs[n]["sha256"] if n in outputs else None for n in chosen})
 
-    def _components(self, stage: Stage, states: dict[str, StageState]) -> dict:
+    def _input_hashes(self, stage: Stage) -> dict[str, str]:
+        """The content hashes of the input files a stage reads (from the hash cache when unchanged)."""
         conf = self.project.stage_conf(stage.name, stage.config)
-        files = stage.inputs(self.project, conf)
         inputs = {}
-        for name, p in sorted(files.items()):
+        for name, p in sorted(stage.inputs(self.project, conf).items()):
             if not Path(p).is_file():
                 raise missing_file(p)
             inputs[name] = self.hasher(Path(p))
+        return inputs
+
+    def _components(self, stage: Stage, states: dict[str, StageState]) -> dict:
+        conf = self.project.stage_conf(stage.name, stage.config)
+        inputs = self._input_hashes(stage)
         return {"stage": stage.name, "version": stage.version, "config": config_key_dict(conf),
                 "inputs": inputs, "code": self.code.closure(stage.code_roots()),
                 "upstream": {u: self._upstream_digest(stage, u, states) for u in stage.upstream}}
@@ -412,6 +417,7 @@ class Runner:
         for s in self.stages:
             if s.validate is not None:
                 s.validate(self.project, self.project.stage_conf(s.name, s.config))
+            self._input_hashes(s)  # every input read once (then cached): an unreadable one fails here
         self._ensure_work_dir()
         self._cleanup_leftovers()
         try:

@@ -231,5 +231,6 @@ def test_a_new_gcp_measurement_reruns_the_import_and_the_adjustment_not_the_matc
     table.write_text("".join(lines))
     ran = {r["stage"]: r["ran"] for r in runner.run(until="adjustment")}
     assert ran == {"import": True, "inner_orientation": False, "matching": False, "adjustment": True}, ran
+    # and the adjustment's outputs are again those the dg, orthophoto and report were made from: all fresh
     states = {s.name: s.state for s in runner.status()}
-    assert states["matching"] == states["adjustment"] == "fresh" and states["dg"] == "stale", states
+    assert set(states.values()) == {"fresh"}, states
