@@ -34,7 +34,7 @@ def _headline(stage: str, summary: dict) -> str:
 
 def cmd_run(args) -> int:
     runner = _runner(args.project, args.quiet)
-    records = runner.run(from_stage=args.from_stage, only=args.only, force=args.force)
+    records = runner.run(from_stage=args.from_stage, only=args.only, force=args.force, until=args.until)
     p = runner.project
     if args.json:
         out = []
@@ -126,7 +126,7 @@ def cmd_export(args) -> int:
         if frame.get("kind") != "projected":
             raise InputError(f"the block was adjusted in a {frame.get('kind')} frame (import/frame.json): in the "
                              f"CRS its rotations and the earth curvature would need a rigorous transformation; "
-                             f"export with --frame local (frame.json, written beside, defines the frame)")
+                             f"export with --frame local (export_frame.json, written beside, defines the frame)")
         from dataclasses import replace
 
         shift = np.asarray(frame["origin_m"], float)  # the naive frame: the CRS shifted to its origin
@@ -134,7 +134,7 @@ def cmd_export(args) -> int:
         block = replace(block, ground=replace(block.ground, xyz_m=np.asarray(block.ground.xyz_m, float) + shift))
     out = Path(args.out) if args.out else p.work_dir / "exports" / args.format
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "frame.json", {**frame, "export_frame": where,
+    write_json_atomic(out / "export_frame.json", {**frame, "export_frame": where,
                                            "note": "coordinates of this export: the project CRS" if where == "crs"
                                            else "coordinates of this export: the local frame described here"})
     if args.format == "patb":
@@ -147,7 +147,7 @@ def cmd_export(args) -> int:
         print(json.dumps({k: str(v) for k, v in written.items()}))
     elif not args.quiet:
         print(f"{args.format} export of the adjusted block "
-              f"({'project CRS ' + str(frame.get('crs')) if where == 'crs' else 'local frame, see frame.json'}; "
+              f"({'project CRS ' + str(frame.get('crs')) if where == 'crs' else 'local frame, see export_frame.json'}; "
               f"image coordinates in film mm) in {out}")
     return 0
 
@@ -202,6 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = r.add_mutually_exclusive_group()
     g.add_argument("--from", dest="from_stage", choices=names, help="rerun this stage and every later one")
     g.add_argument("--only", choices=names, help="run only this stage (its upstream must be fresh)")
+    r.add_argument("--until", choices=names, help="stop after this stage (with --from: that range)")
     r.add_argument("--force", action="store_true", help="rerun the selected stages even when fresh")
     r.set_defaults(func=cmd_run)
     s = sub.add_parser("status", help="each stage: fresh / stale / missing, and why")
@@ -225,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--out", help="folder to write (default work/<project>/exports/<format>)")
     xp.add_argument("--frame", choices=("crs", "local"),
                     help="object coordinates in the project CRS (default for a projected computation frame) or in "
-                         "the local computation frame (default for a topocentric one); frame.json says which")
+                         "the local computation frame (default for a topocentric one); export_frame.json says which")
     xp.set_defaults(func=cmd_export)
     cm = sub.add_parser("camera", help="a camera.toml from a calibration report (USGS report text, or a "
                                        "camera_model_intrinsics.csv)")

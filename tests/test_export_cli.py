@@ -27,7 +27,7 @@ def test_export_colmap_and_patb(sim_project, small_sim):
 
 def test_patb_is_written_in_the_project_crs_or_in_the_stated_local_frame(sim_project, small_sim):
     """Issue 18: PAT-B in the project CRS by default (a projected computation frame is the CRS shifted to an
-    origin), in the local frame with --frame local; frame.json beside says which."""
+    origin), in the local frame with --frame local; export_frame.json beside says which."""
     import csv
     import json
 
@@ -38,7 +38,7 @@ def test_patb_is_written_in_the_project_crs_or_in_the_stated_local_frame(sim_pro
         args = ["-q", "export", str(sim_project), "--format", "patb"] + (["--frame", frame] if frame == "local" else [])
         assert main(args) == 0
         back = read_patb(out, small_sim.block.camera)
-        info = json.loads((out / "frame.json").read_text())
+        info = json.loads((out / "export_frame.json").read_text())
         assert info["export_frame"] == frame and info["kind"] == "projected"
         shift = np.zeros(3) if frame == "crs" else np.asarray(info["origin_m"])
         g = back.ground

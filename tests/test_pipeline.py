@@ -253,3 +253,15 @@ def test_empty_and_wrong_row_length(sim_project):
     lines[4] = lines[4] + ",extra"
     obs.write_text("\n".join(lines) + "\n")
     _assert_fails(sim_project, "observations_film.csv:5:", "6 values but the header has 5")
+
+
+def test_run_until_a_stage_runs_it_and_its_predecessors_only(sim_project, capsys):
+    from pipeline.cli import main
+
+    assert main(["--json", "run", str(sim_project), "--until", "adjustment"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["stage"] for r in out["stages"]] == ["import", "inner_orientation", "matching", "adjustment"]
+    assert all(r["ran"] for r in out["stages"])
+    assert main(["--json", "run", str(sim_project), "--from", "matching", "--until", "matching"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [(r["stage"], r["ran"]) for r in out["stages"]] == [("matching", True)]

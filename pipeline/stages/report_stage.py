@@ -6,7 +6,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..artifacts import read_manifest
+from ..artifacts import SUMMARY, read_manifest
 from ..artifacts.products import write_report
 from ..project import Project
 from ..report import build_report
@@ -19,7 +19,7 @@ class ReportConf:
 
 
 def _experiment(project: Project) -> Path:
-    return project.work_dir / "experiments" / "control-plans" / "summary.json"
+    return project.work_dir / "experiments" / "control-plans" / SUMMARY
 
 
 def run(ctx: StageContext) -> dict:
