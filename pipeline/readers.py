@@ -257,6 +257,31 @@ def _pair(d: dict, key: str, path: Path, text: str, table: str, default=None) ->
     return float(v[0]), float(v[1])
 
 
+def _sensor(d: dict, path: Path, text: str) -> tuple[float, tuple[int, int]]:
+    """The [sensor] table of a digital camera: pixel pitch (um) and size (width, height px)."""
+    from .config import line_of_key
+
+    s = d.get("sensor")
+    if not isinstance(s, dict) or "pixel_pitch_um" not in s or "size_px" not in s:
+        raise InputError("a digital camera needs a [sensor] table with size_px = [width, height] and "
+                         "pixel_pitch_um", path, line_of_key(text, "sensor", None) if "sensor" in d else None)
+    known = {"size_px", "pixel_pitch_um"}
+    for k in s:
+        if k not in known:
+            raise InputError(f"[sensor] unknown key {k!r}; known: {', '.join(sorted(known))}", path,
+                             line_of_key(text, "sensor", k))
+    pitch = s["pixel_pitch_um"]
+    if not _is_number(pitch) or not 0.1 <= pitch <= 100:
+        raise InputError(f"[sensor] pixel_pitch_um must be the sensor's pixel size in um (0.1 to 100), got {pitch!r}",
+                         path, line_of_key(text, "sensor", "pixel_pitch_um"))
+    size = s["size_px"]
+    if not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool)
+                                                               and v > 0 for v in size):
+        raise InputError(f"[sensor] size_px must be [width, height] in whole pixels, got {size!r}", path,
+                         line_of_key(text, "sensor", "size_px"))
+    return float(pitch), (int(size[0]), int(size[1]))
+
+
 def read_camera(path: Path) -> CameraFile:
     """Read a camera file (docs/formats.md): focal length, principal point, distortion, fiducials or sensor."""
     from .config import line_of_key
@@ -286,7 +311,17 @@ def read_camera(path: Path) -> CameraFile:
                          line_of_key(text, "camera", "focal_length_mm"))
     ppa = _pair(cam, "ppa_mm", path, text, "camera", (0.0, 0.0))
     ppbs = _pair(cam, "ppbs_mm", path, text, "camera", ppa)
-    fmt = _pair(cam, "format_mm", path, text, "camera", None)
+    pitch = sensor = None
+    if kind == "digital":
+        pitch, sensor = _sensor(d, path, text)
+        derived = (sensor[0] * pitch * 1e-3, sensor[1] * pitch * 1e-3)
+        fmt = _pair(cam, "format_mm", path, text, "camera", None) if "format_mm" in cam else derived
+        if any(abs(a - b) > pitch * 1e-3 for a, b in zip(fmt, derived)):
+            raise InputError(f"[camera] format_mm {list(fmt)} is not the sensor's {sensor[0]} x {sensor[1]} px of "
+                             f"{pitch:g} um ({derived[0]:.3f} x {derived[1]:.3f} mm); leave format_mm out for a "
+                             f"digital camera, or correct it", path, line_of_key(text, "camera", "format_mm"))
+    else:
+        fmt = _pair(cam, "format_mm", path, text, "camera", None)
 
     dist = d.get("distortion", {})
     known = {"radial_k", "decentering_p", "radius_mm", "distortion_um"}
@@ -321,8 +356,6 @@ def read_camera(path: Path) -> CameraFile:
     data_strip = None
     template_path = None
     template_um = None
-    pitch = None
-    sensor = None
     if kind == "film":
         fids = d.get("fiducials")
         if not isinstance(fids, dict):
@@ -379,15 +412,6 @@ def read_camera(path: Path) -> CameraFile:
         if not mark and template_path is None:
             raise InputError("[fiducials] give a mark description or a template image", path,
                              line_of_key(text, "fiducials", None))
-    else:
-        s = d.get("sensor")
-        if not isinstance(s, dict) or "pixel_pitch_um" not in s or "size_px" not in s:
-            raise InputError("a digital camera needs a [sensor] table with size_px and pixel_pitch_um", path)
-        pitch = float(s["pixel_pitch_um"])
-        size = s["size_px"]
-        if not isinstance(size, list) or len(size) != 2:
-            raise InputError("[sensor] size_px must be [width, height]", path, line_of_key(text, "sensor", "size_px"))
-        sensor = (int(size[0]), int(size[1]))
     camera = Camera(name=str(cam.get("name", path.stem)), focal_mm=float(f), pp_mm=ppbs, radial_k=radial_k,
                     decentering_p=dec, format_mm=fmt, fiducial_ids=fid_ids, fiducials_mm=fid_xy,
                     pixel_pitch_um=pitch, sensor_px=sensor)

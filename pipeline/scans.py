@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import logging
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+log = logging.getLogger("pipeline.scans")
 
 END_MARKERS = {".jpg": b"\xff\xd9", ".jpeg": b"\xff\xd9", ".png": b"IEND"}
 
@@ -66,6 +68,18 @@ class WindowReader:
             warnings.simplefilter("ignore")
             self._ds = rasterio.open(self.path)
         self.shape = (self._ds.height, self._ds.width)
+        self._flush_metadata_error()
+
+    def _flush_metadata_error(self) -> None:
+        """GDAL reports an EXIF directory it cannot parse (seen in a Photoshop-saved JPEG) as an error of the next
+        read, although the pixels read fine: take that first read here, warn, and go on."""
+        try:
+            self._ds.read(1, window=((0, 1), (0, 1)))
+        except Exception as e:  # rasterio's CPLE_* classes
+            if "EXIF" not in str(e):
+                raise
+            log.warning("%s: its EXIF metadata cannot be read (%s); ignored, the pixels are used", self.path.name,
+                        str(e).splitlines()[0][:120])
 
     def __call__(self, row0: int, col0: int, height: int, width: int) -> np.ndarray:
         from rasterio.windows import Window

@@ -88,3 +88,24 @@ def test_manual_fiducials_override_detection(sample_project, tmp_path):
     assert io["images"]["s01_0004"]["source"] == "detection"
     # a constant 0.1 px offset of every mark leaves no residual: the fit is exact to the manual values
     assert io["images"]["s01_0003"]["rms_um"] < 0.05
+
+
+def test_a_digital_frame_is_oriented_by_its_pixel_grid():
+    """Issue 18: [camera] kind = "digital": the image corners on the sensor corners (pixel centres at integers),
+    a downsampled copy with the pitch scaled, a turned image named."""
+    from dataclasses import replace
+
+    from adjustment.camera import Camera
+    from pipeline.stages.inner_orientation import pixel_grid
+
+    cam = Camera(name="sxb", focal_mm=123.94, format_mm=(53.148, 77.976), pixel_pitch_um=6.0, sensor_px=(8858, 12996))
+    r = pixel_grid("a", 8858, 12996, cam)
+    assert r["status"] == "ok" and r["io"].rms_um < 1e-9
+    xy = r["io"].film_from_pixel(np.array([[0.0, 0.0], [4428.5, 6497.5], [8857.0, 12995.0]]))
+    np.testing.assert_allclose(xy, [[-26.571, 38.985], [0.0, 0.0], [26.571, -38.985]], atol=1e-9)
+    half = pixel_grid("b", 4429, 6498, cam)  # a half-size export: 12 um pixels
+    np.testing.assert_allclose(half["io"].summary()["scale_x_um_per_px"], 12.0, rtol=1e-9)
+    turned = pixel_grid("c", 12996, 8858, cam)
+    assert turned["status"].startswith("failed:") and "rotated by 90 deg" in turned["status"]
+    other = pixel_grid("d", 8000, 8000, replace(cam))
+    assert other["status"].startswith("failed:") and "neither the sensor's" in other["status"]

@@ -15,7 +15,7 @@ import numpy as np
 from adjustment.interior import TransformModel, fit_interior
 from matching.fiducials import DetectionOptions, DrawnMark, MarkTemplate, inner_orientation
 
-from ..artifacts import inner
+from ..artifacts import imported, inner
 from ..artifacts.imported import load_normalized
 from ..config import option
 from ..errors import InputError, StageError
@@ -158,6 +158,33 @@ def _jobs(ctx: StageContext, norm, images: list[dict]) -> list[_Job]:
     return jobs
 
 
+GRID_CORNERS = ("upper_left", "upper_right", "lower_right", "lower_left")
+
+
+def pixel_grid(image: str, width_px: int, height_px: int, camera) -> dict:
+    """A digital frame's pixel -> sensor mm transformation from its pixel grid (no fiducials): the image's
+    corners (pixel centres at integer col, row; the image spans -0.5 .. width - 0.5) on the sensor's corners,
+    x right and y up from the sensor centre. An image that is a uniformly scaled copy of the sensor (a
+    downsampled export) gets the pitch scaled; any other size fails by name."""
+
+    W, H = camera.sensor_px
+    if (width_px, height_px) != (W, H):
+        if (width_px, height_px) == (H, W):
+            why = (f"the image is {width_px} x {height_px} px but the sensor {W} x {H} px: rotated by 90 deg? "
+                   f"give [sensor] size_px as the images are stored")
+            return {"image": image, "status": f"failed: {why}", "source": "pixel grid"}
+        if abs(width_px / height_px - W / H) > 2.0 / min(width_px, height_px):
+            why = (f"the image is {width_px} x {height_px} px, neither the sensor's {W} x {H} px nor a scaled copy; "
+                   f"check [sensor] size_px")
+            return {"image": image, "status": f"failed: {why}", "source": "pixel grid"}
+    X, Y = 0.5 * camera.format_mm[0], 0.5 * camera.format_mm[1]
+    colrow = np.array([[-0.5, -0.5], [width_px - 0.5, -0.5], [width_px - 0.5, height_px - 0.5],
+                       [-0.5, height_px - 0.5]])
+    film = np.array([[-X, Y], [X, Y], [X, -Y], [-X, -Y]])
+    io = fit_interior(colrow, film, model="affine", fiducial_ids=GRID_CORNERS, image=image, snooping=False)
+    return {"image": image, "status": "ok", "source": "pixel grid", "io": io, "orientation": None, "scores": None}
+
+
 def _tables(results: list[dict]) -> tuple[dict, list, list, dict]:
     """The accepted transformations, the rows of images.csv and fiducials.csv, and the per-image summary."""
     transforms, image_rows, fid_rows, per_image = {}, [], [], {}
@@ -192,10 +219,13 @@ def run(ctx: StageContext) -> dict:
     if not images:
         inner.write_transforms(ctx, {})
         return {"n_images": 0, "n_ok": 0, "n_failed": 0, "note": "no scans: nothing to orient"}
-    if norm.camera_info["kind"] != "film":
-        raise InputError("inner orientation from fiducials needs a film camera ([camera] kind = 'film')")
+    digital = norm.camera_info["kind"] != "film"
     failed = {r["image"]: f"failed: {r['scan_status']}" for r in images if r["scan_status"] != "ok"}
-    results = ctx.map(_process, _jobs(ctx, norm, [r for r in images if r["scan_status"] == "ok"]), "fiducials")
+    readable = [r for r in images if r["scan_status"] == "ok"]
+    if digital:  # the sensor's pixel grid is the transformation: no fiducials to find
+        results = [pixel_grid(r["image"], int(r["width_px"]), int(r["height_px"]), norm.camera) for r in readable]
+    else:
+        results = ctx.map(_process, _jobs(ctx, norm, readable), "fiducials")
     failed.update({res["image"]: res["status"] for res in results if res["status"] != "ok"})
     for im, why in failed.items():
         ctx.log.warning("%s: %s", im, why)
@@ -210,7 +240,7 @@ def run(ctx: StageContext) -> dict:
     ok_rms = [per_image[i]["rms_um"] for i in transforms]
     return {"n_images": len(images), "n_ok": len(transforms), "n_failed": len(failed), "failed": failed,
             "excluded": sorted(failed), "rms_um": float(np.sqrt(np.mean(np.square(ok_rms)))) if ok_rms else None,
-            "images": per_image, "model": conf.model.value}
+            "images": per_image, "model": "pixel grid" if digital else conf.model.value}
 
 
 def _inputs(project: Project, conf: InnerOrientationConf) -> dict[str, Path]:
@@ -250,4 +280,4 @@ def _validate(project: Project, conf: InnerOrientationConf) -> None:
 
 STAGE = Stage(name="inner_orientation", config=InnerOrientationConf, upstream=("import",), run=run,
               inputs=_inputs, version="1", description="fiducial detection and pixel -> film transformation",
-              validate=_validate, reads={"import": ("camera.json", "images.csv", "fiducials_manual.csv")})
+              validate=_validate, reads={"import": (imported.CAMERA, imported.IMAGES, imported.FIDUCIALS_MANUAL)})

@@ -21,7 +21,7 @@ from matching.matchers import MatchOptions
 from matching.pairs import PairOptions
 from matching.thinning import ThinningOptions
 
-from ..artifacts import inner
+from ..artifacts import imported, inner
 from ..artifacts.imported import load_normalized
 from ..artifacts.tiepoints import TiePoints, matches_db_path, write_tie_points
 from ..config import option
@@ -61,7 +61,8 @@ class MatchingConf:
     edge_threshold: float = option(10.0, "SIFT edge threshold (larger keeps more edge-like features)")
     sift_sigma: float = option(1.6, "SIFT Gaussian sigma of the first octave (px at the level)")
     octave_layers: int = option(3, "SIFT layers per octave")
-    mask_margin_mm: float = option(3.0, "film border excluded from features (mm)")
+    mask_margin_mm: float | None = option(None, "border of the format excluded from features (mm); empty: 3 mm, at "
+                                                "most 3 % of the format's shorter side")
     fiducial_radius_mm: float = option(4.0, "disc around each fiducial excluded from features (mm)")
     # pairs (matching.pairs.PairOptions)
     min_overlap: float = option(0.1, "pairs whose predicted footprints overlap more than this fraction")
@@ -211,7 +212,8 @@ def run(ctx: StageContext) -> dict:
     cam, ids = norm.camera, [r["image"] for r in rows]
     views = [View(r["image"], _ScanOpener(r["scan"]), transforms[r["image"]], int(r["width_px"])) for r in rows]
     ds = norm.camera_info.get("data_strip_mm")
-    mask = FilmMask.from_camera(cam, margin_mm=conf.mask_margin_mm, fiducial_radius_mm=conf.fiducial_radius_mm,
+    margin = conf.mask_margin_mm if conf.mask_margin_mm is not None else min(3.0, 0.03 * min(cam.format_mm))
+    mask = FilmMask.from_camera(cam, margin_mm=margin, fiducial_radius_mm=conf.fiducial_radius_mm,
                                 exclude_rects_mm=((ds[0], ds[2], ds[1], ds[3]),) if ds else ())
     try:
         guide = _pos_guide(norm, conf, ids, ctx.project.inputs.pos)
@@ -255,4 +257,4 @@ def _inputs(project: Project, conf: MatchingConf) -> dict[str, Path]:
 STAGE = Stage(name="matching", config=MatchingConf, upstream=("import", "inner_orientation"), run=run,
               inputs=_inputs, version="5", description="automatic tie-point transfer",
               # the scans, the camera, the POS and the GCP heights (the approximate ground): not the measurements
-              reads={"import": ("camera.json", "images.csv", "frame.json", "pos.csv", "gcps.csv")})
+              reads={"import": (imported.CAMERA, imported.IMAGES, imported.FRAME, imported.POS, imported.GCPS)})
