@@ -58,7 +58,12 @@ def probe_scan(path: Path) -> dict:
 
 
 class WindowReader:
-    """`reader(row0, col0, height, width)` -> band-1 array of that window (zero-padded outside the scan)."""
+    """`reader(row0, col0, height, width)` -> band-1 array of that window (zero-padded outside the scan).
+
+    Tiled (or strip-wise) scans are read window by window. A file without random access -- a JPEG or PNG, or a
+    TIFF stored as one compressed strip -- would be decoded from its start for every window (0.2 s per window
+    on an 8858 x 12996 px JPEG): it is decoded once, on the first window, and the windows are cut from memory.
+    """
 
     def __init__(self, path: Path):
         import rasterio
@@ -68,6 +73,8 @@ class WindowReader:
             warnings.simplefilter("ignore")
             self._ds = rasterio.open(self.path)
         self.shape = (self._ds.height, self._ds.width)
+        self._full: np.ndarray | None = None
+        self.sequential = _sequential(self._ds)
         self._flush_metadata_error()
 
     def _flush_metadata_error(self) -> None:
@@ -84,7 +91,17 @@ class WindowReader:
     def __call__(self, row0: int, col0: int, height: int, width: int) -> np.ndarray:
         from rasterio.windows import Window
 
-        return self._ds.read(1, window=Window(col0, row0, width, height), boundless=True, fill_value=0)
+        if not self.sequential:
+            return self._ds.read(1, window=Window(col0, row0, width, height), boundless=True, fill_value=0)
+        if self._full is None:
+            self._full = self._ds.read(1)
+        full = self._full
+        out = np.zeros((height, width), full.dtype)
+        r0, c0 = max(row0, 0), max(col0, 0)
+        r1, c1 = min(row0 + height, full.shape[0]), min(col0 + width, full.shape[1])
+        if r1 > r0 and c1 > c0:
+            out[r0 - row0:r1 - row0, c0 - col0:c1 - col0] = full[r0:r1, c0:c1]
+        return out
 
     def overview(self, factor: int) -> np.ndarray:
         """The scan decimated by an integer factor (rasterio resamples while reading: bounded memory)."""
@@ -94,7 +111,8 @@ class WindowReader:
         return self._ds.read(1, out_shape=(max(1, h // factor), max(1, w // factor)), resampling=Resampling.average)
 
     def close(self) -> None:
-        """Close the file."""
+        """Close the file (and drop a decoded copy)."""
+        self._full = None
         self._ds.close()
 
     def __enter__(self):
@@ -102,3 +120,16 @@ class WindowReader:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _sequential(ds) -> bool:
+    """Whether windows of this dataset cost a decode from the file's start: JPEG, PNG, or a TIFF whose first band
+    is one strip (a block as tall as the image) that is compressed."""
+    if ds.driver in ("JPEG", "PNG"):
+        return True
+    try:
+        block_h, _ = ds.block_shapes[0]
+    except (IndexError, ValueError):
+        return False
+    compressed = ds.compression is not None
+    return ds.driver == "GTiff" and block_h >= ds.height and compressed and ds.height > 1024

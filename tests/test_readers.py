@@ -115,3 +115,29 @@ def test_probe_scan_finds_truncated_jpeg_and_png_from_their_end_marker(tmp_path)
         cut = tmp_path / f"cut{suffix}"
         cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
         assert probe_scan(cut)["status"].startswith("unreadable: truncated (no end-of-image marker")
+
+
+def test_window_reader_decodes_a_jpeg_once_and_cuts_the_same_windows(tmp_path):
+    """A JPEG has no random access: the reader decodes it on the first window and serves the windows from
+    memory, equal to rasterio's own (boundless) window reads; a tiled TIFF stays window by window."""
+    import cv2
+    import rasterio
+    from rasterio.windows import Window
+
+    from pipeline.scans import WindowReader
+
+    img = (np.random.default_rng(2).random((1500, 1200)) * 255).astype(np.uint8)
+    path = tmp_path / "frame.jpg"
+    cv2.imwrite(str(path), img)
+    with WindowReader(path) as r, rasterio.open(path) as ds:
+        assert r.sequential
+        for row0, col0, h, w in [(0, 0, 64, 64), (700, 300, 33, 47), (1480, 1190, 40, 40), (-5, -7, 20, 30)]:
+            ref = ds.read(1, window=Window(col0, row0, w, h), boundless=True, fill_value=0)
+            np.testing.assert_array_equal(r(row0, col0, h, w), ref)
+    tif = tmp_path / "tiled.tif"
+    with rasterio.open(tif, "w", driver="GTiff", width=1200, height=1500, count=1, dtype="uint8", tiled=True,
+                       blockxsize=256, blockysize=256, compress="deflate") as ds:
+        ds.write(img, 1)
+    with WindowReader(tif) as r:
+        assert not r.sequential
+        np.testing.assert_array_equal(r(700, 300, 33, 47), img[700:733, 300:347])
