@@ -58,6 +58,7 @@ from scipy import stats
 
 from .block import Block
 from .bundle import AdjustmentResult, Internals, Reweighting, adjust_internal
+from .errors import AdjustmentError
 from .influence import Influence, compute_influence
 from .options import AdjustmentOptions, DanishMode, SnoopingMode
 from .quality_report import QualityReport, _Reporting
@@ -123,7 +124,17 @@ class _QC(_Snooping, _Vce, _Reporting):
         self.internals = None  # free the last linearisation before the next
         if influence:
             self.influence = None
-        self.result, self.internals = adjust_internal(self.block, opts, rw)
+        try:
+            self.result, self.internals = adjust_internal(self.block, opts, rw)
+        except AdjustmentError as e:  # say where in the quality control it failed
+            last = self.log[-1]["action"] if self.log else "the first adjustment"
+            msg = (f"in quality-control round {self.round} (after: {last}; {len(self.rejected)} observation(s) "
+                   f"rejected so far): {e}")
+            try:
+                err = type(e)(msg)
+            except TypeError:
+                err = AdjustmentError(msg)
+            raise err from None
         if influence:
             self.influence = compute_influence(self.internals, opts.covariance_method)
             self.stats = self._statistics()

@@ -433,3 +433,23 @@ def test_strict_snooping_rejects_one_observation_per_readjustment():
     # local snooping takes both in its first round (one re-adjustment); a borderline good observation may follow
     first = next(e for e in local.log if e["action"] == "w-test rejections")
     assert first["round"] == 1 and first["n"] >= 2
+
+
+def test_a_failure_inside_the_quality_control_says_which_round(monkeypatch, small_sim):
+    """Issue 18: an adjustment that fails after the first one (a re-adjustment after rejections or VCE) names
+    its quality-control round and what came before, and keeps its error class."""
+    import adjustment.quality as q
+    from adjustment.errors import ConvergenceError
+
+    calls = {"n": 0}
+    real = q.adjust_internal
+
+    def failing_second(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise ConvergenceError("no convergence in 30 iterations")
+        return real(*a, **k)
+
+    monkeypatch.setattr(q, "adjust_internal", failing_second)
+    with pytest.raises(ConvergenceError, match=r"in quality-control round \d+ \(after: .*\): no convergence"):
+        q.adjust_with_quality(small_sim.block)
