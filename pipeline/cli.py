@@ -101,6 +101,19 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def cmd_orthorectify(args) -> int:
+    from .orthorectify import orthorectify
+
+    summary = orthorectify(Path(args.project), Path(args.orientations), quiet=args.quiet)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif not args.quiet:
+        g = summary["grid"]
+        print(f"orthophotos of {summary['n_images']} images and their mosaic ({g['width']} x {g['height']} cells of "
+              f"{g['cell_m']:.3g} m) in {summary['folder']}")
+    return 0
+
+
 def cmd_export(args) -> int:
     import numpy as np
 
@@ -228,6 +241,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="object coordinates in the project CRS (default for a projected computation frame) or in "
                          "the local computation frame (default for a topocentric one); export_frame.json says which")
     xp.set_defaults(func=cmd_export)
+    orp = sub.add_parser("orthorectify", help="orthophotos and a mosaic from given orientations and the [orthophoto] "
+                                              "dem, without matching or adjustment")
+    orp.add_argument("project")
+    orp.add_argument("--orientations", required=True,
+                     help="filename,x,y,z,omega,phi,kappa CSV (project CRS, degrees, R = Rx Ry Rz) or a filmtri "
+                          "orientations.csv")
+    orp.set_defaults(func=cmd_orthorectify)
     cm = sub.add_parser("camera", help="a camera.toml from a calibration report (USGS report text, or a "
                                        "camera_model_intrinsics.csv)")
     cm.add_argument("report")

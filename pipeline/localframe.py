@@ -66,6 +66,12 @@ def convert_inputs(crs: str, conf, pos, gcps, geoid_path: Path | None) -> tuple[
                          "[inputs] geoid (a GeoTIFF of undulations) or [import] geoid_undulation_m (a constant), "
                          "or declare the heights ellipsoidal ([import] gcp_heights / pos_heights)")
     out: dict = {}
+    if pos is None and gcps is None:
+        # no ground coordinates at all (e.g. orthorectify with given orientations): nothing to place a frame on,
+        # and nothing is expressed in one; the project CRS itself serves
+        desc = {"kind": "projected", "crs": crs, "origin_m": [0.0, 0.0, 0.0], "geoid": geoid.description,
+                "note": "no POS and no GCPs: the project CRS itself (no ground coordinates in the inputs)"}
+        return Conversion("projected", None, np.zeros(3), geoid, desc), out
     if conf.local_frame == "projected":
         ref = pos.position if pos is not None and pos.position_kind == "projected" else (
             gcps.xyz if gcps is not None else np.zeros((1, 3)))

@@ -126,12 +126,16 @@ def _path(base: Path, value, key: str, project_path: Path, text: str, must_exist
     return p
 
 
-def _scan_list(base: Path, value, project_path: Path, text: str) -> tuple[Path, ...]:
+def _scan_list(base: Path, value, project_path: Path, text: str, exclude: set[Path] = frozenset()
+               ) -> tuple[Path, ...]:
+    """The scans: a folder's image files (without the project's rasters that are not scans: the DEM, the geoid
+    grid), or the files listed."""
     line = line_of_key(text, "inputs", "scans")
     if isinstance(value, str):
         p = _path(base, value, "scans", project_path, text)
         if p.is_dir():
-            files = sorted(q for q in p.iterdir() if q.suffix.lower() in SCAN_SUFFIXES and q.is_file())
+            files = sorted(q for q in p.iterdir() if q.suffix.lower() in SCAN_SUFFIXES and q.is_file()
+                           and q.resolve() not in exclude)
             if not files:
                 raise InputError(f"[inputs] scans: the folder {value!r} holds no "
                                  f"{'/'.join(SCAN_SUFFIXES)} files", project_path, line)
@@ -200,8 +204,12 @@ def load_project(path: str | Path, stage_configs: dict[str, type]) -> Project:
                           path, line_of_key(text, "inputs", None))
     opt = {k: (_path(base, inp[k], k, path, text) if k in inp else None)
            for k in ("pos", "gcps", "image_points", "film_points", "fiducials", "geoid", "geodetic")}
+    rasters = {opt["geoid"].resolve()} if opt["geoid"] else set()
+    dem = (d.get("orthophoto") or {}).get("dem")
+    if isinstance(dem, str) and dem:
+        rasters.add((base / dem).resolve())
     inputs = Inputs(camera=_path(base, inp["camera"], "camera", path, text),
-                    scans=_scan_list(base, inp["scans"], path, text) if "scans" in inp else (), **opt)
+                    scans=_scan_list(base, inp["scans"], path, text, rasters) if "scans" in inp else (), **opt)
     executor = parse_config(ExecutorConf, d.get("executor"), path, "executor", text)
     tables = {k: v for k, v in d.items() if k in stage_configs}
     project = Project(path=path, name=name, crs=crs, work_dir=work_dir, inputs=inputs, executor=executor,

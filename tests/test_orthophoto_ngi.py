@@ -93,3 +93,58 @@ def test_ngi_mosaic_as_cog_in_the_project_crs(ngi, tmp_path):
         a = ds.read()
     covered = np.all(a > 0, axis=0)
     assert np.array_equal(covered, seams != NO_IMAGE)
+
+
+def _ngi_project(ngi, folder):
+    """A project of the NGI frames from their documented inputs: a digital camera (io/ngi_int_param.yaml: 120 mm,
+    92.16 x 165.888 mm sensor; the frames are 640 x 1152 px exports of its 7680 x 13824 px of 12 um), the four
+    GeoTIFFs as scans, the DEM and the CRS of io/ngi_xyz_opk.prj."""
+    folder.mkdir(parents=True)
+    (folder / "camera.toml").write_text('[camera]\nname = "Intergraph DMC"\nkind = "digital"\nfocal_length_mm = 120.0\n'
+                                        '\n[sensor]\nsize_px = [7680, 13824]\npixel_pitch_um = 12.0\n')
+    scans = sorted(str(p) for p in (ngi / "ngi").glob("3324c_*_RGB.tif"))
+    (folder / "project.toml").write_text(
+        f'[project]\nname = "ngi"\ncrs = "{ngi_crs(ngi)}"\nwork_dir = "work"\n\n[inputs]\ncamera = "camera.toml"\n'
+        f'scans = {scans!r}\n\n[orthophoto]\ndem = "{ngi / "ngi" / "dem.tif"}"\ncell_m = {GSD_M}\n'.replace("'", '"'))
+    return folder / "project.toml"
+
+
+def test_ngi_orthorectify_in_one_command_agrees_with_orthority(ngi, tmp_path):
+    """Issue 18: `pipeline orthorectify` from given orientations (orthority's io/ngi_xyz_opk.csv) and the DEM, no
+    matching or adjustment: each orthophoto within 0.1 ground pixel of orthority's (ours resampled onto their
+    grid for the comparison)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from rasterio.warp import Resampling, reproject
+
+    if not ORTHORITY_PYTHON.exists():
+        pytest.skip(f"{ORTHORITY_PYTHON} is absent (make bench installs it)")
+    project = _ngi_project(ngi, tmp_path / "p")
+    root = Path(__file__).resolve().parents[1]
+    p = subprocess.run([sys.executable, "-m", "pipeline", "--json", "orthorectify", str(project), "--orientations",
+                        str(ngi / "io" / "ngi_xyz_opk.csv")], cwd=root, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = json.loads(p.stdout)
+    folder = Path(out["folder"])
+    assert out["n_images"] == 4 and (folder / "mosaic.tif").is_file()
+    ref = run_orthority(tmp_path / "orthority", GSD_M, data=ngi)
+    for theirs in ref["outputs"]:
+        name = Path(theirs).name.removesuffix("_orthority.tif")
+        mine = folder / f"{name}.tif"
+        with rasterio.open(theirs) as t, rasterio.open(mine) as m:
+            b = t.read().astype(np.float32)
+            a = np.zeros_like(b)
+            for k in range(b.shape[0]):
+                reproject(m.read(k + 1).astype(np.float32), a[k], src_transform=m.transform, src_crs=m.crs,
+                          dst_transform=t.transform, dst_crs=t.crs, resampling=Resampling.cubic, src_nodata=0,
+                          dst_nodata=0)
+        vb, va = np.all(b > 0, axis=0), np.all(a > 0, axis=0)
+        both = va & vb
+        assert both.sum() > 0.9 * vb.sum()
+        off = lattice_offsets(b.mean(axis=0), a.mean(axis=0), both, step=40)
+        rms = float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
+        print(f"{name}: orthorectify vs orthority RMS {rms:.3f} px over {len(off)} chips")
+        assert len(off) > 100 and rms < 0.1, rms

@@ -265,3 +265,20 @@ def test_run_until_a_stage_runs_it_and_its_predecessors_only(sim_project, capsys
     assert main(["--json", "run", str(sim_project), "--from", "matching", "--until", "matching"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert [(r["stage"], r["ran"]) for r in out["stages"]] == [("matching", True)]
+
+
+def test_a_dem_inside_the_scans_folder_is_not_taken_for_a_scan(tmp_path):
+    """Issue 18: a scans folder that also holds the [orthophoto] dem lists the scans only."""
+    from pipeline.project import load_project
+    from pipeline.stages import stage_configs
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for name in ("a.tif", "b.tif", "dem.tif"):
+        (scans / name).write_bytes(b"II*\x00")
+    (tmp_path / "camera.toml").write_text("")
+    (tmp_path / "project.toml").write_text('[project]\nname = "t"\ncrs = "EPSG:32632"\n\n[inputs]\n'
+                                           'camera = "camera.toml"\nscans = "scans"\n\n[orthophoto]\n'
+                                           'surface = "dem"\ndem = "scans/dem.tif"\n')
+    project = load_project(tmp_path / "project.toml", stage_configs())
+    assert [p.name for p in project.inputs.scans] == ["a.tif", "b.tif"]
