@@ -29,6 +29,7 @@ from adjustment.rotation import AngleConvention, rotation_from_angles
 
 from .artifacts import SUMMARY, inner
 from .artifacts.imported import load_normalized
+from .artifacts.products import MOSAIC, SEAMS
 from .atomic import write_json_atomic
 from .errors import InputError
 from .runner import Runner
@@ -126,14 +127,13 @@ def orthorectify(project_path: Path, orientations_path: Path, quiet: bool = True
     try:
         per_image = write_orthophotos([(im, grid, dem, staging / f"{im.name}.tif") for im in images], project.crs,
                                       workers=conf.workers)
-        write_mosaic(staging / "mosaic.tif", Mosaic(images, grid, dem), project.crs,
-                     seams_path=staging / "seams.tif", workers=conf.workers)
+        write_mosaic(staging / MOSAIC, Mosaic(images, grid, dem), project.crs, seams_path=staging / SEAMS,
+                     workers=conf.workers)
         summary = {"n_images": len(images), "images": [im.name for im in images],
                    "orientations": str(Path(orientations_path).resolve()), "dem": str(dem_path),
                    "grid": {"cell_m": grid.cell_m, "width": grid.width, "height": grid.height, "x0_m": grid.x0_m,
                             "y0_m": grid.y0_m},
-                   "files": {"per_image": [p.name for p in per_image], "mosaic": "mosaic.tif",
-                             "seams": "seams.tif"}}
+                   "files": {"per_image": [p.name for p in per_image], "mosaic": MOSAIC, "seams": SEAMS}}
         write_json_atomic(staging / SUMMARY, summary)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
