@@ -346,9 +346,13 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
     if ortho and ortho.get("grid"):
         g = ortho["grid"]
         parts.append("<h2>Orthophotos</h2>")
+        files = [f"{v} per-image orthophotos (images/)" if k == "per_image" else str(v)
+                 for k, v in ortho["files"].items()]
         parts.append(f"<p>Mosaic of {ortho['n_images']} images on the {html.escape(ortho['surface'])} surface: "
                      f"{g['width']} x {g['height']} cells of {g['cell_m']:g} m "
-                     f"({html.escape(', '.join(str(v) for v in ortho['files'].values()))}).</p>")
+                     f"({html.escape(', '.join(files))}).</p>")
+        if "orthophoto" in stage_dirs:
+            parts.extend(_previews(stage_dirs["orthophoto"], g["cell_m"]))
         d = ortho.get("dsm")
         if d:
             parts.append(f"<p>Surface (dsm.tif): {d['width']} x {d['height']} cells of {d['cell_m']:g} m, heights "
@@ -372,6 +376,33 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
     doc = f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{html.escape(project.name)} report</title>" \
           f"<style>{CSS}</style></head><body>{body}{check}</body></html>"
     return doc, {"stages": summaries, "timings_s": {s: m.get("seconds") for s, m in manifests.items()}}
+
+
+def _previews(folder: Path, cell_m: float) -> list[str]:
+    """The mosaic and the DSM, decimated, as figures."""
+    import matplotlib.pyplot as plt
+
+    from .artifacts.products import read_previews
+
+    out = []
+    prev = read_previews(folder)
+    m = prev.get("mosaic")
+    if m is not None:
+        rgb = m[:3] if m.shape[0] >= 3 else np.repeat(m[:1], 3, axis=0)
+        alpha = m[-1] if m.shape[0] in (2, 4) else np.full(m.shape[1:], 255, m.dtype)
+        img = np.dstack([*rgb, alpha]).astype(np.uint8)
+        fig, ax = plt.subplots(figsize=(7, 7 * img.shape[0] / max(img.shape[1], 1)))
+        ax.imshow(img)
+        ax.set_axis_off()
+        out.append(_img(_png(fig), f"Mosaic (mosaic.tif), decimated; cell {cell_m:g} m"))
+    d = prev.get("dsm")
+    if d is not None and np.isfinite(d).any():
+        fig, ax = plt.subplots(figsize=(7, 7 * d.shape[1] / max(d.shape[2], 1)))
+        im = ax.imshow(d[0], cmap="terrain")
+        ax.set_axis_off()
+        fig.colorbar(im, ax=ax, shrink=0.7, label="height (m)")
+        out.append(_img(_png(fig), "Surface (dsm.tif), decimated; heights in m"))
+    return out
 
 
 def _control_plans(experiment: dict) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +167,11 @@ def test_sample_products(sample_project):
         assert ds.crs.to_epsg() == 32632 and ds.overviews(1) and ds.profile["tiled"] and ds.nodata == 0
         a = ds.read(1, out_shape=(ds.height // 8, ds.width // 8))
         assert (a > 0).mean() > 0.8  # the block is covered
+    # the report shows the mosaic and the DSM, and lists the product files by name only
+    report = (work / "report" / "report.html").read_text()
+    assert "Mosaic (mosaic.tif), decimated" in report and "Surface (dsm.tif), decimated" in report
+    listed = re.search(r"cells of [0-9.]+ m \(([^)]*)\)", report).group(1)
+    assert all(part.strip().endswith(".tif") or "per-image" in part for part in listed.split(",")), listed
 
 
 # ------------------------------------------------------------------------------------------ relocation

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 COMPARISON = "comparison.json"
 MODELS = "models.csv"
 EPIPOLAR = "epipolar"
@@ -62,6 +64,27 @@ def orthophoto_paths(ctx) -> dict[str, Path]:
     """Where the orthophoto stage's rasters go: the DSM folder and stem, mosaic, seams, DG mosaic."""
     return {"folder": ctx.out_dir, "dsm_stem": DSM_STEM, "mosaic": ctx.path(MOSAIC), "seams": ctx.path(SEAMS),
             "mosaic_dg": ctx.path(MOSAIC_DG)}
+
+
+def read_previews(stage_dir: Path, max_px: int = 900) -> dict[str, np.ndarray]:
+    """Decimated copies of the mosaic (bands, with its alpha) and of the DSM (heights, NaN where none) of an
+    orthophoto stage folder, at most max_px on their longer side (read with rasterio's resampling: bounded
+    memory); missing files are left out."""
+    import rasterio
+    from rasterio.enums import Resampling
+
+    out = {}
+    for key, name in (("mosaic", MOSAIC), ("dsm", f"{DSM_STEM}.tif")):
+        p = Path(stage_dir) / name
+        if not p.is_file():
+            continue
+        with rasterio.open(p) as ds:
+            f = max(1, int(np.ceil(max(ds.width, ds.height) / max_px)))
+            shape = (ds.count, max(1, ds.height // f), max(1, ds.width // f))
+            a = ds.read(out_shape=shape, resampling=Resampling.average if key == "dsm" else Resampling.nearest,
+                        masked=key == "dsm")
+        out[key] = np.ma.filled(a.astype(np.float32), np.nan) if key == "dsm" else a
+    return out
 
 
 def per_image_path(ctx, image: str) -> Path:
