@@ -256,10 +256,14 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
         prm = adj.get("parameters", {})
         if prm:
             parts.append("<h3>Systematic parameters (POS and additional parameters)</h3>")
-            parts.append(_table(["parameter", "value", "sigma", "|value| / sigma", "status"],
-                                [[n, p["value"], p["sigma"],
-                                  abs(p["value"]) / p["sigma"] if p["sigma"] > 0 else None, p["status"]]
-                                 for n, p in prm.items()]))
+            rows = []
+            for n, p in prm.items():
+                shown, scale = _photogrammetric_units(n)
+                rows.append([shown, p["value"] * scale, p["sigma"] * scale,
+                             abs(p["value"]) / p["sigma"] if p["sigma"] > 0 else None, p["status"]])
+            parts.append("<p>Angles in degrees and their drifts in degrees per minute (summary.json and "
+                         "parameters.csv keep radians and radians per second).</p>")
+            parts.append(_table(["parameter", "value", "sigma", "|value| / sigma", "status"], rows))
         diag = adj.get("diagnosis", [])
         modes = [d for d in diag if d.get("kind") in ("not estimable", "weak")]
         for d in diag:
@@ -403,6 +407,16 @@ def _previews(folder: Path, cell_m: float) -> list[str]:
         fig.colorbar(im, ax=ax, shrink=0.7, label="height (m)")
         out.append(_img(_png(fig), "Surface (dsm.tif), decimated; heights in m"))
     return out
+
+
+def _photogrammetric_units(name: str) -> tuple[str, float]:
+    """A parameter's name and factor for the report: angles (rad) in deg, angle drifts (rad/s) in deg/min."""
+    base, bracket, rest = name.partition("[")
+    if base.endswith("_rad_s"):
+        return base.removesuffix("_rad_s") + "_deg_min" + bracket + rest, float(np.degrees(1.0)) * 60.0
+    if base.endswith("_rad"):
+        return base.removesuffix("_rad") + "_deg" + bracket + rest, float(np.degrees(1.0))
+    return name, 1.0
 
 
 def _control_plans(experiment: dict) -> str:

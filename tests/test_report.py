@@ -3,6 +3,7 @@ resource is requested from the network (everything is embedded)."""
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -39,6 +40,13 @@ def test_report_renders_offline_with_every_plot(sim_project, tmp_path):
         assert section in text
     # the uncalibrated POS leaves the common IMU kappa shift to the boresight: the report says what was done
     assert "Constrained combinations" in text and "IMU kappa shift" in text and "not estimable" in text
+    # the systematic parameters in a photogrammetrist's units: degrees and degrees per minute, not radians
+    assert "imu_shift_kappa_deg[strip 1]" in text and "imu_drift_kappa_deg_min[strip 1]" in text
+    assert "_rad[" not in text and "_rad_s[" not in text
+    summary = json.loads((sim_project.parent / "work" / "adjustment" / "summary.json").read_text())
+    rad = summary["parameters"]["imu_drift_kappa_rad_s[strip 1]"]["value"]
+    cell = re.search(r"<td>imu_drift_kappa_deg_min\[strip 1\]</td><td>([^<]+)</td>", text).group(1)
+    assert float(cell) == pytest.approx(np.degrees(rad) * 60.0, rel=5e-3, abs=1e-9)
     exe = _chromium()
     profile = tmp_path / "profile"
     dom = subprocess.run([exe, *FLAGS, f"--user-data-dir={profile}", "--virtual-time-budget=5000", "--dump-dom",
