@@ -356,10 +356,11 @@ def read_camera(path: Path) -> CameraFile:
     data_strip = None
     template_path = None
     template_um = None
-    if kind == "film":
+    if kind == "film" and "fiducials" in d:
         fids = d.get("fiducials")
         if not isinstance(fids, dict):
-            raise InputError("a film camera needs a [fiducials] table with ids and xy_mm", path)
+            raise InputError("[fiducials] must be a table with ids and xy_mm", path,
+                             line_of_key(text, "fiducials", None))
         known = {"ids", "xy_mm", "template", "template_pixel_um", "mark", "data_strip_mm"}
         for k in fids:
             if k not in known:

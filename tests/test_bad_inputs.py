@@ -181,6 +181,8 @@ SCAN_CASES = {
                                              "scans/s01_0000.tif", "give [inner_orientation] scan_pixel_um"),
     "unknown mark shape": (lambda d: _sub(d / "camera.toml", r'shape = "dot_ring"', 'shape = "triangle"'),
                            "camera.toml:", "'triangle' is not a valid"),
+    "scans with a film camera without fiducials": (lambda d: (d / "camera.toml").write_text(
+        (d / "camera.toml").read_text().split("[fiducials]")[0]), "camera.toml", "needs a [fiducials] table"),
     "data strip in pixels": (lambda d: _sub(d / "camera.toml", r"^data_strip_mm = .*$",
                                             "data_strip_mm = [0, 300, 1000, 2500]"),
                              "camera.toml:", "lies beyond the film"),

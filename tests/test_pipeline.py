@@ -282,3 +282,13 @@ def test_a_dem_inside_the_scans_folder_is_not_taken_for_a_scan(tmp_path):
                                            'surface = "dem"\ndem = "scans/dem.tif"\n')
     project = load_project(tmp_path / "project.toml", stage_configs())
     assert [p.name for p in project.inputs.scans] == ["a.tif", "b.tif"]
+
+
+def test_a_film_mm_project_needs_no_fiducials(sim_project):
+    """Issue 19: with film-mm measurements only, the camera file needs no placeholder [fiducials] or mark."""
+    from pipeline.cli import main
+
+    cam = sim_project.parent / "camera.toml"
+    text = cam.read_text()
+    cam.write_text(text[:text.index("[fiducials]")])
+    assert main(["-q", "run", str(sim_project), "--until", "adjustment"]) == 0

@@ -260,6 +260,10 @@ def _validate(project: Project, conf: InnerOrientationConf) -> None:
     cam = read_camera(project.inputs.camera)
     if cam.kind != "film":
         return
+    if not cam.camera.fiducial_ids:
+        raise InputError("a film camera with scans needs a [fiducials] table (ids, xy_mm and the mark or a template) "
+                         "for the inner orientation; only a project of film-mm measurements can do without",
+                         project.inputs.camera)
     info = {"mark": cam.mark, "template_path": str(cam.template_path) if cam.template_path else None,
             "template_pixel_um": cam.template_pixel_um}
     try:
