@@ -114,6 +114,30 @@ def cmd_orthorectify(args) -> int:
     return 0
 
 
+def _scan_grids(project, block) -> dict:
+    """{image: (pixel -> film affine (2, 3), width, height)} of the scans whose inner orientation is affine."""
+    import numpy as np
+
+    from adjustment.imaging import PixelFilm
+
+    from .artifacts import inner
+    from .artifacts.imported import load_normalized
+
+    io_dir = project.stage_dir("inner_orientation")
+    if not io_dir.is_dir():
+        return {}
+    transforms = inner.read_transforms(io_dir)
+    sizes = {r["image"]: (int(r["width_px"]), int(r["height_px"])) for r in
+             load_normalized(project.stage_dir("import"), project.path.parent).images if r["scan"]}
+    out = {}
+    for im in block.image_ids:
+        if im in transforms and im in sizes:
+            pf = PixelFilm(transforms[im], sizes[im])
+            if pf.affine is not None:
+                out[im] = (np.asarray(pf.affine, float), *sizes[im])
+    return out
+
+
 def cmd_export(args) -> int:
     import numpy as np
 
@@ -155,7 +179,9 @@ def cmd_export(args) -> int:
     elif args.format == "bingo":
         written = exchange.export_bingo(out, block)
     else:
-        written = {"model": exchange.export_colmap(out, block, centers, angles, points, convention=conv)}
+        grids, used = _scan_grids(p, block), adjusted.read_block(folder).used
+        written = {"model": exchange.export_colmap(out, block, centers, angles, points, convention=conv,
+                                                   scan_grids=grids, used=used)}
     if args.json:
         print(json.dumps({k: str(v) for k, v in written.items()}))
     elif not args.quiet:

@@ -653,14 +653,55 @@ def colmap_pose(center_m: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.nda
     return Rcw, -Rcw @ np.asarray(center_m, float)
 
 
+def colmap_scan_camera(camera: Camera, pixel_film: np.ndarray, width: int, height: int
+                       ) -> tuple[str, list[float], np.ndarray, np.ndarray, float]:
+    """The COLMAP camera of one scan: (model, params, Q, P_px, skew) for the scan's pixel grid.
+
+    ``pixel_film`` (2, 3) maps scan pixels (col, row; first pixel's centre at 0, 0) to film mm. With P = its
+    inverse (film -> pixel), an ideal point of normalised COLMAP coordinates (u right, v down) lies at pixel
+    P diag(f, -f) (u, v) + P pp: that 2 x 2 matrix is split as U Q (RQ: U upper triangular with a positive
+    diagonal, Q a rotation), U gives fx, fy and Q turns the camera about its axis (folded into the image's
+    pose by the caller). U's skew (the scan's shear) is left out, COLMAP has none: the last value returned is
+    the largest displacement that makes, px at the format's edge. Returns also Q (2, 2) and the film -> COLMAP
+    pixel affine (2, 3) of the keypoints (COLMAP's first pixel centre is 0.5, 0.5). The tangential distortion
+    is not turned with Q (the scans' rotation is a fraction of a degree)."""
+    A = np.asarray(pixel_film, float).reshape(2, 3)
+    P = np.linalg.inv(A[:, :2])
+    p0 = -P @ A[:, 2]
+    f = camera.focal_mm
+    K = P @ np.diag([f, -f])
+    # RQ of a 2 x 2 matrix: K = U Q
+    a, b, c, d = K[0, 0], K[0, 1], K[1, 0], K[1, 1]
+    r = np.hypot(c, d)
+    Q = np.array([[d, -c], [c, d]]) / r
+    U = K @ Q.T
+    if U[0, 0] < 0:
+        raise ValueError("the scan is mirrored (its pixel -> film transformation reverses orientation): a COLMAP "
+                         "camera cannot represent it")
+    fx, fy = float(U[0, 0]), float(U[1, 1])
+    # the skew left out moves a point by skew * v px: at most at the format's edge (v = y / f)
+    v_max = (0.5 * camera.format_mm[1] + abs(camera.pp_mm[1])) / f
+    skew = float(abs(U[0, 1]) * v_max)
+    cx, cy = P @ np.asarray(camera.pp_mm, float) + p0 + 0.5
+    model, params, _, _ = colmap_camera_params(camera, 10.0)
+    params = [fx, fy, float(cx), float(cy)] + list(params[4:])
+    del a, b
+    return model, params, Q, np.column_stack([P, p0 + 0.5]), skew
+
+
 def export_colmap(folder: Path, block: Block, centers_m, angles_rad, points_m, pixel_um: float = 10.0,
-                  convention: AngleConvention | str | None = None) -> Path:
+                  convention: AngleConvention | str | None = None, scan_grids: dict | None = None,
+                  used: np.ndarray | None = None) -> Path:
     """Write adjusted orientations and points as a COLMAP text model (cameras, rigs, frames, images, points3D)
     in folder, plus id_map.csv (image_id and point3D_id -> our ids). Returns folder.
 
-    Pixels are the film frame at pixel_um per pixel (colmap_camera_params); centres and points in the block's
-    object frame, m; angles (phi, omega, kappa) rad in `convention` (default the block's). Points with
-    non-finite coordinates or no observation are left out; their measurements stay as unlinked 2-D points.
+    With ``scan_grids`` ({image: (pixel -> film (2, 3), width, height)}, e.g. the inner orientation of the
+    scans) every image gets its own camera on its scan's pixel grid (colmap_scan_camera), so the model goes
+    with the real images; without, the film frame at pixel_um per pixel (colmap_camera_params). ``used`` (per
+    observation) keeps the accepted observations only. Centres and points in the block's object frame, m;
+    angles (phi, omega, kappa) rad in `convention` (default the block's). Points with non-finite coordinates
+    or no observation are left out; their measurements stay as unlinked 2-D points. Each point's error is
+    its mean reprojection error (px).
     """
     import pycolmap
 
@@ -676,18 +717,39 @@ def export_colmap(folder: Path, block: Block, centers_m, angles_rad, points_m, p
         raise ValueError("every image needs a finite orientation for the COLMAP model")
     conv = AngleConvention(convention if convention is not None else block.convention)
     R = rotation_from_angles(*a.T, conv=conv)
-    model, params, width, height = colmap_camera_params(block.camera, pixel_um)
     rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera(model=model, width=width, height=height, params=params, camera_id=1)
-    rec.add_camera_with_trivial_rig(cam)
     o = block.observations
+    keep = np.ones(len(o), bool) if used is None else np.asarray(used, bool)
     ii, pi = np.asarray(o.image_index, int), np.asarray(o.point_index, int)
     kp = colmap_px_from_film(o.xy_film_mm, block.camera, pixel_um)
+    grids = dict(scan_grids or {})
+    scan_cameras = {}
+    for name, (pixel_film, width, height) in list(grids.items()):
+        try:
+            scan_cameras[name] = colmap_scan_camera(block.camera, pixel_film, int(width), int(height))
+        except ValueError:  # a mirrored scan: on the film grid instead (exchange.film_grid_images says which)
+            del grids[name]
+    if len(grids) < n_img:
+        model, params, width, height = colmap_camera_params(block.camera, pixel_um)
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model=model, width=width, height=height, params=params,
+                                                        camera_id=1))
     tracks: dict[int, list[tuple[int, int]]] = {}
     for i, name in enumerate(block.image_ids):
-        rows = np.flatnonzero(ii == i)
-        image = pycolmap.Image(name=name, keypoints=kp[rows].reshape(-1, 2), camera_id=1, image_id=i + 1)
+        rows = np.flatnonzero((ii == i) & keep)
         Rcw, t = colmap_pose(c[i], R[i])
+        cam_id, keypoints = 1, kp[rows]
+        if name in grids:
+            pixel_film, width, height = grids[name]
+            model, params, Q, film_px, _ = scan_cameras[name]
+            cam_id = n_img + i + 1  # (1 is the film-grid camera of images without a scan)
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(model=model, width=int(width), height=int(height),
+                                                            params=params, camera_id=cam_id))
+            keypoints = o.xy_film_mm[rows] @ film_px[:, :2].T + film_px[:, 2]
+            Q3 = np.eye(3)
+            Q3[:2, :2] = Q
+            Rcw, t = Q3 @ Rcw, Q3 @ t
+        image = pycolmap.Image(name=name, keypoints=np.asarray(keypoints, float).reshape(-1, 2), camera_id=cam_id,
+                               image_id=i + 1)
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(Rcw), t))
         for j, k in enumerate(rows):
             tracks.setdefault(int(pi[k]), []).append((i + 1, j))
@@ -700,8 +762,15 @@ def export_colmap(folder: Path, block: Block, centers_m, angles_rad, points_m, p
             track.add_element(image_id, idx)
         pid = rec.add_point3D(X[p], track)
         point_rows.append(f"point,{pid},{_csv(block.point_ids[p])}")
+    rec.update_point_3d_errors()
     folder.mkdir(parents=True, exist_ok=True)
     rec.write_text(str(folder))
     lines = ["kind,number,id"] + [f"image,{i + 1},{_csv(n)}" for i, n in enumerate(block.image_ids)] + point_rows
+    lines += [f"film_grid_image,{i + 1},{_csv(n)}" for i, n in enumerate(block.image_ids)
+              if scan_grids and n not in grids]
+    if grids:  # how far the scans' shear, which COLMAP cannot hold, moves points at the format's edge
+        notes = ["image,camera_id,max_skew_px"] + [f"{_csv(n)},{n_img + i + 1},{scan_cameras[n][4]:.4f}"
+                                                   for i, n in enumerate(block.image_ids) if n in grids]
+        write_text_atomic(folder / "scan_cameras.csv", "\n".join(notes) + "\n")
     write_text_atomic(folder / "id_map.csv", "\n".join(lines) + "\n")
     return folder

@@ -240,3 +240,45 @@ def test_a_new_gcp_measurement_reruns_the_import_and_the_adjustment_not_the_matc
     # and the adjustment's outputs are again those the dg, orthophoto and report were made from: all fresh
     states = {s.name: s.state for s in runner.status()}
     assert set(states.values()) == {"fresh"}, states
+
+
+def test_the_colmap_export_lies_on_the_scans_pixel_grid(sample_project):
+    """Issue 18: the COLMAP model goes with the real scans: one camera per scan of the scan's size, keypoints at
+    the scan pixels measured (COLMAP's first pixel centre is 0.5), only accepted observations; the reprojection
+    errors are the adjustment's plus the scans' shear, which COLMAP has no parameter for (scan_cameras.csv)."""
+    import pycolmap
+
+    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
+    work = Path(out["work_dir"])
+    pipeline_cli("-q", "export", str(sample_project), "--format", "colmap")
+    folder = work / "exports" / "colmap"
+    rec = pycolmap.Reconstruction(str(folder))
+    table = _rows(work / "import" / "images.csv")
+    w, h = table[0].index("width_px"), table[0].index("height_px")
+    sizes = {r[0]: (int(r[w]), int(r[h])) for r in table[1:]}
+    scan_cams = {r[0]: float(r[2]) for r in _rows(folder / "scan_cameras.csv")[1:]}
+    assert len(scan_cams) >= len(sizes) - 1  # the sample's mirrored scan stays on the film grid
+    rejected = {(r[2], r[3]) for r in _rows(work / "adjustment" / "rejected.csv")[1:] if r[0] == "image"}
+    ours: dict[str, list[float]] = {}
+    for r in _rows(work / "adjustment" / "residuals.csv")[1:]:
+        v2 = (float(r[2]) ** 2 + float(r[3]) ** 2) / 80.0**2
+        if (r[0], r[1]) not in rejected and np.isfinite(v2):
+            ours.setdefault(r[1], []).append(v2)
+    measured = {}
+    for r in _rows(sample_project.parent / "gcp_image_px.csv")[1:]:
+        measured.setdefault(r[1], []).append((float(r[2]), float(r[3])))
+    for im in rec.images.values():
+        if im.name not in scan_cams:
+            continue
+        cam = rec.cameras[im.camera_id]
+        assert (cam.width, cam.height) == sizes[im.name]
+        kp = np.array([p.xy for p in im.points2D])
+        for col, row in measured.get(im.name, []):
+            assert np.min(np.linalg.norm(kp - (col + 0.5, row + 0.5), axis=1)) < 1e-6
+        e = [np.linalg.norm(cam.img_from_cam(im.cam_from_world() * rec.points3D[p.point3D_id].xyz) - p.xy)
+             for p in im.points2D if p.has_point3D()]
+        v = ours[im.name]
+        # COLMAP's reprojection errors are our residuals (scan pixels of 80 um) and the shear's effect; a wrong
+        # pixel grid would add pixels (measured: within 0.016 px = 1.3 um of ours plus the shear)
+        rms_c, rms_o = np.sqrt(np.mean(np.square(e))), np.sqrt(np.mean(v))
+        assert 0.5 * rms_o < rms_c < rms_o + scan_cams[im.name] + 0.02, (im.name, rms_c, rms_o)
