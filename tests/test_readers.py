@@ -57,8 +57,12 @@ def test_camera_errors(tmp_path):
     p.write_text('[camera]\nfocal_length_mm = 150\nformat_mm = [230, 230]\nfocus = 1\n')
     with pytest.raises(InputError, match=r"camera.toml:4: \[camera\] unknown key 'focus'"):
         read_camera(p)
+    # a film camera without [fiducials] reads (film-mm projects need none); scans then need them (the inner
+    # orientation's validation, tests/test_bad_inputs.py)
     p.write_text('[camera]\nfocal_length_mm = 150\nformat_mm = [230, 230]\n')
-    with pytest.raises(InputError, match="needs a \\[fiducials\\] table"):
+    assert read_camera(p).camera.fiducial_ids == ()
+    p.write_text('[camera]\nfocal_length_mm = 150\nformat_mm = [230, 230]\nfiducials = 3\n')
+    with pytest.raises(InputError, match="unknown key 'fiducials'"):
         read_camera(p)
 
 
