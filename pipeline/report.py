@@ -359,11 +359,16 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
             parts.extend(_previews(stage_dirs["orthophoto"], g["cell_m"]))
         d = ortho.get("dsm")
         if d:
+            have = 100 * (1 - d["filled_share"])
+            how = {"dense": f"{have:.1f} % of the cells matched, the other {100 - have:.1f} % filled",
+                   "tie_points": f"{d.get('cells_measured', 0)} cells ({have:.2f} %) hold a tie point, the others "
+                                 f"are interpolated between them",
+                   "dem": f"the DEM gives {have:.1f} % of the cells, its holes ({100 - have:.1f} %) are filled"
+                   }.get(ortho.get("surface"), f"{have:.1f} % of the cells measured, {100 - have:.1f} % filled")
             parts.append(f"<p>Surface (dsm.tif): {d['width']} x {d['height']} cells of {d['cell_m']:g} m, heights "
-                         f"{_fmt(d['height_range_m'][0], 2)} to {_fmt(d['height_range_m'][1], 2)} m; "
-                         f"{100 * (1 - d['filled_share']):.1f} % of the cells measured, "
-                         f"{100 * d['filled_share']:.1f} % filled; {html.escape(d['count_meaning'])} (dsm_count.tif): "
-                         f"mean {_fmt(d['count_mean'], 2)}, max {d['count_max']}.</p>")
+                         f"{_fmt(d['height_range_m'][0], 2)} to {_fmt(d['height_range_m'][1], 2)} m; {how}; "
+                         f"{html.escape(d['count_meaning'])} (dsm_count.tif): mean {_fmt(d['count_mean'], 2)}, "
+                         f"max {d['count_max']}.</p>")
 
     if experiment and experiment.get("table"):
         parts.append(_control_plans(experiment))

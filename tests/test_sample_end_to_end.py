@@ -170,6 +170,7 @@ def test_sample_products(sample_project):
     # the report shows the mosaic and the DSM, and lists the product files by name only
     report = (work / "report" / "report.html").read_text()
     assert "Mosaic (mosaic.tif), decimated" in report and "Surface (dsm.tif), decimated" in report
+    assert re.search(r"[0-9.]+ % of the cells matched, the other [0-9.]+ % filled", report)  # surface = "dense"
     listed = re.search(r"cells of [0-9.]+ m \(([^)]*)\)", report).group(1)
     assert all(part.strip().endswith(".tif") or "per-image" in part for part in listed.split(",")), listed
 
