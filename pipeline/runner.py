@@ -430,7 +430,8 @@ class Runner:
                 for u in s.upstream:
                     if states[u].state != "fresh":
                         raise PipelineError(f"stage {s.name!r} needs {u!r}, which is {states[u].state}; run "
-                                            f"without --only, or run {u!r} first")
+                                            f"`run --until {s.name}` (the stages before it too), or run {u!r} "
+                                            f"first")
                 if st.state == "fresh" and s.name not in forced:
                     log.info("%-18s reused (key %s)", s.name, key[:12])
                     records.append({"stage": s.name, "ran": False, "seconds": 0.0})

@@ -292,3 +292,12 @@ def test_a_film_mm_project_needs_no_fiducials(sim_project):
     text = cam.read_text()
     cam.write_text(text[:text.index("[fiducials]")])
     assert main(["-q", "run", str(sim_project), "--until", "adjustment"]) == 0
+
+
+def test_only_a_stage_whose_upstream_is_missing_names_until(sim_project, capsys):
+    """Issue 19: `--only adjustment` on a fresh project says how to run it with what it needs."""
+    from pipeline.cli import main
+
+    assert main(["-q", "run", str(sim_project), "--only", "adjustment"]) == 1
+    err = capsys.readouterr().err
+    assert "needs 'import', which is missing" in err and "run --until adjustment" in err, err
