@@ -115,11 +115,11 @@ def orthorectify(project_path: Path, orientations_path: Path, quiet: bool = True
                                     camera=norm.camera, center_m=c, R=R))
     if not images:
         raise InputError("no scan has both an orientation and an inner orientation", orientations_path)
-    whole, _ = read_surface(dem_path)
+    whole, _ = read_surface(dem_path, crs=project.crs)  # (a DEM in another CRS is warped to the project's)
     z = whole.heights_m[np.isfinite(whole.heights_m)]
     b = np.array([footprint_bounds(im, (float(z.min()), float(z.max()))) for im in images])
     bounds = (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max())
-    dem, _ = read_surface(dem_path, bounds)
+    dem, _ = read_surface(dem_path, bounds, crs=project.crs)
     grid = orthophoto_grid(images, dem, conf.cell_m or None)
     out = project.work_dir / OUT
     staging = project.work_dir / f".{OUT}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
