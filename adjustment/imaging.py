@@ -16,6 +16,17 @@ from .errors import AdjustmentError
 ReadWindow = Callable[[int, int, int, int], np.ndarray]
 
 
+def window_of_array(img: np.ndarray, row0: int, col0: int, height: int, width: int) -> np.ndarray:
+    """The (height, width) window at (row0, col0) of an image in memory, zero-padded outside it: the
+    read-window protocol over an array."""
+    out = np.zeros((height, width) + img.shape[2:], img.dtype)
+    r0, c0 = max(row0, 0), max(col0, 0)
+    r1, c1 = min(row0 + height, img.shape[0]), min(col0 + width, img.shape[1])
+    if r1 > r0 and c1 > c0:
+        out[r0 - row0:r1 - row0, c0 - col0:c1 - col0] = img[r0:r1, c0:c1]
+    return out
+
+
 class PixelFilmError(AdjustmentError):
     """A pixel <-> film transformation that cannot be used (wrong shape, singular, not a transformation)."""
 

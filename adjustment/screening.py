@@ -31,7 +31,7 @@ import numpy as np
 from .block import Block
 from .intersection import resect_vertical
 from .rotation import AngleConvention, angles_from_rotation
-from .stereo import eo_from_block_pos, rays_from_film
+from .stereo import eo_from_block_pos, rays_from_film, space_intersection
 
 MAX_RAYS_PER_POINT = 8  # pairs are formed among a point's first rays only (8 rays: 28 pairs)
 HEIGHT_TOLERANCE = 0.15  # a pair whose points meet further from the ground than this fraction of the flying
@@ -249,22 +249,20 @@ def screen_block(block: Block, lever_arm_m=None, boresight_rad=None,
                     f"the POS rows of images {ids[a]!r} and {ids[b]!r} look swapped: their tie points fit only "
                     f"with the two rows exchanged ({dist:.0f} m apart); fix the image names of the two rows",
                     dist))
-    for i in suspect:
-        if i in swapped:
-            continue
-        out.findings.append(_single_pos_finding(block, i, centers, R, good, score[i], flying, conv))
+    singles = [i for i in suspect if i not in swapped]
+    if singles:  # the points the good images intersect, once for every suspect's resection
+        X, _ = space_intersection(block, centers, R, images=np.flatnonzero(good))
+        for i in singles:
+            out.findings.append(_single_pos_finding(block, i, centers, R, X, score[i], flying, conv))
 
     _screen_ground(block, centers, R, good, flying, out)
     return out
 
 
-def _single_pos_finding(block: Block, i: int, centers, R, good, score: float, flying: float, conv) -> Finding:
-    """A suspect image: resected from the points its good neighbours intersect, compared with its POS."""
+def _single_pos_finding(block: Block, i: int, centers, R, X, score: float, flying: float, conv) -> Finding:
+    """A suspect image: resected from the points X its good neighbours intersect, compared with its POS."""
     ids = block.image_ids
     o = block.observations
-    from .stereo import space_intersection
-
-    X, rays = space_intersection(block, centers, R, images=np.flatnonzero(good))
     mine = np.flatnonzero(o.image_index == i)
     mine = mine[np.isfinite(X[o.point_index[mine], 0])]
     if np.isfinite(score):

@@ -5,7 +5,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import tempfile
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -52,3 +56,29 @@ def _strict(v):
 def write_json_atomic(path: Path, value) -> None:
     """JSON (indented, sorted keys; NaN written as null) written atomically."""
     write_text_atomic(path, json.dumps(_strict(value), indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def swap_folder(staging: Path, final: Path, retired: Path) -> None:
+    """Put a finished folder in place: the previous `final` renamed to `retired`, `staging` renamed to `final`,
+    then the retired one removed. Readers see the old folder or the new one; a kill between the renames leaves
+    the finished `staging` (the runner adopts a stage's, pipeline.runner.Runner._cleanup_leftovers)."""
+    if final.exists():
+        os.replace(final, retired)
+    os.replace(staging, final)
+    shutil.rmtree(retired, ignore_errors=True)
+
+
+@contextmanager
+def staged_folder(final: Path) -> Iterator[Path]:
+    """A folder to fill beside `final` (`.<name>.partial-<pid>-<random>`): swapped into place when the block
+    ends, removed when it raises, so `final` is never half-written."""
+    final = Path(final)
+    token = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    staging = final.parent / f".{final.name}.partial-{token}"
+    staging.mkdir(parents=True)
+    try:
+        yield staging
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    swap_folder(staging, final, final.parent / f".{final.name}.old-{token}")

@@ -8,17 +8,14 @@ needs to meet a map-scale tolerance from an editable table of specifications."""
 
 from __future__ import annotations
 
-import os
-import shutil
 import tomllib
-import uuid
 from pathlib import Path
 
 from adjustment.errors import AdjustmentError as MathAdjustmentError
 from adjustment.quality import adjust_with_quality
 
 from .artifacts import SUMMARY
-from .atomic import write_json_atomic, write_text_atomic
+from .atomic import staged_folder, write_json_atomic, write_text_atomic
 from .errors import InputError
 from .runner import Runner
 from .stages.adjustment_stage import AdjustmentConf, load_block, load_calibration, options_from_conf
@@ -153,17 +150,11 @@ def control_plans(runner: Runner, tolerances_path: Path | None = None) -> dict:
                "calibration": conf.calibration or None}
     text = format_table(table) + "\n\n" + "\n".join(r["text"] for r in rec) + "\n"
     out = project.work_dir / "experiments" / "control-plans"
-    tmp = out.parent / f".control-plans.partial-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    tmp.mkdir(parents=True)
-    write_json_atomic(tmp / SUMMARY, summary)
-    write_text_atomic(tmp / "table.txt", text)
-    write_text_atomic(tmp / "tolerances.toml", DEFAULT_TOLERANCES if tolerances_path is None
-                      else Path(tolerances_path).read_text())
-    old = out.parent / f".control-plans.old-{uuid.uuid4().hex[:6]}"
-    if out.exists():
-        os.replace(out, old)
-    os.replace(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
+    with staged_folder(out) as tmp:
+        write_json_atomic(tmp / SUMMARY, summary)
+        write_text_atomic(tmp / "table.txt", text)
+        write_text_atomic(tmp / "tolerances.toml", DEFAULT_TOLERANCES if tolerances_path is None
+                          else Path(tolerances_path).read_text())
     summary["folder"] = str(out)
     summary["text"] = text
     return summary

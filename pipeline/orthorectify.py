@@ -18,9 +18,6 @@ Outputs in work/<project>/orthorectify/: `<image>.tif` per image (COG), `mosaic.
 from __future__ import annotations
 
 import csv
-import os
-import shutil
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -30,9 +27,9 @@ from adjustment.rotation import AngleConvention, rotation_from_angles
 from .artifacts import SUMMARY, inner
 from .artifacts.imported import load_normalized
 from .artifacts.products import MOSAIC, SEAMS
-from .atomic import write_json_atomic
+from .atomic import staged_folder, write_json_atomic
 from .errors import InputError
-from .runner import Runner
+from .runner import ProjectLock, Runner
 
 OUT = "orthorectify"
 
@@ -85,7 +82,8 @@ def orthorectify(project_path: Path, orientations_path: Path, quiet: bool = True
     from orthophoto.rectify import footprint_bounds
 
     from .project import load_project
-    from .rasters import RasterWindowReader, read_surface, write_mosaic, write_orthophotos
+    from .rasters import (RasterWindowReader, read_surface, surface_height_range, write_mosaic,
+                          write_orthophotos)
     from .stages import registered, stage_configs
     from .stages.products import OrthophotoConf
 
@@ -115,16 +113,14 @@ def orthorectify(project_path: Path, orientations_path: Path, quiet: bool = True
                                     camera=norm.camera, center_m=c, R=R))
     if not images:
         raise InputError("no scan has both an orientation and an inner orientation", orientations_path)
-    whole, _ = read_surface(dem_path, crs=project.crs)  # (a DEM in another CRS is warped to the project's)
-    z = whole.heights_m[np.isfinite(whole.heights_m)]
-    b = np.array([footprint_bounds(im, (float(z.min()), float(z.max()))) for im in images])
+    z_range = surface_height_range(dem_path)  # (the DEM's heights: its CRS does not matter for them)
+    b = np.array([footprint_bounds(im, z_range) for im in images])
     bounds = (b[:, 0].min(), b[:, 1].min(), b[:, 2].max(), b[:, 3].max())
-    dem, _ = read_surface(dem_path, bounds, crs=project.crs)
+    dem, _ = read_surface(dem_path, bounds, crs=project.crs)  # (a DEM in another CRS is warped to the project's)
     grid = orthophoto_grid(images, dem, conf.cell_m or None)
     out = project.work_dir / OUT
-    staging = project.work_dir / f".{OUT}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    staging.mkdir(parents=True)
-    try:
+    # under the project's lock: a concurrent `run` cleans the work folder's leftover staging folders
+    with ProjectLock(project.work_dir, "orthorectify", quiet=quiet), staged_folder(out) as staging:
         per_image = write_orthophotos([(im, grid, dem, staging / f"{im.name}.tif") for im in images], project.crs,
                                       workers=conf.workers)
         write_mosaic(staging / MOSAIC, Mosaic(images, grid, dem), project.crs, seams_path=staging / SEAMS,
@@ -135,13 +131,5 @@ def orthorectify(project_path: Path, orientations_path: Path, quiet: bool = True
                             "y0_m": grid.y0_m},
                    "files": {"per_image": [p.name for p in per_image], "mosaic": MOSAIC, "seams": SEAMS}}
         write_json_atomic(staging / SUMMARY, summary)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    old = project.work_dir / f".{OUT}.old-{uuid.uuid4().hex[:8]}"
-    if out.exists():
-        os.replace(out, old)
-    os.replace(staging, out)
-    shutil.rmtree(old, ignore_errors=True)
     summary["folder"] = str(out)
     return summary

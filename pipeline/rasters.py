@@ -129,6 +129,29 @@ def read_surface(path: str | Path, bounds_m: tuple[float, float, float, float] |
         return Surface(h, full.window(r0, c0, r1 - r0, c1 - c0)), ds.crs
 
 
+def surface_height_range(path: str | Path, band: int = 1) -> tuple[float, float]:
+    """The lowest and highest height of a DEM (m), read block by block (bounded memory, however large the DEM;
+    nothing is written beside it)."""
+    path = Path(path)
+    try:
+        ds = rasterio.open(path)
+    except rasterio.errors.RasterioIOError as e:
+        raise RasterError(f"cannot open the DEM ({e}); check [orthophoto] dem in the project file", path) from None
+    lo, hi = np.inf, -np.inf
+    with ds:
+        for _, window in ds.block_windows(band):
+            a = ds.read(band, window=window, masked=True)
+            h = a.compressed().astype(np.float64)
+            if ds.nodata is not None and not np.isnan(ds.nodata):
+                h = h[h != ds.nodata]
+            h = h[np.isfinite(h)]
+            if h.size:
+                lo, hi = min(lo, float(h.min())), max(hi, float(h.max()))
+    if not lo <= hi:
+        raise RasterError("the DEM holds no height", path)
+    return lo, hi
+
+
 def _warped_surface(ds, path: Path, bounds_m, band: int, crs, cell_m) -> Surface:
     """The DEM warped onto a grid in another CRS over bounds (required)."""
     from rasterio.warp import reproject, transform_bounds

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from .artifacts import MANIFEST, SUMMARY, read_manifest
-from .atomic import write_json_atomic, write_text_atomic
+from .atomic import swap_folder, write_json_atomic, write_text_atomic
 from .codehash import CodeHasher
 from .config import config_key_dict
 from .errors import InputError, PipelineError, StageError, missing_file, stage_failure
@@ -490,12 +490,7 @@ class Runner:
             raise
         finally:
             ctx.close()
-        final = project.stage_dir(stage.name)
-        retired = project.retired_dir(stage.name, token)
-        if final.exists():
-            os.replace(final, retired)
-        os.replace(staging, final)
-        shutil.rmtree(retired, ignore_errors=True)
+        swap_folder(staging, project.stage_dir(stage.name), project.retired_dir(stage.name, token))
         return seconds
 
     # ------------------------------------------------------------------ cleaning

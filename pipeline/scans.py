@@ -1,4 +1,5 @@
-"""Scan files: probing their size and reading windows with rasterio (the whole scan is never read here)."""
+"""Scan files: probing their size and reading windows with rasterio (window by window; only a file without
+random access, a JPEG or PNG, is decoded whole, once per reader)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+
+from adjustment.imaging import window_of_array
 
 log = logging.getLogger("pipeline.scans")
 
@@ -95,13 +98,7 @@ class WindowReader:
             return self._ds.read(1, window=Window(col0, row0, width, height), boundless=True, fill_value=0)
         if self._full is None:
             self._full = self._ds.read(1)
-        full = self._full
-        out = np.zeros((height, width), full.dtype)
-        r0, c0 = max(row0, 0), max(col0, 0)
-        r1, c1 = min(row0 + height, full.shape[0]), min(col0 + width, full.shape[1])
-        if r1 > r0 and c1 > c0:
-            out[r0 - row0:r1 - row0, c0 - col0:c1 - col0] = full[r0:r1, c0:c1]
-        return out
+        return window_of_array(self._full, row0, col0, height, width)
 
     def overview(self, factor: int) -> np.ndarray:
         """The scan decimated by an integer factor (rasterio resamples while reading: bounded memory)."""

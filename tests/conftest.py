@@ -136,13 +136,10 @@ def write_calibration(path: Path, truth) -> Path:
 def array_reader(img: np.ndarray):
     """A `read_window(row0, col0, height, width)` over an in-memory image, zero-padded outside it."""
 
+    from adjustment.imaging import window_of_array
+
     def read_window(row0, col0, height, width):
-        out = np.zeros((height, width), img.dtype)
-        rs, cs = max(row0, 0), max(col0, 0)
-        re, ce = min(row0 + height, img.shape[0]), min(col0 + width, img.shape[1])
-        if re > rs and ce > cs:
-            out[rs - row0:re - row0, cs - col0:ce - col0] = img[rs:re, cs:ce]
-        return out
+        return window_of_array(img, row0, col0, height, width)
 
     return read_window
 
