@@ -12,6 +12,9 @@ parameter the size (um) of its effect near the format edge, which keeps the norm
   s = the photo base, 0.4 x the format side.
 * ``brown``: radial k1..k3 (``u r^2``, ``u r^4``, ``u r^6``), decentering p1, p2, affinity and shear
   (``dx = a1 u + a2 v``), s = half the format side. These correct the camera's known Brown distortion.
+* ``radial``: Brown's radial terms k1..k3 alone (named radial_k1_um ...), s = half the format side: the lens
+  distortion of a consumer camera. In a block without ground control, decentering, affinity and shear are
+  hardly told apart from the images' tilts and the block's shape, and the iterations crawl along that valley.
 
 Interior self-calibration (f, x0, y0) is not a polynomial and lives in `adjustment.jacobians`.
 """
@@ -103,7 +106,11 @@ def _brown() -> list[APTerm]:
             APTerm("brown_shear_um", V, {})]
 
 
-POLYNOMIAL_MODELS = ("bauer", "ebner", "brown")
+def _radial() -> list[APTerm]:
+    return [APTerm(t.name.replace("brown_", "radial_"), t.px, t.py) for t in _brown()[:3]]
+
+
+POLYNOMIAL_MODELS = ("bauer", "ebner", "brown", "radial")
 AP_MODELS = POLYNOMIAL_MODELS + ("interior",)
 INTERIOR_NAMES = ("interior_df_um", "interior_dx0_um", "interior_dy0_um")
 
@@ -125,7 +132,8 @@ class APSet:
 
 
 def ap_set(models, format_mm: tuple[float, float]) -> APSet:
-    """The AP terms of the selected models ('bauer', 'ebner', 'brown'; 'interior' is handled elsewhere)."""
+    """The AP terms of the selected models ('bauer', 'ebner', 'brown', 'radial'; 'interior' is handled
+    elsewhere)."""
     terms, scales = [], []
     side = float(max(format_mm))
     for m in models:
@@ -137,9 +145,9 @@ def ap_set(models, format_mm: tuple[float, float]) -> APSet:
         elif m == "ebner":
             s = 0.4 * side
             new = _ebner()
-        elif m == "brown":
+        elif m in ("brown", "radial"):
             s = 0.5 * side
-            new = _brown()
+            new = _brown() if m == "brown" else _radial()
         else:
             raise AdjustmentInputError(f"unknown additional-parameter model {m!r}; choose from {AP_MODELS}")
         terms += new

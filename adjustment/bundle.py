@@ -691,6 +691,15 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
     X0[ctrl_pts] = np.where(np.isfinite(ctrl_xyz[ctrl_pts]), ctrl_xyz[ctrl_pts], X0[ctrl_pts])
     rays = np.bincount(op[f_img > 0], minlength=n_pts)  # rays that carry weight
     undetermined = (as_tie == "tie") & ((rays < 2) | ~np.all(np.isfinite(X0), axis=1))
+    wt = f_img > 0
+    narrow = _narrow_points(op[wt], oi[wt], X0, C0, options.min_ray_angle_deg) & (as_tie == "tie") & ~undetermined
+    # cheirality: a tie point intersected behind a camera that sees it (a mismatch whose rays meet above the
+    # cameras) is no point of the ground
+    qz = np.einsum("nij,ni->nj", R0[oi[wt]], X0[op[wt]] - C0[oi[wt]])[:, 2]
+    behind = np.zeros(n_pts, bool)
+    np.logical_or.at(behind, op[wt], ~(qz < 0))
+    behind &= (as_tie == "tie") & ~undetermined & ~narrow & np.all(np.isfinite(X0), axis=1)
+    undetermined |= narrow | behind
     # a control point whose survey is left out (weight 0), or only partly surveyed (XY or height points),
     # needs two weighted rays like a tie point
     gcp_off = np.zeros(n_pts, bool)
@@ -713,7 +722,11 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
                                    f"image measurements nor POS; remove it or measure tie points in it")
     if undetermined.any():
         diagnosis.append({"parameters": [f"{int(undetermined.sum())} object point(s)"], "kind": "points",
-                          "action": "left out", "reason": "fewer than two rays or a degenerate intersection",
+                          "action": "left out", "reason": "fewer than two rays or a degenerate intersection"
+                          + (f"; {int(narrow.sum())} whose rays meet at less than min_ray_angle_deg = "
+                             f"{options.min_ray_angle_deg:g} deg" if narrow.any() else "")
+                          + (f"; {int(behind.sum())} intersected behind a camera (mismatches)" if behind.any()
+                             else ""),
                           "remedy": "measure them in more images"})
 
     # POS rows, groups and weights
@@ -722,14 +735,32 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
     if use_pos:
         m = len(pos.image_index)
         gn = np.arange(m) if options.use_gnss else empty
-        im_rows = np.arange(m) if options.use_imu else empty
+        # the POS error model the data can carry: IMU terms only with attitudes, drifts only with times
+        has_att = np.all(np.isfinite(np.asarray(pos.angles_rad, float)), axis=1)
+        timed = bool(np.all(np.isfinite(np.asarray(pos.time_s, float))))
+        im_rows = np.flatnonzero(has_att) if options.use_imu else empty
         uncal = options.pos_mode == PosMode.UNCALIBRATED
+        if options.use_imu and not has_att.any():
+            diagnosis.append({"parameters": ["IMU observations, boresight, IMU shifts and drifts"], "kind": "pos_model",
+                              "action": "not used", "reason": "the POS has no attitudes (GNSS positions only)",
+                              "remedy": "give attitude columns in the pos file to use an IMU"})
+        if uncal and not timed and (options.gnss_drift != Grouping.NONE or options.imu_drift != Grouping.NONE):
+            diagnosis.append({"parameters": ["GNSS and IMU drifts"], "kind": "pos_model", "action": "not estimated",
+                              "reason": "the POS has no exposure times (a drift is per second)",
+                              "remedy": "give a time_s column in the pos file"})
+        if uncal and not timed and Grouping.STRIP in (options.gnss_shift, options.imu_shift):
+            diagnosis.append({"parameters": ["GNSS and IMU shifts"], "kind": "pos_model", "action": "one per block",
+                              "reason": "without exposure times the strips are a guess from the positions' order "
+                                        "and course (a drone's or a photo index's), not flight lines",
+                              "remedy": "give time_s (and a strip column) in the pos file for per-strip shifts"})
+        drift = (lambda g: g if timed else Grouping.NONE)  # noqa: E731
+        shift = (lambda g: g if timed or g != Grouping.STRIP else Grouping.BLOCK)  # noqa: E731
         if options.use_gnss:
-            groups["gnss_shift"] = pos_groups(pos, options.gnss_shift if uncal else Grouping.NONE)
-            groups["gnss_drift"] = pos_groups(pos, options.gnss_drift if uncal else Grouping.NONE)
-        if options.use_imu:
-            groups["imu_shift"] = pos_groups(pos, options.imu_shift if uncal else Grouping.NONE)
-            groups["imu_drift"] = pos_groups(pos, options.imu_drift if uncal else Grouping.NONE)
+            groups["gnss_shift"] = pos_groups(pos, shift(options.gnss_shift) if uncal else Grouping.NONE)
+            groups["gnss_drift"] = pos_groups(pos, drift(options.gnss_drift) if uncal else Grouping.NONE)
+        if im_rows.size:
+            groups["imu_shift"] = pos_groups(pos, shift(options.imu_shift) if uncal else Grouping.NONE)
+            groups["imu_drift"] = pos_groups(pos, drift(options.imu_drift) if uncal else Grouping.NONE)
         sx = (np.full((m, 3), options.gnss_sigma_m) if options.gnss_sigma_m is not None
               else np.asarray(pos.sigma_xyz_m, float))
         sa = (np.full((m, 3), options.imu_sigma_rad) if options.imu_sigma_rad is not None
@@ -745,7 +776,7 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
     layout = build_layout(
         aps, "interior" in options.additional_parameters, options.interior_sigma_um, options.ap_sigma_um,
         lever0, options.estimate_lever_arm and uncal, options.lever_arm_sigma_m, bore0,
-        options.estimate_boresight and uncal, options.boresight_sigma_rad,
+        options.estimate_boresight and uncal and im_rows.size > 0, options.boresight_sigma_rad,
         (groups["gnss_shift"], groups["gnss_drift"]) if "gnss_shift" in groups else None,
         (groups["imu_shift"], groups["imu_drift"]) if "imu_shift" in groups else None,
         {"gnss_shift": options.gnss_shift_sigma_m, "gnss_drift": options.gnss_drift_sigma_m_s,
@@ -883,9 +914,16 @@ def adjust_internal(block: Block, options: AdjustmentOptions, rw: Reweighting | 
 def _iterate(block: Block, P: _Problem, state: _State, ne, res, red0, fac0, plan, options: AdjustmentOptions,
              redundancy: int, log: list[dict]):
     """Gauss-Newton with Levenberg-Marquardt damping as fallback until the corrections are below
-    tolerance_sigma (in conditional sigmas, or the whole step in the metric of N); appends to ``log``."""
+    tolerance_sigma (in conditional sigmas, or the whole step in the metric of N); appends to ``log``. Once a
+    step needed damping, every step gets its geodesic acceleration (_acceleration): curved valleys of the cost
+    are followed instead of crawled along.
+
+    The sigmas are the a-posteriori ones where the weights are too optimistic (sigma0 above 1: a camera or
+    matcher whose a-priori sigmas are far below its residuals, before the variance components rescale them):
+    a correction is measured against the precision the solution actually has."""
     n_img = P.n_img
     lam = 0.0
+    accelerate = False  # geodesic acceleration (_acceleration), from the first damped step on
     converged = False
     it = 0
     it0 = len(log)
@@ -894,12 +932,26 @@ def _iterate(block: Block, P: _Problem, state: _State, ne, res, red0, fac0, plan
             if red0 is not None and fac0 is not None and lam == 0.0:
                 red, fac = red0, fac0
             else:
-                red = reduce(ne, lam, plan)
+                try:
+                    red = reduce(ne, lam, plan)
+                except np.linalg.LinAlgError:
+                    raise ConvergenceError(f"the adjustment diverged in iteration {it0 + it}: a point's normal "
+                                           f"equations became singular (sigma0 {np.sqrt(ne.cost / redundancy):.3g}); "
+                                           f"check the approximate values and gross errors in the observations") \
+                        from None
                 fac = Factor(red.S)
             red0 = fac0 = None
             plan = red.plan
             dr = fac.solve(red.rhs)
             dp = back_substitute(ne, red, dr)
+            if accelerate:
+                # once Gauss-Newton needed damping: follow the curvature of the residuals along the step
+                a_r, a_p = _acceleration(P, state, res, dr, dp, lam, plan, fac)
+                dg = np.concatenate([ne.diagonal()[0].ravel(), ne.diagonal()[2]])
+                wv = np.sqrt(np.sum(dg * dr**2) + np.sum(ne.diagonal()[1].ravel() * dp.ravel()**2))
+                wa = np.sqrt(np.sum(dg * a_r**2) + np.sum(ne.diagonal()[1].ravel() * a_p.ravel()**2))
+                if wa <= 0.75 * wv:  # accepted when the correction stays smaller than the step
+                    dr, dp = dr + 0.5 * a_r, dp + 0.5 * a_p
             trial = _apply_step(P, state, dr, dp)
             ne_t, res_t, _ = _linearize(P, trial)
             de, dpd, dgd = ne.diagonal()
@@ -909,10 +961,12 @@ def _iterate(block: Block, P: _Problem, state: _State, ne, res, red0, fac0, plan
             # of its (marginal) sigmas (Cauchy-Schwarz), so weak directions wandering inside their sigma pass
             decrement = float(dr @ np.concatenate([ne.be.ravel(), ne.bg]) + dp.ravel() @ ne.bp.ravel())
             moved = float(np.sqrt(max(decrement, 0.0)))
-            done = ratio < options.tolerance_sigma or moved < options.tolerance_sigma
+            scale = max(1.0, float(np.sqrt(ne.cost / max(redundancy, 1))))  # a-posteriori sigma0, at least 1
+            done = ratio < options.tolerance_sigma * scale or moved < options.tolerance_sigma * scale
             if ne_t.cost <= ne.cost * (1 + 1e-10) or done:
                 break
             lam = 1e-4 if lam == 0 else lam * 10.0
+            accelerate = True
             if lam > 1e8:
                 raise ConvergenceError(f"the adjustment diverged: no step reduces the weighted residuals "
                                        f"(sigma0 {np.sqrt(ne.cost / redundancy):.3g}); check the approximate "
@@ -937,6 +991,39 @@ def _iterate(block: Block, P: _Problem, state: _State, ne, res, red0, fac0, plan
                                f"{_moved_most(block, P, *last)}; check those for gross errors (or raise "
                                f"max_iterations)")
     return state, ne, res, it, plan
+
+
+def _acceleration(P: _Problem, state: _State, res: dict, dr: np.ndarray, dp: np.ndarray, lam: float,
+                  plan, fac, h: float = 0.1, eps: float = 1e-3):
+    """Geodesic acceleration of a damped step (Transtrum & Sethna 2012): the correction (a_r, a_p) of the step
+    (dr, dp) for the curvature of the residuals along it, from the same factor; the step becomes v + a / 2.
+
+    The second directional derivative of every residual group along v is taken by finite differences,
+    l'' = 2 / h ((l(x + h v) - l(x)) / h - (l(x + eps v) - l(x)) / eps), and a solves N a = J^T P l''. A block
+    whose solution lies along a curved valley (a lens's radial distortion against the bending of a block held
+    only by consumer GNSS heights) is followed along the curve instead of crawled along its tangents."""
+    _, r_h, _ = _linearize(P, _apply_step(P, state, h * dr, h * dp))
+    _, r_e, _ = _linearize(P, _apply_step(P, state, eps * dr, eps * dp))
+
+    def dd(k):
+        return (2.0 / h) * ((r_h[k] - res[k]) / h - (r_e[k] - res[k]) / eps)
+
+    from dataclasses import replace as _replace
+
+    image = _replace(res["image_blocks"], l=dd("image"))
+    rows = [_replace(res[f"{k}_blocks"], l=dd(k)) for k in ("gnss", "imu", "geodetic") if f"{k}_blocks" in res]
+    L = P.layout
+    link = None
+    if P.link_unknown.size:
+        link = (P.link_unknown, L.free_position()[P.link_idx], 1.0 / LINK_SIGMA_M**2,
+                np.zeros((P.link_unknown.size, 3)))
+    cw = res["constraint_w"]
+    ne2 = assemble(P.n_img, len(P.unknown_points), L.n_free, image, rows, P.gcp_unknown, P.gcp_w,
+                   np.zeros_like(res["gcp"]), res["prior_cols"], res["prior_w"], np.zeros_like(res["prior"]),
+                   res["constraint_coef"], cw, np.zeros_like(res["constraint"]), link)
+    red2 = reduce(ne2, lam, plan)
+    a_r = fac.solve(red2.rhs)
+    return a_r, back_substitute(ne2, red2, a_r)
 
 
 def _same_constraints(a: Constraints, b: Constraints, tol: float = 1e-3) -> bool:
@@ -1015,6 +1102,32 @@ def _check_block(block: Block) -> None:
         raise AdjustmentInputError("Block.ground lists a point twice; keep one row per surveyed point")
 
 
+def _narrow_points(op: np.ndarray, oi: np.ndarray, X: np.ndarray, C: np.ndarray, min_deg: float) -> np.ndarray:
+    """Points (bool, n_points) whose rays (camera centre -> point, the weighted ones op/oi) all meet at less than
+    min_deg: seen only from nearly the same place, their depth is undetermined and its linearisation unstable."""
+    n = X.shape[0]
+    out = np.zeros(n, bool)
+    if min_deg <= 0 or op.size == 0:
+        return out
+    d = X[op] - C[oi]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    order = np.argsort(op, kind="stable")
+    p, d = op[order], d[order]
+    first = np.r_[0, np.flatnonzero(np.diff(p)) + 1]
+    ref = np.repeat(d[first], np.diff(np.r_[first, p.size]), axis=0)
+    ang = np.degrees(np.arccos(np.clip(np.sum(d * ref, axis=1), -1.0, 1.0)))
+    spread = np.zeros(n)
+    np.maximum.at(spread, p, np.nan_to_num(ang, nan=180.0))
+    # the largest angle to the first ray is at least half the largest angle between any two rays
+    cand = np.flatnonzero((spread < 2.0 * min_deg) & np.isin(np.arange(n), p))
+    for q in cand:
+        r = d[p == q]
+        cosines = np.clip(r @ r.T, -1.0, 1.0)
+        if np.degrees(np.arccos(cosines.min())) < min_deg:
+            out[q] = True
+    return out
+
+
 def _approximate_eo(block: Block, conv: AngleConvention, pos, lever0, bore0, cam):
     n_img = len(block.image_ids)
     if block.approx_centers_m is not None and block.approx_angles_rad is not None:
@@ -1027,24 +1140,48 @@ def _approximate_eo(block: Block, conv: AngleConvention, pos, lever0, bore0, cam
         return C0, A0
     C0 = np.full((n_img, 3), np.nan)
     A0 = np.full((n_img, 3), np.nan)
+    positions_only = np.zeros(n_img, bool)
     if pos is not None:
         C0, A0, _ = eo_from_pos(pos, n_img, lever0, bore0, conv)
+        # GNSS without attitudes: the antenna stands for the centre (the lever arm needs the attitude)
+        idx = np.asarray(pos.image_index, int)
+        no_att = ~np.all(np.isfinite(np.asarray(pos.angles_rad, float)), axis=1)
+        C0[idx[no_att]] = np.asarray(pos.antenna_xyz_m, float)[no_att]
+        positions_only[idx[no_att]] = True
     missing = np.flatnonzero(~np.all(np.isfinite(C0), axis=1))
+    obs = block.observations
+    resected_on_ground = np.zeros(n_img, bool)
     if missing.size:
         # spatial resection from the surveyed points (control and check) measured in the image
         g = block.ground
-        obs = block.observations
         where = {int(p): k for k, p in enumerate(g.point_index)}
         for i in missing:
             sel = np.flatnonzero((np.asarray(obs.image_index) == i) &
                                  np.isin(obs.point_index, list(where)))
-            if sel.size < 3:
-                raise AdjustmentInputError(
-                    f"image {block.image_ids[i]!r} has no approximate orientation: it has no POS and only "
-                    f"{sel.size} surveyed point(s) for a resection; give Block.approx_centers_m / "
-                    f"approx_angles_rad (e.g. a DG solution) or measure 3+ surveyed points in it")
-            xyz = np.asarray(g.xyz_m, float)[[where[int(p)] for p in obs.point_index[sel]]]
-            C0[i], A0[i] = resect_vertical(obs.xy_film_mm[sel], xyz, cam, conv)
+            if sel.size >= 3:
+                xyz = np.asarray(g.xyz_m, float)[[where[int(p)] for p in obs.point_index[sel]]]
+                C0[i], A0[i] = resect_vertical(obs.xy_film_mm[sel], xyz, cam, conv)
+                resected_on_ground[i] = True
+    complete = np.all(np.isfinite(C0), axis=1) & np.all(np.isfinite(A0), axis=1)
+    if not complete.all():
+        # attitudes of GNSS-only images and orientations of images without POS from the tie points
+        from .approximations import complete_orientations
+
+        ap = complete_orientations(obs.image_index, obs.point_index, obs.xy_film_mm, obs.sigma_mm,
+                                   len(block.point_ids), cam, conv, C0, A0,
+                                   ["surveyed-point resection" if r else "pos" for r in resected_on_ground])
+        C0, A0 = ap.centers_m, ap.angles_rad
+        block.meta["approximations"] = {"sources": {s: ap.source.count(s) for s in sorted(set(ap.source))},
+                                        **ap.figures}
+        lacking = np.flatnonzero(~(np.all(np.isfinite(C0), axis=1) & np.all(np.isfinite(A0), axis=1)))
+        if lacking.size:
+            i = int(lacking[0])
+            has = "a GNSS position but no attitude" if positions_only[i] else "no POS"
+            raise AdjustmentInputError(
+                f"image {block.image_ids[i]!r} ({lacking.size} image(s) like it) has no approximate orientation: it "
+                f"has {has}, fewer than 3 surveyed points for a resection and too few tie points shared with the "
+                f"oriented images; give its POS, measure 3+ surveyed points in it, or Block.approx_centers_m / "
+                f"approx_angles_rad")
     return C0, A0
 
 

@@ -102,7 +102,7 @@ class AdjustmentOptions:
                                                           "phi_omega_kappa or omega_phi_kappa; empty: the POS's "
                                                           "(frame.json)")
     additional_parameters: tuple[str, ...] = _opt((), "self-calibration additional parameters, any of bauer, ebner, "
-                                                      "brown, interior (f, x0, y0)")
+                                                      "brown, radial (Brown's k1..k3 alone), interior (f, x0, y0)")
     ap_sigma_um: float = _opt(5.0, "a-priori sigma of every polynomial additional parameter (virtual observation 0 +- "
                                    "sigma), film um")
     interior_sigma_um: float = _opt(20.0, "a-priori sigma of the focal length and principal point corrections, film "
@@ -155,6 +155,8 @@ class AdjustmentOptions:
                                                "or none")
     imu_drift_sigma_rad_s: float | None = _opt(None, "sigma (rad/s) of a prior 0 +- sigma on every IMU drift; empty: "
                                                      "free")
+    min_ray_angle_deg: float = _opt(1.0, "tie points whose rays all meet at a smaller angle (seen only from nearly "
+                                         "the same place: no depth) are left out (deg; 0 keeps them)")
     max_iterations: int = _opt(30, "Gauss-Newton iterations at most")
     tolerance_sigma: float = _opt(1e-2, "converged when every correction is below this many of its conditional sigma")
     on_rank_defect: OnRankDefect = _opt(OnRankDefect.DROP, "not-estimable combinations: drop (fixed and reported) or "
@@ -246,6 +248,9 @@ class AdjustmentOptions:
                                        f"choose from {list(AP_MODELS)}")
         if len(set(aps)) != len(aps):
             raise AdjustmentInputError(f"AdjustmentOptions.additional_parameters lists a model twice: {aps}")
+        if "brown" in aps and "radial" in aps:
+            raise AdjustmentInputError("AdjustmentOptions.additional_parameters: 'radial' is the radial part of "
+                                       "'brown'; give one of them")
         object.__setattr__(self, "additional_parameters", aps)
         for name in ("ap_sigma_um", "interior_sigma_um", "tolerance_sigma", "weak_sigma_ratio", "null_sigma_ratio",
                      "nominal_gnss_shift_m", "nominal_gnss_drift_m_s", "nominal_imu_shift_rad",

@@ -50,6 +50,7 @@ def pos_groups(pos: PosObservations, grouping: Grouping | str) -> PosGroups:
         strips, index = np.unique(np.asarray(pos.strip), return_inverse=True)
         labels = [f"strip {int(s)}" for s in strips]
     t = np.asarray(pos.time_s, float)
+    t = np.where(np.isfinite(t), t, 0.0)  # no times (positions only): shifts need none, drifts are not formed
     t0 = np.array([t[index == g].min() for g in range(len(labels))])
     return PosGroups(grouping, index, labels, t0, t - t0[index])
 

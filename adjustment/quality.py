@@ -58,9 +58,10 @@ from scipy import stats
 
 from .block import Block
 from .bundle import AdjustmentResult, Internals, Reweighting, adjust_internal
-from .errors import AdjustmentError
+from .errors import AdjustmentError, ConvergenceError
 from .influence import Influence, compute_influence
 from .options import AdjustmentOptions, DanishMode, SnoopingMode
+from .quality_prescreen import prescreen_two_ray_points
 from .quality_report import QualityReport, _Reporting
 from .quality_snooping import _Snooping
 from .quality_stats import (AP_KINDS, DEG, GroupQuality, _Failing, _Rows, _scatter, _Stats, danish_weight, joint_test,
@@ -102,6 +103,8 @@ class _QC(_Snooping, _Vce, _Reporting):
         self.vce_converged = False
         self.danish_info: dict = {"ran": False}
         self.estimability = None
+        self.prescreen_info: dict | None = None
+        self.never_readmit: set = set()  # (group, row) of the pre-screened gross errors
 
     def _reweighting(self, start: AdjustmentResult | None) -> Reweighting:
         g = self.rows
@@ -125,7 +128,26 @@ class _QC(_Snooping, _Vce, _Reporting):
         if influence:
             self.influence = None
         try:
-            self.result, self.internals = adjust_internal(self.block, opts, rw)
+            try:
+                self.result, self.internals = adjust_internal(self.block, opts, rw)
+            except ConvergenceError as first_failure:
+                # gross two-ray tie points (once per block): left out, and the adjustment again
+                pre = prescreen_two_ray_points(self.block, opts, rw) if self.prescreen_info is None else None
+                if pre is None or not len(pre.rows):
+                    raise
+                saved = (self.prescreen_info, [(R.accepted.copy(), R.base.copy()) for R in self.rows.values()],
+                         list(self.rejected), set(self.never_readmit))
+                self.prescreen_info = pre.summary()
+                self._record_prescreen(pre)
+                try:
+                    self.result, self.internals = adjust_internal(self.block, opts, self._reweighting(pre.start))
+                except (AdjustmentError, np.linalg.LinAlgError):
+                    # the pre-screening did not help: undone, and the first failure is the one to report
+                    self.prescreen_info, accepted, self.rejected, self.never_readmit = saved
+                    for R, (a, b) in zip(self.rows.values(), accepted):
+                        R.accepted[:], R.base[:] = a, b
+                    raise first_failure from None
+                self._log("pre-screening of two-ray tie points", len(pre.rows))
         except AdjustmentError as e:  # say where in the quality control it failed
             last = self.log[-1]["action"] if self.log else "the first adjustment"
             msg = (f"in quality-control round {self.round} (after: {last}; {len(self.rejected)} observation(s) "
@@ -145,12 +167,14 @@ class _QC(_Snooping, _Vce, _Reporting):
         t0 = time.perf_counter()
         o = self.options
         self.result = None
-        first, internals = adjust_internal(self.block, self.fast, Reweighting())
+        first, internals, pre = self._first_adjustment()
         # the estimability analysis of the first adjustment holds for every re-adjustment (its constraints
         # stay the same while observations are rejected and reweighted; bundle re-analyses if they no longer
         # make the block regular)
         self.estimability = internals.estimability
         self._init_rows(first, internals)
+        if pre is not None:
+            self._record_prescreen(pre)
         self.result, self.internals = first, internals
         self.influence = compute_influence(internals, self.fast.covariance_method)
         self.stats = self._statistics()
@@ -182,6 +206,42 @@ class _QC(_Snooping, _Vce, _Reporting):
         res.quality = self._report()
         res.timing_s = dict(res.timing_s, quality=time.perf_counter() - t0)
         return res
+
+    def _first_adjustment(self):
+        """The adjustment with the a-priori weights; when it does not converge, again without the gross two-ray
+        tie points (adjustment.quality_prescreen), from the multi-ray solution."""
+        try:
+            return (*adjust_internal(self.block, self.fast, Reweighting()), None)
+        except ConvergenceError as e:
+            pre = prescreen_two_ray_points(self.block, self.fast)
+            if pre is None or not len(pre.rows):
+                raise
+            f = np.ones(len(self.block.observations))
+            f[pre.rows] = 0.0
+            try:
+                first, internals = adjust_internal(self.block, self.fast, Reweighting(image=f, start=pre.start))
+            except (AdjustmentError, np.linalg.LinAlgError):
+                raise e from None  # the pre-screening did not help: the first failure is the one to report
+            self.prescreen_info = pre.summary()
+            return first, internals, pre
+
+    def _record_prescreen(self, pre) -> None:
+        """The two-ray points the pre-screening left out, as rejections of round 0 (never re-admitted)."""
+        R = self.rows["image"]
+        sig = np.asarray(self.block.observations.sigma_mm, float)
+        for k, i in enumerate(pre.rows):
+            R.base[i] = 1.0 / sig[i] ** 2
+            R.accepted[i] = False
+            c = int(np.argmax(np.abs(pre.v_mm[k]))) if np.all(np.isfinite(pre.v_mm[k])) else 0
+            self.rejected.append({"group": "image", "row": int(i), "observation": R.labels[i],
+                                  "point": self.block.point_ids[R.point[i]], "image": self.block.image_ids[R.image[i]],
+                                  "component": R.comps[c], "round": 0,
+                                  "reason": f"two-ray tie point whose rays miss by {pre.normalised[k]:.0f} sigma in "
+                                            f"the multi-ray solution (pre-screening: the first adjustment did not "
+                                            f"converge)",
+                                  "w_at_rejection": float("nan"), "v_at_rejection": float(pre.v_mm[k, c] * R.scale),
+                                  "unit": R.unit})
+            self.never_readmit.add(("image", int(i)))  # a gross error
 
     def _init_rows(self, res: AdjustmentResult, I: Internals) -> None:
         b, P, o = self.block, I.problem, self.options

@@ -233,6 +233,7 @@ class _Reporting:
         o = self.options
         settings = {"snooping": o.snooping, "alpha": o.snooping_alpha, "mode": str(o.snooping_mode),
                     "groups": list(o.snooping_groups), "danish": str(o.danish), "danish_run": self.danish_info,
+                    "prescreen": self.prescreen_info,
                     "vce": o.vce, "vce_groups": list(o.vce_groups), "vce_iterations": self.vce_iterations,
                     "vce_converged": bool(self.vce_converged) if o.vce else None,
                     "reliability_power": o.reliability_power, "drop_aps": o.drop_aps, "rounds": self.round}

@@ -181,7 +181,7 @@ class _Snooping:
         for d in self.rejected:
             g, i = d["group"], d["row"]
             key = (g, i)
-            if key in self.readmitted or self.rows[g].accepted[i]:
+            if key in self.readmitted or key in self.never_readmit or self.rows[g].accepted[i]:
                 continue
             st = self.stats[g]
             if not st.in_problem[i]:

@@ -304,8 +304,16 @@ def test_input_errors_name_the_input_and_the_fix():
         adjust(bad)
     nopos = replace(sim.block, pos=None, ground=replace(sim.block.ground, is_check=np.ones_like(
         sim.block.ground.is_check)))
-    with pytest.raises(AdjustmentInputError, match="approx_centers_m"):
+    # no POS, the surveyed points all check points: every image is resected on them or on the tie points, and
+    # nothing holds the datum
+    with pytest.raises(RankDefectError, match="datum defect"):
         adjust(nopos, AdjustmentOptions(pos_mode="none"))
+    # no POS and no surveyed point at all: nothing to start from
+    bare = replace(sim.block, pos=None, ground=replace(sim.block.ground, point_index=np.zeros(0, int),
+                                                       xyz_m=np.zeros((0, 3)), sigma_xyz_m=np.zeros((0, 3)),
+                                                       is_check=np.zeros(0, bool)))
+    with pytest.raises(AdjustmentInputError, match="approx_centers_m"):
+        adjust(bare, AdjustmentOptions(pos_mode="none"))
 
 
 def test_levenberg_marquardt_fallback_from_poor_approximations():
