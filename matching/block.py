@@ -52,7 +52,8 @@ class View:
 @dataclass(frozen=True)
 class PosGuide:
     """What the POS says about the block: approximate centres (n, 3) m and rotations (n, 3, 3) camera -> object
-    in the local frame, the mean terrain height, the POS sigmas (medians) and what the prediction allows."""
+    in the local frame (R None: positions only), the mean terrain height, the POS sigmas (medians) and what the
+    prediction allows."""
 
     centers_m: np.ndarray
     R: np.ndarray
@@ -171,6 +172,8 @@ def _pairs(views: list[View], camera: Camera, options: BlockMatchOptions, pos: P
     C, R = pos.centers_m, pos.R
     pairs = select_pairs(len(views), centers_m=C, R=R, camera=camera, z_m=pos.z_mean_m, options=options.pairs,
                          image_ids=ids)
+    if R is None:  # positions only: spatial pairs, no prediction of the matches
+        return pairs, [None] * len(pairs.pairs)
     height = float(np.median(C[:, 2]) - pos.z_mean_m)
     tol = tolerance_from_pos(camera, height, pos.sigma_xyz_m, pos.sigma_angle_rad,
                              unmodelled_m=pos.position_tolerance_m, unmodelled_rad=pos.attitude_tolerance_rad)

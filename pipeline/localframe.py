@@ -128,7 +128,9 @@ def convert_inputs(crs: str, conf, pos, gcps, geoid_path: Path | None) -> tuple[
                     h = geoid.ellipsoidal_from_orthometric(h, lat, lon)
             out["pos_xyz"] = frame.local_from_geodetic(lat, lon, h)
             a = pos.angles_rad
-            if pos.angle_kind == "roll_pitch_heading":
+            if pos.angle_kind == "none":  # positions only
+                out["pos_angles"] = np.full((len(a), 3), np.nan)
+            elif pos.angle_kind == "roll_pitch_heading":
                 out["pos_angles"] = np.column_stack(frame.local_angles_from_navigation(
                     lat, lon, a[:, 0], a[:, 1], a[:, 2], conv=conf.pos_angles))
             else:

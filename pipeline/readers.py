@@ -431,11 +431,11 @@ class PosTable:
     path: Path
     lines: list[int]
     image_ids: list[str]
-    time_s: np.ndarray
+    time_s: np.ndarray  # (m,) s; NaN where the file gives no time
     position: np.ndarray  # (m, 3): x, y, z in the project CRS, or lat, lon (deg), h
     position_kind: str  # "projected" or "geodetic"
-    angles_rad: np.ndarray  # (m, 3) (phi, omega, kappa) or (roll, pitch, heading)
-    angle_kind: str  # "phi_omega_kappa" or "roll_pitch_heading"
+    angles_rad: np.ndarray  # (m, 3) (phi, omega, kappa) or (roll, pitch, heading); NaN without attitudes
+    angle_kind: str  # "phi_omega_kappa", "roll_pitch_heading" or "none" (positions only)
     strip: np.ndarray | None
     sigma_xyz_m: np.ndarray | None
     sigma_angle_rad: np.ndarray | None
@@ -549,10 +549,11 @@ def read_pos_eo_export(path: Path, angle_unit: str = "deg") -> PosTable:
 
 def read_pos(path: Path) -> PosTable:
     """Read a POS file: image id, time, antenna position, attitude, optional strip and sigmas."""
-    t = read_table(path, ["image", "time_s"])
+    t = read_table(path, ["image"])
     ids = t.text("image")
     _unique(t, ids, "image")
-    time_s = t.numbers("time_s")
+    # the exposure time is optional (a photo index, drone EXIF): NaN, and the POS model then has no drift terms
+    time_s = t.numbers("time_s") if t.has("time_s") else np.full(len(ids), np.nan)
     if all(t.has(c) for c in ("x_m", "y_m", "z_m")):
         position = np.column_stack([t.numbers("x_m"), t.numbers("y_m"), t.numbers("z_m")])
         kind = "projected"
@@ -571,10 +572,8 @@ def read_pos(path: Path) -> PosTable:
     if opk and rph:
         raise InputError("both phi/omega/kappa and roll/pitch/heading columns are given; keep one set", t.path,
                          t.header_line)
-    if not opk and not rph:
-        raise InputError("no attitude columns: give phi,omega,kappa or roll,pitch,heading with _deg/_rad/_gon",
-                         t.path, t.header_line)
-    angles, _ = opk or rph
+    # attitudes are optional (GNSS only): NaN, and the approximate attitudes come from the tie points
+    angles = (opk or rph)[0] if (opk or rph) else np.full((len(ids), 3), np.nan)
     strip = t.integers("strip") if t.has("strip") else None
     sigma_xyz = None
     if t.has("sigma_xyz_m"):
@@ -593,7 +592,7 @@ def read_pos(path: Path) -> PosTable:
             raise InputError(f"{name} must be positive", t.path, t.line_of(i))
     return PosTable(path=t.path, lines=t.lines, image_ids=ids, time_s=time_s, position=position,
                     position_kind=kind, angles_rad=angles,
-                    angle_kind="phi_omega_kappa" if opk else "roll_pitch_heading", strip=strip,
+                    angle_kind="phi_omega_kappa" if opk else "roll_pitch_heading" if rph else "none", strip=strip,
                     sigma_xyz_m=sigma_xyz, sigma_angle_rad=sigma_ang, header_line=t.header_line)
 
 

@@ -130,3 +130,47 @@ def _sequential(ds) -> bool:
         return False
     compressed = ds.compression is not None
     return ds.driver == "GTiff" and block_h >= ds.height and compressed and ds.height > 1024
+
+
+# ---------------------------------------------------------------------------------------------------- EXIF GPS
+
+
+def _exif_numbers(text: str) -> list[float]:
+    """GDAL writes EXIF rationals as '(41) (32) (55.5343)'."""
+    return [float(v) for v in text.replace("(", " ").replace(")", " ").split()]
+
+
+def exif_gps(path: Path) -> dict:
+    """The GPS position an image's EXIF holds: {"lat_deg", "lon_deg", "h_m", "time"} (time: DateTimeOriginal as
+    written, "" when absent), or {"missing": reason} when there is none or it cannot be read."""
+    import rasterio
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with rasterio.open(path) as ds:
+                tags = ds.tags()
+    except Exception as e:  # an EXIF directory GDAL cannot parse, or no image at all: no position
+        return {"missing": f"EXIF unreadable ({str(e).splitlines()[0][:100]})"}
+    if "EXIF_GPSLatitude" not in tags or "EXIF_GPSLongitude" not in tags:
+        return {"missing": "no EXIF GPS position"}
+    try:
+        out = {}
+        for key, name, negative in (("lat_deg", "Latitude", "S"), ("lon_deg", "Longitude", "W")):
+            dms = _exif_numbers(tags[f"EXIF_GPS{name}"])
+            value = sum(v / 60.0**k for k, v in enumerate(dms[:3]))
+            ref = tags.get(f"EXIF_GPS{name}Ref", "").strip().upper()
+            out[key] = -value if ref.startswith(negative) else value
+        if "EXIF_GPSAltitude" not in tags:
+            return {"missing": "EXIF GPS has no altitude"}
+        h = _exif_numbers(tags["EXIF_GPSAltitude"])[0]
+        below = tags.get("EXIF_GPSAltitudeRef", "0").strip().lower() in ("1", "0x01")
+        out["h_m"] = -h if below else h
+    except (ValueError, IndexError):
+        return {"missing": "EXIF GPS tags are not numbers"}
+    if not (np.isfinite(out["lat_deg"]) and np.isfinite(out["lon_deg"]) and abs(out["lat_deg"]) <= 90
+            and abs(out["lon_deg"]) <= 180) or (out["lat_deg"] == 0 and out["lon_deg"] == 0):
+        return {"missing": "EXIF GPS position is empty (0, 0) or out of range"}
+    out["time"] = (tags.get("EXIF_DateTimeOriginal") or tags.get("EXIF_DateTime") or "").strip() + \
+        (("." + tags["EXIF_SubSecTimeOriginal"].strip()) if tags.get("EXIF_SubSecTimeOriginal", "").strip() else "")
+    return out

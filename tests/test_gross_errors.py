@@ -120,9 +120,21 @@ def test_a_focal_length_10_percent_off_gives_a_camera_hint(sim_project, capsys):
     assert all(x["kind"] == "camera" for x in summary["screening"]["findings"])
 
 
-def test_an_image_without_any_approximate_orientation_names_what_a_project_can_give(sim_project, capsys):
+def test_images_without_pos_are_resected_on_the_ground_control_and_the_tie_points(sim_project, capsys):
     d = sim_project.parent
     (d / "project.toml").write_text((d / "project.toml").read_text().replace('pos = "pos.csv"\n', ""))
+    code, err = _run(sim_project, capsys)
+    assert code == 0, err
+    summary = json.loads((d / "work" / "adjustment" / "summary.json").read_text())
+    src = summary["approximations"]["sources"]
+    assert src.get("surveyed-point resection", 0) > 0 and src.get("tie-point resection", 0) > 0, src
+    assert sum(src.values()) == summary["n_images"] and summary["converged"]
+
+
+def test_an_image_without_any_approximate_orientation_names_what_a_project_can_give(sim_project, capsys):
+    d = sim_project.parent
+    text = (d / "project.toml").read_text().replace('pos = "pos.csv"\n', "").replace('gcps = "gcps.csv"\n', "")
+    (d / "project.toml").write_text(text)
     code, err = _run(sim_project, capsys)
     line = _error_line(err)
     assert code == 2 and "has no approximate orientation" in line and "[inputs] pos" in line, line

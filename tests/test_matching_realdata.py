@@ -32,13 +32,9 @@ of 1107 to 17 of 1286 rays. The bound is 1.5 px: DBAT's own SmartPoints, adjuste
 and automatic points on urban relief, trees and cars carry a heavy tail (a tenth of the rays hold 60 % of the
 sum of squares).
 
-ODM Toledo (../shared/data/odm-toledo-dji, 16 DJI drone frames, 2400 x 1800 px, UTM positions from EXIF in
-cameras_32617.txt): pairs from the positions alone (pairs.select_pairs: spatial, the 6 nearest centres), SIFT
-on level 1, matching, tracks; the criterion is that the image graph whose edges are pairs sharing >= 20
-verified matches is ONE connected component. A cheap relative check follows: COLMAP's incremental mapper
-(pycolmap) on our matches registers all 16 frames in one model, whose camera centres fit the EXIF GNSS
-positions after a 3-D similarity to a horizontal RMS below 3 m (consumer GNSS; the EXIF height is relative).
-Both tests skip without ../shared/data. Each runs in well under 90 s on one core (printed).
+ODM Toledo (../shared/data/odm-toledo-dji) goes through the whole pipeline from its EXIF GPS in
+tests/test_toledo_cli.py (one connected block, the adjusted block against COLMAP's mapper on our matches).
+The tests skip without ../shared/data.
 """
 
 from __future__ import annotations
@@ -60,9 +56,9 @@ from conftest import array_reader, shared_data
 from matching.features import FeatureOptions, FilmMask, extract_features
 from matching.lsm import effective_resolution, reference_patches, refine_points
 from matching.matchers import MatchOptions, match_pair
-from matching.pairs import PairOptions, select_pairs
+from matching.pairs import select_pairs
 from matching.thinning import ThinningOptions
-from matching.tracks import assemble_tracks, build_tracks, collect_tie_points, plan_refinement, verify_tie_points
+from matching.tracks import assemble_tracks, collect_tie_points, plan_refinement, verify_tie_points
 from pipeline.stages.matching_stage import MatchingConf, median_resolution
 from test_dbat_sxb import CHECK_IDS, FOCAL_MM, PIXEL_MM, PP_CORNER_MM, SENSOR_PX, _film_from_pixel, _table
 
@@ -247,107 +243,3 @@ def test_sxb_check_rms_no_worse_than_dbat(sxb_adjusted):
     print(f"SXB check RMS {rms:.3f} m (DBAT {DBAT_CHECK_RMS_M} m); the adjustment's sigmas of the check points "
           f"{np.round(sig, 3).tolist()} m")
     assert rms <= DBAT_CHECK_RMS_M, f"check RMS {rms:.3f} m > DBAT's {DBAT_CHECK_RMS_M} m"
-
-
-# ------------------------------------------------------------------------------------------- Toledo
-
-
-def _toledo_positions(folder, names: list[str]) -> np.ndarray:
-    """Easting, northing (UTM 17N, m) of the named frames from cameras_32617.txt; Z = 0 (not given)."""
-    rows = {}
-    for line in (folder / "cameras_32617.txt").read_text().splitlines()[1:]:
-        parts = line.split()
-        if len(parts) == 3:
-            rows[parts[2]] = (float(parts[0]), float(parts[1]))
-    missing = [n for n in names if n not in rows]
-    if missing:
-        raise ValueError(f"{folder / 'cameras_32617.txt'}: no position for {missing}")
-    return np.array([[*rows[n], 0.0] for n in names])
-
-
-def _exif_altitude_m(path) -> float:
-    """EXIF GPSAltitude (m; for these frames probably above the take-off point)."""
-    from PIL import Image
-
-    return float(Image.open(path).getexif().get_ifd(0x8825)[6])
-
-
-def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """dst - (s R src + t) after the least-squares 3-D similarity (Umeyama 1991) of points (n, 3)."""
-    ms, md = src.mean(axis=0), dst.mean(axis=0)
-    a, b = src - ms, dst - md
-    U, S, Vt = np.linalg.svd(b.T @ a / len(a))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    scale = np.trace(np.diag(S) @ D) / np.mean(np.sum(a**2, axis=1))
-    return dst - (scale * src @ R.T + (md - scale * R @ ms))
-
-
-@pytest.mark.slow
-def test_toledo_drone_frames_form_one_connected_block(tmp_path):
-    folder = shared_data("odm-toledo-dji")
-    files = sorted((folder / "images").glob("DJI_*.JPG"))
-    assert len(files) == 16
-    t0 = time.perf_counter()
-    # FC350: 3.61 mm lens, 20 mm 35mm-equivalent -> 7.8 mm sensor diagonal, 4:3 -> 2.6 um at 2400 px
-    pitch_mm = 3.61 * np.hypot(36.0, 24.0) / 20.0 / np.hypot(4.0, 3.0) * 4.0 / 2400.0
-    cam = Camera(name="DJI FC350", focal_mm=3.61, format_mm=(2400 * pitch_mm, 1800 * pitch_mm),
-                 pixel_pitch_um=pitch_mm * 1e3, sensor_px=(2400, 1800))
-    M = np.array([[pitch_mm, 0.0, -1199.5 * pitch_mm], [0.0, -pitch_mm, 899.5 * pitch_mm]])
-    mask = FilmMask.from_camera(cam, margin_mm=10 * pitch_mm, fiducial_radius_mm=0.0)
-    fopt = FeatureOptions(level=1, tile_px=640, max_features=3000, contrast_threshold=0.02, threads=1)
-    feats = []
-    for f in files:
-        img = _grey(f)
-        feats.append(extract_features(array_reader(img), img.shape, M, mask, fopt, f.name))
-    C = _toledo_positions(folder, [f.name for f in files])
-    pairs = select_pairs(len(files), centers_m=C, options=PairOptions(spatial_neighbours=6),
-                         image_ids=[f.name for f in files])
-    assert pairs.method == "spatial"
-    matches = [match_pair(feats[a], feats[b], MatchOptions(), None, int(a), int(b)) for a, b in pairs.pairs]
-    tracks = build_tracks([len(f) for f in feats], matches)
-    seconds = time.perf_counter() - t0
-    n = len(files)
-    strong = [(m.image_a, m.image_b) for m in matches if len(m) >= MIN_PAIR_MATCHES]
-    e = np.array(strong, int).reshape(-1, 2)
-    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    n_comp, comp = connected_components(g, directed=False)
-    per_image = np.bincount(tracks.obs_image, minlength=n)
-    print(f"\nToledo: {len(pairs)} spatial pairs, {len(strong)} with >= {MIN_PAIR_MATCHES} verified matches, "
-          f"{n_comp} component(s); {tracks.n_tracks} tracks, rays histogram {tracks.stats['rays_histogram']}; "
-          "tie points per image " + ", ".join(f"{f.stem[-4:]}: {k}" for f, k in zip(files, per_image))
-          + f"; {seconds:.1f} s")
-    assert n_comp == 1, [[files[i].name for i in np.flatnonzero(comp == c)] for c in range(n_comp)]
-    assert (per_image >= MIN_PAIR_MATCHES).all()
-    assert np.mean(tracks.n_images >= 3) > 0.2  # three overlapping passes: many points in 3+ frames
-
-    # relative check: COLMAP's incremental mapper on our matches (nominal focal fixed: 16 one-image cameras
-    # with free focals collapse), its camera centres against the EXIF GNSS positions after a similarity
-    import pycolmap
-
-    from pipeline.colmap_db import write_colmap_database
-
-    t1 = time.perf_counter()
-    write_colmap_database(tmp_path / "toledo.db", [f.name for f in files], [(1800, 2400)] * n,
-                          [f.colrow_px for f in feats], matches, focal_px=cam.focal_mm / pitch_mm)
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = 1
-    opts.extract_colors = False
-    opts.multiple_models = False
-    opts.ba_refine_focal_length = False
-    opts.ba_refine_extra_params = False
-    models = pycolmap.incremental_mapping(str(tmp_path / "toledo.db"), str(folder / "images"), str(tmp_path / "sfm"),
-                                          options=opts)
-    rec = max(models.values(), key=lambda r: r.num_reg_images())
-    index = {f.name: k for k, f in enumerate(files)}
-    reg = [index[im.name] for im in rec.images.values()]
-    centres = np.array([im.projection_center() for im in rec.images.values()])
-    gnss = np.column_stack([C[reg, :2], [_exif_altitude_m(files[k]) for k in reg]])
-    d = _similarity(centres, gnss)
-    rms = np.sqrt(np.mean(d**2, axis=0))
-    print(f"COLMAP on our matches: {rec.num_reg_images()} of {n} images registered, {rec.num_points3D()} points, "
-          f"mean reprojection error {rec.compute_mean_reprojection_error():.2f} px; centres vs EXIF GNSS after a "
-          f"similarity: RMS E/N/h {np.round(rms, 2).tolist()} m; {time.perf_counter() - t1:.1f} s")
-    assert rec.num_reg_images() == n
-    assert rec.compute_mean_reprojection_error() < 2.0  # features on level 1 (2 px), lens distortion unmodelled
-    assert np.hypot(rms[0], rms[1]) < 3.0  # consumer GNSS of a few metres (measured ~1.5 m)

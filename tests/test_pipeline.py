@@ -196,15 +196,15 @@ def test_bad_crs(sim_project):
 @pytest.mark.parametrize("edit, fragments", [
     (lambda lines: lines.__setitem__(3, lines[3].replace(lines[3].split(",")[2], "nan", 1)),
      ["pos.csv:4:", "not a finite number"]),
-    (lambda lines: lines.__setitem__(0, lines[0].replace("time_s", "t")), ["pos.csv:1:", "missing column", "time_s"]),
+    (lambda lines: lines.__setitem__(0, lines[0].replace("x_m", "x")), ["pos.csv:1:", "no position columns"]),
     (lambda lines: lines.__setitem__(5, lines[4]), ["pos.csv:6:", "duplicate image", "line 5"]),
-    (lambda lines: lines.pop(7), ["pos.csv", "has no POS row"]),
+    (lambda lines: lines.__setitem__(0, lines[0].replace("kappa_deg", "kappa")),
+     ["pos.csv:1:", "attitude columns incomplete", "kappa"]),
     (lambda lines: lines.__setitem__(2, lines[2].replace("0.05", "abc", 1)), ["pos.csv:3:", "'abc' is not a number"]),
 ])
 @pytest.mark.slow
 def test_bad_pos_rows(sim_project, edit, fragments):
-    # without scans the image list comes from POS and measurements: a dropped POS row leaves an image
-    # with film measurements and no POS, which must be reported
+    # (a pos.csv may lack time_s, the attitudes or rows: tests/test_positions_only.py)
     pos = sim_project.parent / "pos.csv"
     lines = pos.read_text().splitlines()
     edit(lines)
@@ -226,9 +226,9 @@ def test_unknown_image_in_measurements(sim_project):
     parts[1] = "s99_9999"
     lines[10] = ",".join(parts)
     obs.write_text("\n".join(lines) + "\n")
-    # without scans, every image with POS or measurements is in the block; an image with measurements but
-    # no POS row is the error here
-    _assert_fails(sim_project, "s99_9999", "no POS row")
+    # without scans, every image with POS or measurements is in the block; an image with a single measurement
+    # and no POS row cannot be oriented (a typo in the image column, most likely)
+    _assert_fails(sim_project, "s99_9999", "no POS row and only 1 measurement")
 
 
 def test_bad_gcp_rows(sim_project):

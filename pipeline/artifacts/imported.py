@@ -78,6 +78,8 @@ def write_normalized(ctx, data: dict, conf) -> dict:
                                                                               conf.default_sigma_xyz_m)
         sig_ang = pos.sigma_angle_rad if pos.sigma_angle_rad is not None else np.full(
             (len(pos.image_ids), 3), np.deg2rad(conf.default_sigma_angle_deg))
+        if pos.angle_kind == "none":  # positions only: no attitude observations
+            sig_ang = np.full((len(pos.image_ids), 3), np.nan)
         local = local_xyz["pos_xyz"]
         angles = local_xyz["pos_angles"]
         rows = []
@@ -242,10 +244,11 @@ def block_from_film_points(norm: Normalized, extra_observations: list[dict] | No
     pos = None
     if norm.pos:
         p = {r["image"]: r for r in norm.pos}
-        rows_p = [p[im] for im in image_ids]
-        f = lambda keys: np.array([[float(r[k]) for k in keys] for r in rows_p], float)  # noqa: E731
+        with_pos = [i for i, im in enumerate(image_ids) if im in p]  # images without POS have no row
+        rows_p = [p[image_ids[i]] for i in with_pos]
+        f = lambda keys: np.array([[float(r[k]) for k in keys] for r in rows_p], float).reshape(-1, len(keys))  # noqa: E731
         pos = PosObservations(
-            image_index=np.arange(len(image_ids)), time_s=f(["time_s"])[:, 0],
+            image_index=np.array(with_pos, int), time_s=f(["time_s"])[:, 0],
             strip=np.array([int(r["strip"]) for r in rows_p], int), antenna_xyz_m=f(["x_m", "y_m", "z_m"]),
             angles_rad=f(["phi_rad", "omega_rad", "kappa_rad"]),
             sigma_xyz_m=f(["sigma_x_m", "sigma_y_m", "sigma_z_m"]),

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
+import numpy as np
+
 from adjustment.errors import AdjustmentError as MathAdjustmentError
 from adjustment.options import AdjustmentOptions, PosMode
 from adjustment.posmodel import PosCalibration
@@ -143,6 +145,9 @@ def run(ctx: StageContext) -> dict:
             raise InputError("adjustment failed, most likely from what the screening before it found: "
                              + "; ".join(f.message for f in found) + f" (the adjustment: {e})",
                              where or ctx.project.path) from None
+        if "has no approximate orientation" in str(e):
+            raise InputError(f"{str(e).split('; give')[0]}; give its POS ([inputs] pos), or measure 3 or more GCPs "
+                             f"in it ([inputs] image_points or film_points)", ctx.project.path) from None
         raise StageError(f"adjustment failed: {e}") from None
     write_adjustment(ctx, result, norm, block)
     summary = result.summary()
@@ -150,6 +155,8 @@ def run(ctx: StageContext) -> dict:
         summary["screening"] = screening.summary()
     summary.pop("timing_s", None)  # timings live in the manifest: outputs stay reproducible
     summary["observations"] = obs_report
+    if block.meta.get("approximations"):
+        summary["approximations"] = block.meta["approximations"]
     summary["frame"] = norm.frame
     summary["angle_convention"] = str(result.convention.value)
     return summary
@@ -165,6 +172,12 @@ def _check_approximations(project: Project, block) -> None:
     surveyed = np.isin(block.observations.point_index, np.asarray(block.ground.point_index, int))
     per_image = np.bincount(block.observations.image_index[surveyed], minlength=len(block.image_ids))
     lacking = np.flatnonzero(~has_pos & (per_image < 3))
+    if lacking.size and (has_pos | (per_image >= 3)).any():
+        # images without POS and ground control are resected on the tie points intersected from the others
+        from adjustment.approximations import MIN_RESECTION
+
+        rays = np.bincount(block.observations.image_index, minlength=len(block.image_ids))
+        lacking = lacking[rays[lacking] < MIN_RESECTION]
     if lacking.size:
         i = int(lacking[0])
         raise InputError(f"image {block.image_ids[i]!r} has no approximate orientation: no POS row and "
@@ -176,6 +189,9 @@ def _check_approximations(project: Project, block) -> None:
 def _screen(ctx: StageContext, conf: AdjustmentConf, block, cal):
     """The gross-error screening of the POS and the surveyed points (adjustment.screening), reported."""
     if conf.screening == Screening.OFF or block.pos is None:
+        return None
+    if not np.all(np.isfinite(np.asarray(block.pos.angles_rad, float))):
+        ctx.log.info("screening skipped: it intersects the POS's direct georeferencing, which needs attitudes")
         return None
     from adjustment.screening import screen_block
 

@@ -44,6 +44,13 @@ class PosFormat(StrEnum):
     EO_EXPORT = "eo_export"
 
 
+class ExifGps(StrEnum):
+    """Whether a digital camera's EXIF GPS positions serve as the POS."""
+
+    AUTO = "auto"
+    OFF = "off"
+
+
 class AngleUnit(StrEnum):
     """Angle unit of an EO export."""
 
@@ -75,11 +82,17 @@ class ImportConf:
                                                   "post-processing exterior-orientation export: whitespace table "
                                                   "with a header line)")
     pos_angle_unit: AngleUnit = option(AngleUnit.DEG, "angle unit of an eo_export pos file: deg, rad or gon")
+    exif_gps: ExifGps = option(ExifGps.AUTO, "a digital camera without [inputs] pos: auto takes the images' EXIF GPS "
+                                             "positions (lat/lon/altitude, no attitudes, no times) as the POS; off "
+                                             "ignores them")
+    exif_sigma_xy_m: float = option(5.0, "sigma of an EXIF GPS position, east and north (m): a consumer receiver")
+    exif_sigma_z_m: float = option(10.0, "sigma of an EXIF GPS altitude (m)")
     strip_max_turn_deg: float = option(20.0, "automatic strips (no strip column): a course change above this "
                                              "starts a new strip")
 
     def validate(self) -> None:
-        for k in ("default_sigma_xyz_m", "default_sigma_angle_deg", "default_sigma_px", "default_sigma_um"):
+        for k in ("default_sigma_xyz_m", "default_sigma_angle_deg", "default_sigma_px", "default_sigma_um",
+                  "exif_sigma_xy_m", "exif_sigma_z_m"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"{k} must be positive")
 
@@ -98,8 +111,11 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
             raise InputError(f"two scans have the image id {image!r} ({scan_paths[image].name}, {p.name}); "
                              f"image ids are the file names without suffix and must be unique", p)
         scan_paths[image] = p
+    exif_report = None
     if project.inputs.pos is None:
         pos = None
+        if conf.exif_gps == ExifGps.AUTO and cam.kind == "digital" and scan_paths:
+            pos, exif_report = _pos_from_exif(scan_paths, conf)
     elif conf.pos_format == "eo_export":
         pos = read_pos_eo_export(project.inputs.pos, conf.pos_angle_unit)
     else:
@@ -118,15 +134,28 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
         images = list(dict.fromkeys((pos.image_ids if pos else []) + (film.image_ids if film else [])))
     known = set(images)
     if pos is not None:
-        pos_images = set(pos.image_ids)
         for i, im in enumerate(pos.image_ids):
             if im not in known:
                 raise InputError(f"image {im!r} has POS but no scan; add the scan or remove the row", pos.path,
                                  pos.lines[i])
-        missing = [im for im in images if im not in pos_images]
-        if missing:
-            raise InputError(f"image {missing[0]!r} has no POS row ({len(missing)} image(s) without POS); add "
-                             f"the rows or remove the pos file to adjust without POS", pos.path)
+    if pos is not None and not scan_paths:
+        # without scans an image's only observations are its measurements: one without POS needs enough of them
+        # for a resection (fewer are most likely a typo in the image column)
+        from adjustment.approximations import MIN_RESECTION
+
+        counts: dict[str, int] = {}
+        first_line: dict[str, tuple] = {}
+        for table in (img_px, film):
+            for i, im in enumerate(table.image_ids if table is not None else []):
+                counts[im] = counts.get(im, 0) + 1
+                first_line.setdefault(im, (table.path, table.lines[i]))
+        with_pos = set(pos.image_ids)
+        for im in images:
+            if im not in with_pos and counts.get(im, 0) < MIN_RESECTION:
+                path, line = first_line.get(im, (pos.path, None))
+                raise InputError(f"image {im!r} has no POS row and only {counts.get(im, 0)} measurement(s), too few "
+                                 f"to orient it (a resection needs {MIN_RESECTION}); is the image id a typo? add its "
+                                 f"POS row or measure more points in it", path, line)
     for table in (img_px, film, fids):
         if table is None:
             continue
@@ -135,9 +164,11 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
                 raise InputError(f"unknown image {im!r}; images are {', '.join(images[:4])}"
                                  f"{', ...' if len(images) > 4 else ''}", table.path, table.lines[i])
     if pos is not None:
-        _check_attitudes(pos)
+        if pos.angle_kind != "none":
+            _check_attitudes(pos)
         _check_pos_heights(pos)
-        _check_times(pos)
+        if not np.all(np.isnan(pos.time_s)):
+            _check_times(pos)
     if film is not None:
         _check_film_points(film, cam.camera.format_mm)
     # the scans last, when every table is known to be right (headers only; the far corner of a TIFF, the end
@@ -166,7 +197,7 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
     conversion, local = convert_inputs(project.crs, conf, pos, gcps, project.inputs.geoid)
     if pos is not None and gcps is not None:
         _check_above_ground(pos, gcps, local, conf)
-    if pos is not None and pos.strip is not None:
+    if pos is not None and pos.strip is not None and np.all(np.isfinite(pos.time_s)):
         _check_time_order(pos, local["pos_xyz"])
     strips, strip_report = None, None
     if pos is not None:
@@ -174,16 +205,53 @@ def read_project_inputs(project: Project, conf: ImportConf) -> dict:
             strips = pos.strip
             strip_report = {"from": "file"}
         else:
+            timed = bool(np.all(np.isfinite(pos.time_s)))
             try:
-                strips, strip_report = detect_strips(pos.time_s, local["pos_xyz"][:, :2],
+                # without times the rows' order (the file's, or the EXIF capture times') is the flight order
+                strips, strip_report = detect_strips(pos.time_s if timed else None, local["pos_xyz"][:, :2],
                                                      max_turn_deg=conf.strip_max_turn_deg, source=str(pos.path))
             except ValueError as e:
                 raise InputError(f"cannot find the strips automatically ({e}); add a strip column", pos.path) \
                     from None
-            strip_report = {"from": "time gaps and course changes", **strip_report}
+            strip_report = {"from": "time gaps and course changes" if timed else "course changes in the rows' "
+                                                                                 "order (no times)", **strip_report}
+    pos_report = None
+    if pos is not None:
+        without = [im for im in images if im not in set(pos.image_ids)]
+        pos_report = {"source": "exif" if exif_report is not None else "file", "rows": len(pos.image_ids),
+                      "attitudes": pos.angle_kind != "none", "times": bool(np.all(np.isfinite(pos.time_s))),
+                      "images_without_pos": without, **(exif_report or {})}
     return {"conversion": conversion, "local": local, "strips": strips, "strip_report": strip_report,
+            "pos_report": pos_report,
             "camera": cam, "scans": scans, "images": images, "pos": pos, "gcps": gcps, "image_points": img_px,
             "film_points": film, "fiducials": fids, "geodetic": geodetic}
+
+
+def _pos_from_exif(scan_paths: dict[str, Path], conf: ImportConf):
+    """The POS of a digital block from its images' EXIF GPS (geodetic positions, no attitudes, no times), the rows
+    in capture-time order (then by name); None when no image has a position."""
+    from ..readers import PosTable
+    from ..scans import exif_gps
+
+    found, missing = {}, {}
+    for image, p in scan_paths.items():
+        g = exif_gps(p)
+        (missing if "missing" in g else found)[image] = g
+    if not found:
+        return None, None
+    order = sorted(found, key=lambda im: (found[im]["time"] or "~", im))
+    n = len(order)
+    folder = Path(scan_paths[order[0]]).parent
+    table = PosTable(path=folder, lines=[None] * n, image_ids=order, time_s=np.full(n, np.nan),
+                     position=np.array([[found[im]["lat_deg"], found[im]["lon_deg"], found[im]["h_m"]]
+                                        for im in order], float),
+                     position_kind="geodetic", angles_rad=np.full((n, 3), np.nan), angle_kind="none", strip=None,
+                     sigma_xyz_m=np.tile([conf.exif_sigma_xy_m, conf.exif_sigma_xy_m, conf.exif_sigma_z_m], (n, 1)),
+                     sigma_angle_rad=None, header_line=None)
+    report = {"exif_images": n, "exif_missing": {im: why for im, why in missing.items()},
+              "exif_heights": f"GPSAltitude taken as {conf.pos_heights} heights ([import] pos_heights); many drones "
+                              f"write it relative to the take-off point"}
+    return table, report
 
 
 MAX_TILT_DEG = 30.0  # vertical aerial frames: phi / omega (roll / pitch) beyond this are not attitudes of one
@@ -321,7 +389,16 @@ def run(ctx: StageContext) -> dict:
     for image, info in data["scans"].items():
         if info["status"] != "ok":  # excluded by name from the inner orientation on; the block goes on
             ctx.log.warning("scan %s (%s) cannot be used and is left out: %s", image, info["path"], info["status"])
+    rep = data.get("pos_report")
+    if rep and rep["images_without_pos"]:
+        ctx.log.warning("%d image(s) have no POS (%s%s): their approximate orientation comes from the tie points",
+                        len(rep["images_without_pos"]), ", ".join(rep["images_without_pos"][:4]),
+                        ", ..." if len(rep["images_without_pos"]) > 4 else "")
+    if rep and rep["source"] == "exif":
+        ctx.log.info("POS from the EXIF GPS of %d image(s) (sigma %.1f m east/north, %.1f m height); %s",
+                     rep["exif_images"], ctx.conf.exif_sigma_xy_m, ctx.conf.exif_sigma_z_m, rep["exif_heights"])
     summary = write_normalized(ctx, data, ctx.conf)
+    summary["pos"] = rep
     summary["config"] = config_to_dict(ctx.conf)
     return summary
 

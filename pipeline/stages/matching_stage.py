@@ -181,8 +181,8 @@ class _ScanOpener:
 def _pos_guide(norm, conf: MatchingConf, ids: list[str], where=None) -> PosGuide | None:
     """The POS prediction of the pairs and matches (None without POS)."""
     pos = {r["image"]: r for r in (norm.pos or [])}
-    if not pos:
-        return None
+    if not pos or any(i not in pos for i in ids):
+        return None  # no POS, or images without it: every pair is matched (up to exhaustive_max_images)
     zs = [float(g["z_m"]) for g in (norm.gcps or []) if np.isfinite(float(g["z_m"]))]  # xy points: no height
     C = np.array([[float(pos[i][k]) for k in ("x_m", "y_m", "z_m")] for i in ids])
     ground = float(np.mean(zs)) if zs else 0.0
@@ -192,10 +192,13 @@ def _pos_guide(norm, conf: MatchingConf, ids: list[str], where=None) -> PosGuide
                          f"computation frame; check the height columns and [import] pos_heights / gcp_heights",
                          where)
     A = np.array([[float(pos[i][k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for i in ids])
-    R = rotation_from_angles(A[:, 0], A[:, 1], A[:, 2], norm.frame.get("angles", "phi_omega_kappa"))
+    # positions only (GNSS without IMU): spatial pairs, matching without a prediction
+    R = rotation_from_angles(A[:, 0], A[:, 1], A[:, 2], norm.frame.get("angles", "phi_omega_kappa")) \
+        if np.all(np.isfinite(A)) else None
     return PosGuide(centers_m=C, R=R, z_mean_m=ground,
                     sigma_xyz_m=float(np.median([float(pos[i]["sigma_x_m"]) for i in ids])),
-                    sigma_angle_rad=float(np.median([float(pos[i]["sigma_phi_rad"]) for i in ids])),
+                    sigma_angle_rad=float(np.median([float(pos[i]["sigma_phi_rad"]) for i in ids])) if R is not None
+                    else float("nan"),
                     terrain_relief_m=conf.terrain_relief_m, position_tolerance_m=conf.position_tolerance_m,
                     attitude_tolerance_rad=float(np.radians(conf.attitude_tolerance_deg)))
 

@@ -41,7 +41,8 @@ def _orientation_sets(project: Project, upstream: dict, conf_adj: AdjustmentConf
     norm = load_normalized(upstream["import"], project.path.parent)
     block = adjusted.read_block(upstream["adjustment"]).kept()
     sets = {"adjusted": adjusted.read_orientations(upstream["adjustment"]).for_images(block.image_ids)}
-    if block.pos is not None:
+    if block.pos is not None and np.all(np.isfinite(np.asarray(block.pos.angles_rad, float))) and \
+            len(block.pos.image_index) == len(block.image_ids):
         sets["dg_uncalibrated"] = eo_from_block_pos(block, conf_adj.options.lever_arm_m, (0.0, 0.0, 0.0))
         cal = load_calibration(project, conf_adj, block, required=False)
         if cal is not None:
@@ -75,6 +76,9 @@ def run_dg(ctx: StageContext) -> dict:
     norm, block, sets = _orientation_sets(ctx.project, ctx.upstream, conf_adj)
     if block.pos is None:
         return {"note": "no POS: direct georeferencing needs GNSS/IMU observations", "comparison": {}}
+    if "dg_uncalibrated" not in sets:
+        return {"note": "the POS has no attitudes (or not every image has POS): direct georeferencing needs GNSS "
+                        "positions and IMU attitudes for every image", "comparison": {}}
     strips = strips_from_pos(block)
     comparison = dg_comparison(block, sets, strips)
     write_comparison(ctx, comparison)
@@ -93,6 +97,7 @@ def _oriented_images(norm, block, upstream: dict, eo) -> list[OrientedImage]:
     c, R = eo
     out = []
     f = 0.5 * np.asarray(block.camera.format_mm)
+    m = min(3.0, 0.03 * float(np.min(block.camera.format_mm)))  # the format's border is left out (as in matching)
     for i, im in enumerate(block.image_ids):
         if im not in transforms or not scans[im]["scan"]:
             continue
@@ -100,7 +105,7 @@ def _oriented_images(norm, block, upstream: dict, eo) -> list[OrientedImage]:
         out.append(OrientedImage(name=im, read_window=RasterWindowReader(r["scan"]),
                                  size_px=(int(r["width_px"]), int(r["height_px"])),
                                  pixel_film=transforms[im], camera=block.camera, center_m=c[i], R=R[i],
-                                 film_bounds_mm=(-f[0] + 3, -f[1] + 3, f[0] - 3, f[1] - 3)))
+                                 film_bounds_mm=(-f[0] + m, -f[1] + m, f[0] - m, f[1] - m)))
     return out
 
 
