@@ -11,6 +11,7 @@ flip of an emulsion-down scan is matching/views.py's, in one place.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -18,8 +19,9 @@ import numpy as np
 
 from adjustment.camera import Camera
 
-from .features import FeatureOptions, FilmMask, extract_features
-from .lsm import LsmError, LsmOptions, Resolution, effective_resolution, reference_patches, refine_points
+from .features import FeatureOptions, FilmMask, merge_tile_features, tile_features
+from .lsm import (LsmError, LsmOptions, Resolution, correlated_sigma, effective_resolution, merge_results,
+                  reference_patches, refine_points)
 from .matchers import MatchOptions, PairPrediction, match_pair, tolerance_from_pos
 from .pairs import PairOptions, PairSelection, select_pairs
 from .thinning import ThinningOptions
@@ -126,13 +128,34 @@ class _FeatureJob:
     view: View
     mask: FilmMask
     options: FeatureOptions
+    part: int = 0
+    parts: int = 1
 
 
 def _features(job: _FeatureJob):
     sv = job.view.scan_view
     with job.view.open() as scan:
-        return extract_features(_view_reader(scan, sv), scan.shape, sv.transform(job.view.io), job.mask,
-                                job.options, job.image)
+        t0 = time.perf_counter()
+        raw = tile_features(_view_reader(scan, sv), scan.shape, sv.transform(job.view.io), job.mask, job.options,
+                            job.image, job.part, job.parts)
+        return raw, scan.shape, time.perf_counter() - t0
+
+
+FEATURE_JOBS = 8  # a block of fewer images has its scans' tile rows split into parts: every worker stays busy
+
+
+def _block_features(views: list[View], mask: FilmMask, options: FeatureOptions, map_fn: MapFn) -> list:
+    """Features of every view: one job per scan, or per part of its tile rows for a small block (the parts of
+    one scan run after the first part of every scan, which decodes a JPEG for the others)."""
+    parts = max(1, -(-FEATURE_JOBS // max(len(views), 1)))
+    jobs = [_FeatureJob(v.image, v, mask, options, p, parts) for p in range(parts) for v in views]
+    done = map_fn(_features, jobs, "features")
+    out = []
+    for i, v in enumerate(views):
+        mine = [done[p * len(views) + i] for p in range(parts)]
+        out.append(merge_tile_features([m[0] for m in mine], mine[0][1], v.scan_view.transform(v.io), mask, options,
+                                       v.image, sum(m[2] for m in mine)))
+    return out
 
 
 def _match(args):
@@ -154,11 +177,24 @@ def _references(args):
         return reference_patches(_view_reader(scan, view.scan_view), at, lopt)
 
 
+LSM_PART = 48  # search points per least-squares matching job: a few jobs per image keep every worker busy
+
+
+def _split_jobs(jobs, size: int = LSM_PART) -> list:
+    """A scan's SearchJobs in parts of at most `size` points (at least one part)."""
+    from dataclasses import replace as _replace
+
+    k = len(jobs.obs_rows)
+    return [_replace(jobs, obs_rows=jobs.obs_rows[s:s + size], colrow_init_px=jobs.colrow_init_px[s:s + size],
+                     affine_init=jobs.affine_init[s:s + size], ref_patches=jobs.ref_patches[s:s + size])
+            for s in range(0, max(k, 1), size)]
+
+
 def _refine(args):
     view, jobs, lopt = args
     with view.open() as scan:
         return jobs, refine_points(_view_reader(scan, view.scan_view), jobs.ref_patches, jobs.colrow_init_px,
-                                   jobs.affine_init, lopt, shape_px=scan.shape)
+                                   jobs.affine_init, lopt, shape_px=scan.shape, pool=False)
 
 
 # ------------------------------------------------------------------------------------------ the block
@@ -188,7 +224,7 @@ def match_block(views: list[View], camera: Camera, mask: FilmMask, options: Bloc
                 pos: PosGuide | None = None) -> BlockTiePoints:
     """Tie points of the block seen through `views` (at least two), every job through `map_fn`."""
     n = len(views)
-    feats = map_fn(_features, [_FeatureJob(v.image, v, mask, options.features) for v in views], "features")
+    feats = _block_features(views, mask, options.features, map_fn)
     pairs, preds = _pairs(views, camera, options, pos)
     matches = map_fn(_match, [(feats[a], feats[b], p, int(a), int(b), options.matcher)
                               for (a, b), p in zip(pairs.pairs, preds)], "pairs")
@@ -201,7 +237,15 @@ def match_block(views: list[View], camera: Camera, mask: FilmMask, options: Bloc
     patches = {}
     for i in range(n):
         patches.update({int(k): v for k, v in zip(plan.reference_positions(i)[0], refs[i])})
-    refined = map_fn(_refine, [(views[i], plan.search_jobs(i, patches), lopt) for i in range(n)], "lsm")
+    # each scan's points in parts (one job each), merged per scan and their correlated sigmas pooled over the
+    # whole scan, as one job per scan would
+    whole = [plan.search_jobs(i, patches) for i in range(n)]
+    parts = [(i, p) for i in range(n) for p in _split_jobs(whole[i])]
+    done = map_fn(_refine, [(views[i], p, lopt) for i, p in parts], "lsm")
+    refined = []
+    for i in range(n):
+        res = [r for (j, _), (_, r) in zip(parts, done) if j == i]
+        refined.append((whole[i], correlated_sigma(merge_results(res))))
     tie = collect_tie_points(plan, dict(enumerate(refined)), [v.scan_view.transform(v.io) for v in views],
                              max_sigma_px=options.max_sigma_px)
     colrow = np.array(tie.colrow_px, float).reshape(-1, 2)

@@ -162,6 +162,26 @@ def extract_features(read_window: ReadWindow, shape_px: tuple[int, int], pixel_t
                      options: FeatureOptions = FeatureOptions(), image_id: str = "") -> Features:
     """SIFT features of one scan (see module): tiles on pyramid level options.level, masked in film mm."""
     t_start = time.perf_counter()
+    raw = tile_features(read_window, shape_px, pixel_to_film, mask, options, image_id)
+    return merge_tile_features([raw], shape_px, pixel_to_film, mask, options, image_id, time.perf_counter() - t_start)
+
+
+@dataclass
+class TileFeatures:
+    """The raw keypoints (k, 5: col, row in scan px, size, angle, response at the level) and descriptors of some
+    tiles of one scan, before the scan's selection (merge_tile_features)."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    n_tiles: int
+    pixels_read: int
+
+
+def tile_features(read_window: ReadWindow, shape_px: tuple[int, int], pixel_to_film, mask: FilmMask,
+                  options: FeatureOptions = FeatureOptions(), image_id: str = "", part: int = 0, parts: int = 1
+                  ) -> TileFeatures:
+    """The SIFT keypoints of part `part` of `parts` of the scan's tile rows (contiguous bands; the budget of
+    every tile is its share of the whole scan's masked area, as in one call for all tiles)."""
     pf = PixelFilm(pixel_to_film)
     rows, cols = int(shape_px[0]), int(shape_px[1])
     if rows < 16 or cols < 16:
@@ -182,7 +202,8 @@ def extract_features(read_window: ReadWindow, shape_px: tuple[int, int], pixel_t
                            "transformation (fiducials) and the mask's half_size_mm")
     kp_all, desc_all = [], []
     n_read = 0
-    for r0, h in row_tiles:
+    band = -(-len(row_tiles) // parts)
+    for r0, h in row_tiles[part * band:(part + 1) * band]:
         for c0, w in col_tiles:
             share = inside[r0 // 16:(r0 + h) // 16 + 1, c0 // 16:(c0 + w) // 16 + 1].sum() / total_in
             budget = int(np.ceil(options.max_features * share * 1.4))  # duplicates are removed below
@@ -222,6 +243,19 @@ def extract_features(read_window: ReadWindow, shape_px: tuple[int, int], pixel_t
             desc_all.append(desc[keep])
     kp = np.vstack(kp_all) if kp_all else np.zeros((0, 5))
     desc = np.vstack(desc_all) if desc_all else np.zeros((0, 128), np.float32)
+    return TileFeatures(kp, desc, len(row_tiles[part * band:(part + 1) * band]) * len(col_tiles), int(n_read))
+
+
+def merge_tile_features(raw: list[TileFeatures], shape_px: tuple[int, int], pixel_to_film, mask: FilmMask,
+                        options: FeatureOptions = FeatureOptions(), image_id: str = "", seconds: float = 0.0
+                        ) -> Features:
+    """The scan's features from the raw keypoints of all its tiles (tile_features, in tile order): one
+    keypoint per position, the options.max_features strongest, inside the mask."""
+    pf = PixelFilm(pixel_to_film)
+    rows, cols = int(shape_px[0]), int(shape_px[1])
+    s = 1 << options.level
+    kp = np.vstack([r.keypoints for r in raw]) if raw else np.zeros((0, 5))
+    desc = np.vstack([r.descriptors for r in raw]) if raw else np.zeros((0, 128), np.float32)
     # SIFT repeats a keypoint for every dominant orientation: keep the strongest one per position
     if len(kp):
         by_strength = np.argsort(-kp[:, 4], kind="stable")
@@ -238,5 +272,5 @@ def extract_features(read_window: ReadWindow, shape_px: tuple[int, int], pixel_t
                     angle_deg=kp[:, 3], response=kp[:, 4],
                     descriptors=np.clip(np.round(desc), 0, 255).astype(np.uint8), level=options.level,
                     pixel_mm=pf.pixel_mm((0.5 * cols, 0.5 * rows)), shape_px=(rows, cols),
-                    stats={"n_tiles": len(row_tiles) * len(col_tiles), "n_features": int(len(kp)),
-                           "seconds": time.perf_counter() - t_start, "pixels_read": int(n_read)})
+                    stats={"n_tiles": sum(r.n_tiles for r in raw), "n_features": int(len(kp)),
+                           "seconds": seconds, "pixels_read": sum(r.pixels_read for r in raw)})

@@ -125,14 +125,17 @@ class LsmResult:
 def _keys(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Keys weights (..., 4) for offsets -1, 0, 1, 2 at fractional position f, and their derivatives."""
     a = _A
-    d = np.stack([1.0 + f, f, 1.0 - f, 2.0 - f], axis=-1)
-    near = (a + 2) * d**3 - (a + 3) * d**2 + 1
-    far = a * d**3 - 5 * a * d**2 + 8 * a * d - 4 * a
-    w = np.where(d <= 1.0, near, far)
-    dnear = 3 * (a + 2) * d**2 - 2 * (a + 3) * d
-    dfar = 3 * a * d**2 - 10 * a * d + 8 * a
-    sign = np.array([1.0, 1.0, -1.0, -1.0])  # d(distance)/df for the four offsets
-    dw = np.where(d <= 1.0, dnear, dfar) * sign
+    # for f in [0, 1) the outer offsets (distances 1 + f, 2 - f) are on the kernel's far piece, the inner ones
+    # (f, 1 - f) on its near piece (both pieces are 0 at distance 1, where they meet)
+    far_d = np.stack([1.0 + f, 2.0 - f], axis=-1)
+    near_d = np.stack([f, 1.0 - f], axis=-1)
+    far = ((a * far_d - 5 * a) * far_d + 8 * a) * far_d - 4 * a
+    near = ((a + 2) * near_d - (a + 3)) * near_d * near_d + 1
+    dfar = (3 * a * far_d - 10 * a) * far_d + 8 * a
+    dnear = (3 * (a + 2) * near_d - 2 * (a + 3)) * near_d
+    w = np.stack([far[..., 0], near[..., 0], near[..., 1], far[..., 1]], axis=-1)
+    # d(distance)/df is +1 for the first two offsets, -1 for the last two
+    dw = np.stack([dfar[..., 0], dnear[..., 0], -dnear[..., 1], -dfar[..., 1]], axis=-1)
     return w, dw
 
 
@@ -152,12 +155,13 @@ def bicubic(images: np.ndarray, col: np.ndarray, row: np.ndarray, gradients: boo
     base = (np.arange(k)[:, None] * H + (r0c - 1)) * W + (c0c - 1)
     offs = (np.arange(4)[:, None] * W + np.arange(4)[None, :]).ravel()
     patch = images.reshape(-1)[base[..., None] + offs].reshape(k, col.shape[1], 4, 4).astype(np.float64)
-    tmp = np.einsum("kpij,kpj->kpi", patch, wx)
-    val = np.einsum("kpi,kpi->kp", tmp, wy)
+    # (elementwise products and sums: numpy's einsum does not reach BLAS for these small contractions)
+    tmp = np.sum(patch * wx[..., None, :], axis=-1)
+    val = np.sum(tmp * wy, axis=-1)
     if not gradients:
         return val, None, None, inside
-    gy = np.einsum("kpi,kpi->kp", tmp, dwy)
-    gx = np.einsum("kpi,kpij,kpj->kp", wy, patch, dwx)
+    gy = np.sum(tmp * dwy, axis=-1)
+    gx = np.sum(np.sum(patch * dwx[..., None, :], axis=-1) * wy, axis=-1)
     return val, gx, gy, inside
 
 
@@ -192,7 +196,7 @@ def lsm_windows(ref_patches: np.ndarray, windows: np.ndarray, start_colrow: np.n
     status[f.std(axis=1) < options.min_std_dn] = NO_TEXTURE
 
     def sample(t, A, rows=slice(None)):
-        pos = t[:, None, :] + np.einsum("kij,pj->kpi", A, u)
+        pos = t[:, None, :] + u @ A.transpose(0, 2, 1)
         return bicubic(win[rows], pos[..., 0], pos[..., 1])
 
     g, gx, gy, inside = sample(t, A)
@@ -221,8 +225,9 @@ def lsm_windows(ref_patches: np.ndarray, windows: np.ndarray, start_colrow: np.n
         J[..., 6] = 1.0
         J[..., 7] = ga
         res = f[idx] - (r0[idx, None] + r1a * ga)
-        Na = np.einsum("kpi,kpj->kij", J, J)
-        b = np.einsum("kpi,kp->ki", J, res)
+        Jt = J.transpose(0, 2, 1)
+        Na = Jt @ J  # batched BLAS, not einsum: the normal equations of every point at once
+        b = (Jt @ res[..., None])[..., 0]
         # equilibrate: the affine columns are h times the shift columns
         s = np.sqrt(np.maximum(np.einsum("kii->ki", Na), 1e-30))
         Ns = Na / (s[:, :, None] * s[:, None, :])
@@ -269,7 +274,7 @@ def lsm_windows(ref_patches: np.ndarray, windows: np.ndarray, start_colrow: np.n
     J[..., 7] = g
     v = f - (r0[:, None] + r1[:, None] * g)
     sigma0 = np.sqrt(np.sum(v * v, axis=1) / (p - 8))
-    N = np.einsum("kpi,kpj->kij", J, J)
+    N = J.transpose(0, 2, 1) @ J
     s = np.sqrt(np.maximum(np.einsum("kii->ki", N), 1e-30))
     Ns = N / (s[:, :, None] * s[:, None, :])
     Qs = np.linalg.pinv(Ns)
@@ -302,7 +307,7 @@ def _lag_sums(Qt: np.ndarray, J: np.ndarray, v: np.ndarray, n: int, lag: int) ->
     Qt (k, 2, 8) are the shift rows of N^-1, J (k, p, 8) the Jacobian and v (k, p) the residuals on the n x n patch.
     """
     k = len(v)
-    a = np.einsum("kij,kpj->kpi", Qt, J).reshape(k, n, n, 2)
+    a = (J @ Qt.transpose(0, 2, 1)).reshape(k, n, n, 2)
     vv = v.reshape(k, n, n)
     v2 = np.maximum(np.sum(vv * vv, axis=(1, 2)), 1e-300)
     lags = _lags(lag)
@@ -311,7 +316,8 @@ def _lag_sums(Qt: np.ndarray, J: np.ndarray, v: np.ndarray, n: int, lag: int) ->
     for i, (dr, dc) in enumerate(lags):
         c0, c1 = slice(max(0, -dc), n - max(0, dc)), slice(max(0, dc), n - max(0, -dc))
         acf[:, i] = np.sum(vv[:, :n - dr, c0] * vv[:, dr:, c1], axis=(1, 2)) / v2
-        c = np.einsum("kxyi,kxyj->kij", a[:, :n - dr, c0], a[:, dr:, c1])
+        a0, a1 = a[:, :n - dr, c0].reshape(k, -1, 2), a[:, dr:, c1].reshape(k, -1, 2)
+        c = a0.transpose(0, 2, 1) @ a1
         B[:, i] = c + c.transpose(0, 2, 1)
     return acf, B
 
@@ -382,16 +388,25 @@ def reference_patches(read_window: ReadWindow, colrow_px: np.ndarray, options: L
 
 def refine_points(read_window: ReadWindow, ref_patches: np.ndarray, colrow_init_px: np.ndarray,
                   affine_init: np.ndarray | None = None, options: LsmOptions = LsmOptions(),
-                  shape_px: tuple[int, int] | None = None) -> LsmResult:
+                  shape_px: tuple[int, int] | None = None, pool: bool = True) -> LsmResult:
     """LSM of reference patches in one search scan, starting at colrow_init_px (k, 2); scan px in and out.
 
     With the scan's shape_px (rows, cols), a point whose patch reaches beyond the scan is flagged OUTSIDE.
+    With ``pool`` the correlated-residual sigmas are pooled over these points (correlated_sigma); without, the
+    caller pools (merge_results, then correlated_sigma): the points of one scan refined in several parts.
     """
     with blas_threads(options.blas_threads):
-        return _refine_points(read_window, ref_patches, colrow_init_px, affine_init, options, shape_px)
+        return _refine_points(read_window, ref_patches, colrow_init_px, affine_init, options, shape_px, pool)
 
 
-def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, options, shape_px) -> LsmResult:
+def merge_results(parts: list[LsmResult]) -> LsmResult:
+    """The LsmResults of several parts of one search scan's points, in order, as one."""
+    fields = {f: [getattr(r, f) for r in parts] for f in LsmResult.__dataclass_fields__}
+    return LsmResult(**{f: None if any(a is None for a in v) else np.concatenate(v) for f, v in fields.items()})
+
+
+def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, options, shape_px,
+                   pool: bool = True) -> LsmResult:
     init = np.asarray(colrow_init_px, float).reshape(-1, 2)
     k = len(init)
     A0 = np.tile(np.eye(2), (k, 1, 1)) if affine_init is None else np.asarray(affine_init, float).reshape(k, 2, 2)
@@ -416,9 +431,8 @@ def _refine_points(read_window, ref_patches, colrow_init_px, affine_init, option
         return LsmResult(colrow_px=np.zeros((0, 2)), affine=np.zeros((0, 2, 2)), radiometry=np.zeros((0, 2)),
                          sigma_px=z, sigma_colrow_px=np.zeros((0, 2)), sigma0_dn=z, correlation=z,
                          iterations=np.zeros(0, int), status=np.zeros(0, int), sigma_factor=z)
-    fields = {f: [getattr(r, f) for r in parts] for f in LsmResult.__dataclass_fields__}
-    res = LsmResult(**{f: None if any(a is None for a in v) else np.concatenate(v) for f, v in fields.items()})
-    return correlated_sigma(res)  # pooled over every point of this call, after its final checks
+    res = merge_results(parts)
+    return correlated_sigma(res) if pool else res  # pooled over every point of this call, after its final checks
 
 
 # ------------------------------------------------------------------------------ effective resolution

@@ -163,6 +163,43 @@ def _two_nn_brute(da: np.ndarray, db: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return best, d1, d2
 
 
+def _top2_rows(sim: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Column of the largest value of every row of sim, the largest and the second largest (sim is restored)."""
+    r = np.arange(sim.shape[0])
+    i1 = np.argmax(sim, axis=1)
+    s1 = sim[r, i1].copy()
+    sim[r, i1] = -np.inf
+    s2 = np.max(sim, axis=1) if sim.shape[1] > 1 else np.full(len(r), -np.inf, sim.dtype)
+    sim[r, i1] = s1
+    return i1, s1, s2
+
+
+def _two_nn_both(da: np.ndarray, db: np.ndarray, rows: int = 2048):
+    """_two_nn_brute in both directions from one similarity matrix (unit descriptors: |a - b|^2 = 2 - 2 a.b),
+    by BLAS in blocks of `rows` descriptors of a (bounded memory): (best, d1, d2) for a -> b and for b -> a."""
+    na, nb = len(da), len(db)
+    if na < 2 or nb < 2:
+        return _two_nn_brute(da, db), _two_nn_brute(db, da)
+    ab = np.empty(na, np.int64)
+    as1, as2 = np.empty(na, np.float32), np.empty(na, np.float32)
+    ba = np.zeros(nb, np.int64)
+    bs1, bs2 = np.full(nb, -np.inf, np.float32), np.full(nb, -np.inf, np.float32)
+    for r0 in range(0, na, rows):
+        sim = da[r0:r0 + rows] @ db.T
+        ab[r0:r0 + rows], as1[r0:r0 + rows], as2[r0:r0 + rows] = _top2_rows(sim)
+        j1, c1, c2 = _top2_rows(sim.T)
+        # merge this block's two best of every column (descriptor of b) with the running two best
+        better = c1 > bs1
+        bs2 = np.where(better, np.maximum(bs1, c2), np.maximum(bs2, c1))
+        ba = np.where(better, j1 + r0, ba)
+        bs1 = np.where(better, c1, bs1)
+
+    def dist(sim_):
+        return np.sqrt(np.maximum(2.0 - 2.0 * sim_.astype(np.float64), 0.0))
+
+    return (ab, dist(as1), dist(as2)), (ba, dist(bs1), dist(bs2))
+
+
 def _two_nn_guided(da, xa, db, xb, pred: PairPrediction, cell_mm: float):
     """As _two_nn_brute, but among the features of b within the tolerance of each a's predicted segment."""
     n = len(da)
@@ -332,8 +369,7 @@ def _match_pair(feat_a: Features, feat_b: Features, options: MatchOptions, predi
         ba, bd1, bd2 = _two_nn_guided(db, xb, da, xa, prediction.reversed(), cell) if options.mutual else (
             None, None, None)
     else:
-        ab, ad1, ad2 = _two_nn_brute(da, db)
-        ba, bd1, bd2 = _two_nn_brute(db, da) if options.mutual else (None, None, None)
+        (ab, ad1, ad2), (ba, bd1, bd2) = _two_nn_both(da, db)  # both directions from one BLAS product
     keep = _ratio_pass(ab, ad1, ad2, options.ratio)
     ia = np.flatnonzero(keep)
     ib = ab[ia]

@@ -4,6 +4,7 @@ random access, a JPEG or PNG, is decoded whole, once per reader)."""
 from __future__ import annotations
 
 import logging
+import os
 import warnings
 from pathlib import Path
 
@@ -68,10 +69,11 @@ class WindowReader:
     on an 8858 x 12996 px JPEG): it is decoded once, on the first window, and the windows are cut from memory.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, cache_dir: Path | None = None):
         import rasterio
 
         self.path = Path(path)
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._ds = rasterio.open(self.path)
@@ -97,8 +99,33 @@ class WindowReader:
         if not self.sequential:
             return self._ds.read(1, window=Window(col0, row0, width, height), boundless=True, fill_value=0)
         if self._full is None:
-            self._full = self._ds.read(1)
+            self._full = self._decoded()
         return window_of_array(self._full, row0, col0, height, width)
+
+    def _decoded(self) -> np.ndarray:
+        """The whole band, decoded once: with a cache folder, once per stage (the first reader decodes and
+        writes it as a .npy file, the later ones, in any worker process that sees the folder, map it)."""
+        if self.cache_dir is None:
+            return self._ds.read(1)
+        import hashlib
+
+        st = self.path.stat()
+        key = hashlib.sha1(f"{self.path.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()[:20]
+        cached = self.cache_dir / f"{key}.npy"
+        if cached.is_file():
+            try:
+                return np.load(cached, mmap_mode="r")
+            except (OSError, ValueError):
+                pass  # half-written by a worker that died: decode again
+        band = self._ds.read(1)
+        try:
+            self.cache_dir.mkdir(parents=True, exist_ok=True)
+            tmp = cached.with_name(f"{cached.stem}.{os.getpid()}.tmp.npy")
+            np.save(tmp, band)
+            os.replace(tmp, cached)
+        except OSError as e:  # a full or read-only disk: no cache, the pixels are still right
+            log.warning("%s: cannot cache the decoded scan in %s (%s)", self.path.name, self.cache_dir, e)
+        return band
 
     def overview(self, factor: int) -> np.ndarray:
         """The scan decimated by an integer factor (rasterio resamples while reading: bounded memory)."""

@@ -5,6 +5,8 @@ goes through the project's executor."""
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -171,11 +173,12 @@ class MatchingConf:
 class _ScanOpener:
     """Opens a scan in the worker process (picklable): a window reader with .shape, closed on exit."""
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, cache_dir: str | None = None):
         self.path = str(path)
+        self.cache_dir = cache_dir
 
     def __call__(self) -> WindowReader:
-        return WindowReader(Path(self.path))
+        return WindowReader(Path(self.path), Path(self.cache_dir) if self.cache_dir else None)
 
 
 def _pos_guide(norm, conf: MatchingConf, ids: list[str], where=None) -> PosGuide | None:
@@ -213,7 +216,19 @@ def run(ctx: StageContext) -> dict:
         write_tie_points(ctx, TiePoints.empty())
         return {"n_images": len(rows), "n_tie_points": 0, "note": "fewer than two oriented scans"}
     cam, ids = norm.camera, [r["image"] for r in rows]
-    views = [View(r["image"], _ScanOpener(r["scan"]), transforms[r["image"]], int(r["width_px"])) for r in rows]
+    # a JPEG or PNG is decoded whole for any window: once for the stage (features, resolution, patches, LSM)
+    ctx.out_dir.mkdir(parents=True, exist_ok=True)
+    cache = Path(tempfile.mkdtemp(prefix=".decoded_", dir=ctx.out_dir))
+    try:
+        views = [View(r["image"], _ScanOpener(r["scan"], str(cache)), transforms[r["image"]], int(r["width_px"]))
+                 for r in rows]
+        return _match(ctx, conf, norm, cam, ids, rows, views)
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+
+
+def _match(ctx: StageContext, conf: MatchingConf, norm, cam, ids, rows, views) -> dict:
+    """The tie points of the views, written."""
     ds = norm.camera_info.get("data_strip_mm")
     margin = conf.mask_margin_mm if conf.mask_margin_mm is not None else min(3.0, 0.03 * min(cam.format_mm))
     mask = FilmMask.from_camera(cam, margin_mm=margin, fiducial_radius_mm=conf.fiducial_radius_mm,
