@@ -207,7 +207,8 @@ class AdjustmentOptions:
                                 "c)^2)")
     danish_max_iterations: int = _opt(10, "reweighting iterations at most")
     danish_groups: tuple[str, ...] = _opt(("image", "gnss"), "reweighted groups, any of image, gnss (GCPs and IMU are "
-                                                             "left to the snooping)")
+                                                             "left to the snooping; the GNSS too when no ground "
+                                                             "control holds the datum)")
     vce: bool = _opt(True, "variance component estimation (Foerstner, iterated): the estimated sigmas become the "
                            "weights")
     vce_groups: tuple[str, ...] = _opt(QC_GROUPS, "groups that get a variance component, any of image, gnss, imu, "

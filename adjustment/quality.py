@@ -35,6 +35,7 @@ The procedure (`_QC.run`):
 1. adjustment with the a-priori weights; the variance components are corrected at once where the robust
    estimate (1.4826 x the median |w| of the group) says they are grossly wrong;
 2. Danish method (`danish` "auto": when many observations fail): weights of image points and GNSS positions
+   (not the GNSS when no ground control holds the datum: it is the datum then)
    times exp(1 - (w_D / c)^2) above c, w_D = v sqrt(p0) / sqrt(r0) with the r0 of step 1, re-adjusting until
    the weights settle; what ends below weight 0.01 is rejected;
 3. data snooping: the failing observation with the largest joint test of its coordinates is rejected in every
@@ -253,6 +254,7 @@ class _QC(_Snooping, _Vce, _Reporting):
         L = P.layout
         self.global_names = list(L.names)
         self.control_ray = np.isin(op, np.flatnonzero(np.isin(res.point_status, ["control", "fixed"])))
+        self.has_control = bool(np.isin(res.point_status, ["control", "fixed"]).any())
         self.global_kinds = list(L.kinds)
         strip_of_image = -np.ones(len(b.image_ids), int)
         if b.pos is not None:

@@ -74,7 +74,8 @@ class _Snooping:
         self._reject(picked, "danish")
         for g in self.rows:
             self.rows[g].danish[:] = 1.0
-        self.danish_info = {"ran": True, "iterations": it, "converged": n_changed <= DANISH_SETTLED * n_eligible,
+        self.danish_info = {"ran": True, "groups": groups, "iterations": it,
+                            "converged": n_changed <= DANISH_SETTLED * n_eligible,
                             "n_failing_first_test": n_fail, "n_tested": n_tested,
                             "n_rejected": int(sum(m.sum() for m in picked.values()))}
         self.round += 1
@@ -82,7 +83,13 @@ class _Snooping:
         self._log("danish rejections", self.danish_info["n_rejected"])
 
     def _danish_groups(self) -> list[str]:
-        return [g for g in self.options.danish_groups if g in self.options.snooping_groups]
+        """The reweighted groups: danish_groups that are snooped, without the GNSS when no ground control holds
+        the datum (a block held by its GNSS alone: the reweighting would free the datum with them, as their
+        small redundancy numbers make every w_D large; the snooping still tests them one at a time)."""
+        groups = [g for g in self.options.danish_groups if g in self.options.snooping_groups]
+        if "gnss" in groups and not self.has_control:
+            groups.remove("gnss")
+        return groups
 
     def _select(self, fail: "_Failing", local: bool) -> dict:
         """The failing observations to reject now: the worst of the block, or the worst of every neighbourhood

@@ -183,6 +183,18 @@ def test_toledo_from_exif_gps_alone_through_the_cli(tmp_path):
     assert rms_c < sg["gnss"], rms_c
     assert np.all(np.array(dang) < 3.0 * np.array(sig)), np.round(np.array(dang) / np.array(sig), 2)
 
+    # every adjustment option at its default (no lens model): converged too, the distortion in its residuals
+    text = project.read_text()
+    project.write_text(text.replace('additional_parameters = ["radial"]\n', ""))
+    p2 = subprocess.run([sys.executable, "-m", "pipeline", "--json", "run", str(project), "--until", "adjustment"],
+                        cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p2.returncode == 0, p2.stderr[-3000:]
+    ran = {s["stage"]: s for s in json.loads(p2.stdout)["stages"]}
+    assert not ran["matching"]["ran"] and ran["adjustment"]["ran"], ran
+    bare = json.loads((work / "adjustment" / "summary.json").read_text())
+    assert bare["converged"] and bare["sigma0_um"] > a["sigma0_um"], (bare["sigma0_um"], a["sigma0_um"])
+    project.write_text(text)
+
     # the orthomosaic covers the block
     import rasterio
 
