@@ -271,8 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
                                               "dem, without matching or adjustment")
     orp.add_argument("project")
     orp.add_argument("--orientations", required=True,
-                     help="filename,x,y,z,omega,phi,kappa CSV (project CRS, degrees, R = Rx Ry Rz) or a filmtri "
-                          "orientations.csv")
+                     help="filename,x,y,z,omega,phi,kappa CSV (project CRS, degrees, R = Rx Ry Rz), a filmtri "
+                          "orientations.csv, a PAT-B .ori file or an OpenSfM reconstruction.json (docs/outputs.md)")
     orp.set_defaults(func=cmd_orthorectify)
     cm = sub.add_parser("camera", help="a camera.toml from a calibration report (USGS report text, or a "
                                        "camera_model_intrinsics.csv)")

@@ -9,7 +9,14 @@ camera's inner orientation is its pixel grid). The orientations file is one of:
 * orthority / PATB-style CSV: `filename,x,y,z,omega,phi,kappa` (project CRS, metres; angles in degrees,
   R = Rx(omega) Ry(phi) Rz(kappa) camera to world, x right, y up, z back; `filename` with or without suffix);
 * our `adjustment/orientations.csv` of a projected computation frame (`crs_x, crs_y, crs_z` and the angles in
-  the convention of its header comment).
+  the convention of its header comment);
+* a PAT-B orientation file (`*.ori`: `photo X0 Y0 Z0 omega phi kappa`, project CRS, angles in gon of
+  R = Rx(omega) Ry(phi) Rz(kappa); the photo numbers named by an `id_map.csv` beside it, as `pipeline export`
+  writes, else the numbers are the image ids);
+* an OpenSfM / OpenDroneMap `reconstruction.json` (its largest reconstruction: every shot's angle-axis rotation
+  and translation, world to camera with x right, y down, z forward, in the topocentric frame of its
+  `reference_lla` (or of a `reference_lla.json` beside it)), converted to the project CRS with the meridian
+  convergence and earth curvature at every camera.
 
 Outputs in work/<project>/orthorectify/: `<image>.tif` per image (COG), `mosaic.tif` and `seams.tif`,
 `summary.json`; written into a staging folder and renamed into place.
@@ -34,11 +41,16 @@ from .runner import ProjectLock, Runner
 OUT = "orthorectify"
 
 
-def read_orientations(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{image id: (centre (3,) m, R (3, 3) camera -> object)} from an orthority CSV or our orientations.csv."""
+def read_orientations(path: Path, crs: str | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{image id: (centre (3,) m, R (3, 3) camera -> object)} in the project CRS (`crs`) from an orthority CSV,
+    our orientations.csv, a PAT-B .ori file or an OpenSfM reconstruction.json (module text)."""
     path = Path(path)
     if not path.is_file():
         raise InputError("orientations file not found", path)
+    if path.suffix.lower() == ".json":
+        return read_opensfm(path, crs)
+    if path.suffix.lower() == ".ori":
+        return read_patb_orientations(path)
     lines = path.read_text(encoding="utf-8-sig").splitlines()
     comments = [ln for ln in lines if ln.startswith("#")]
     body = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
@@ -76,6 +88,87 @@ def read_orientations(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def read_patb_orientations(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """A PAT-B orientation file (and the id_map.csv beside it, when there is one)."""
+    from .exchange import GON_RAD, TERMINATOR, _float, _int, _records, read_id_map
+
+    path = Path(path)
+    names = read_id_map(path.parent / "id_map.csv").images if (path.parent / "id_map.csv").is_file() else {}
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for line, toks in _records(path):
+        if toks[0] == TERMINATOR:
+            break
+        if len(toks) != 7:
+            raise InputError(f"an orientation record is 'photo X0 Y0 Z0 omega phi kappa' (7 fields, angles in gon), "
+                             f"got {len(toks)}", path, line)
+        ph = _int(toks[0], "photo number", path, line)
+        image = names.get(ph, str(ph))
+        if image in out:
+            raise InputError(f"photo {ph} ({image!r}) is given twice", path, line)
+        v = [_float(t, n, path, line) for t, n in zip(toks[1:], ("X0", "Y0", "Z0", "omega", "phi", "kappa"))]
+        omega, phi, kappa = np.array(v[3:]) * GON_RAD
+        out[image] = (np.array(v[:3]), rotation_from_angles(phi, omega, kappa, conv=AngleConvention.OMEGA_PHI_KAPPA))
+    if not out:
+        raise InputError("no orientation records", path)
+    return out
+
+
+def read_opensfm(path: Path, crs: str | None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """An OpenSfM reconstruction.json (its largest reconstruction) in the project CRS."""
+    import json
+
+    from adjustment.frames import FrameError, LocalFrame
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8-sig"))
+    except (ValueError, UnicodeDecodeError) as e:
+        raise InputError(f"not a JSON file ({e})", path) from None
+    recs = [r for r in (data if isinstance(data, list) else [data]) if isinstance(r, dict) and r.get("shots")]
+    if not recs:
+        raise InputError("no reconstruction with shots: expected OpenSfM's reconstruction.json (a list of "
+                         "reconstructions with 'shots' and 'reference_lla')", path)
+    rec = max(recs, key=lambda r: len(r["shots"]))
+    ref = rec.get("reference_lla")
+    if ref is None and (path.parent / "reference_lla.json").is_file():
+        ref = json.loads((path.parent / "reference_lla.json").read_text())
+    if not ref or not all(k in ref for k in ("latitude", "longitude", "altitude")):
+        raise InputError("the reconstruction has no reference_lla (latitude, longitude, altitude of its "
+                         "topocentric frame); put OpenSfM's reference_lla.json beside it", path)
+    if crs is None:
+        raise InputError("an OpenSfM reconstruction needs the project's [project] crs to be converted", path)
+    try:
+        frame = LocalFrame.from_origin_deg(crs, float(ref["latitude"]), float(ref["longitude"]), float(ref["altitude"]))
+    except (FrameError, ValueError) as e:
+        raise InputError(f"reference_lla: {e}", path) from None
+    flip = np.diag([1.0, -1.0, -1.0])  # OpenSfM's camera (x right, y down, z forward) -> ours (x right, y up)
+    out = {}
+    for name, shot in rec["shots"].items():
+        try:
+            rvec = np.asarray(shot["rotation"], float).reshape(3)
+            t = np.asarray(shot["translation"], float).reshape(3)
+        except (KeyError, ValueError, TypeError):
+            raise InputError(f"shot {name!r}: 'rotation' and 'translation' need 3 numbers each", path) from None
+        R_cw = _rotation_from_rotvec(rvec)
+        c_local = -R_cw.T @ t
+        x, y, h = frame.projected_from_local(c_local[None, :])
+        lat, lon, _ = frame.geodetic_from_local(c_local[None, :])
+        R_grid = np.swapaxes(frame.rotation_local_from_grid(lat, lon), -1, -2)[0] @ (R_cw.T @ flip)
+        image = Path(name).stem if Path(name).suffix.lower() in (".jpg", ".jpeg", ".tif", ".tiff", ".png") else name
+        out[image] = (np.array([float(x[0]), float(y[0]), float(h[0])]), R_grid)
+    return out
+
+
+def _rotation_from_rotvec(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix of an angle-axis vector (Rodrigues)."""
+    theta = float(np.linalg.norm(r))
+    if theta < 1e-15:
+        return np.eye(3)
+    k = r / theta
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * K @ K
+
+
 def orthorectify(project_path: Path, orientations_path: Path, quiet: bool = True) -> dict:
     """Orthophotos of every oriented scan on the project's DEM and their mosaic; returns the summary."""
     from orthophoto import Mosaic, OrientedImage, orthophoto_grid
@@ -92,7 +185,7 @@ def orthorectify(project_path: Path, orientations_path: Path, quiet: bool = True
     if not conf.dem:
         raise InputError("orthorectify needs a DEM: set [orthophoto] dem = \"dem.tif\"", project.path)
     dem_path = (project.path.parent / conf.dem).resolve()
-    eo = read_orientations(orientations_path)
+    eo = read_orientations(orientations_path, project.crs)
     runner = Runner(project, registered(), quiet=quiet)
     runner.run(until="inner_orientation")
     norm = load_normalized(project.stage_dir("import"), project.path.parent)
