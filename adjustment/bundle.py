@@ -93,6 +93,8 @@ class AdjustmentResult:
     # used / check point / undetermined point / fixed control / rejected (by the quality control)
     v_geodetic_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     geodetic_status: list[str] = field(default_factory=list)
+    # tie points left out for their geometry (rays meeting below min_ray_angle_deg, or behind a camera)
+    degenerate_points: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
     @property
     def redundancy(self) -> int:
@@ -567,6 +569,7 @@ class _Roles:
     sig_g: np.ndarray  # (n_ground, 3) survey sigmas used (inf: the coordinate does not control)
     ctrl_mask: np.ndarray  # (n_ground,) bool: the ground point controls
     sigma_mm: np.ndarray  # (n_observations,) image sigma used
+    degenerate: np.ndarray | None = None  # (n_points,) tie points left out for their geometry (narrow, behind)
 
 
 @dataclass
@@ -692,13 +695,22 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
     rays = np.bincount(op[f_img > 0], minlength=n_pts)  # rays that carry weight
     undetermined = (as_tie == "tie") & ((rays < 2) | ~np.all(np.isfinite(X0), axis=1))
     wt = f_img > 0
-    narrow = _narrow_points(op[wt], oi[wt], X0, C0, options.min_ray_angle_deg) & (as_tie == "tie") & ~undetermined
-    # cheirality: a tie point intersected behind a camera that sees it (a mismatch whose rays meet above the
-    # cameras) is no point of the ground
-    qz = np.einsum("nij,ni->nj", R0[oi[wt]], X0[op[wt]] - C0[oi[wt]])[:, 2]
     behind = np.zeros(n_pts, bool)
-    np.logical_or.at(behind, op[wt], ~(qz < 0))
-    behind &= (as_tie == "tie") & ~undetermined & ~narrow & np.all(np.isfinite(X0), axis=1)
+    left = getattr(rw.start, "degenerate_points", None) if rw.start is not None else None
+    if rw.start is None:
+        narrow = _narrow_points(op[wt], oi[wt], X0, C0, options.min_ray_angle_deg) & (as_tie == "tie") \
+            & ~undetermined
+        # cheirality: a tie point intersected behind a camera that sees it (a mismatch whose rays meet above the
+        # cameras) is no point of the ground
+        qz = np.einsum("nij,ni->nj", R0[oi[wt]], X0[op[wt]] - C0[oi[wt]])[:, 2]
+        np.logical_or.at(behind, op[wt], ~(qz < 0))
+        behind &= (as_tie == "tie") & ~undetermined & ~narrow & np.all(np.isfinite(X0), axis=1)
+    elif left is not None and len(left) == n_pts:
+        # a re-adjustment from an earlier solution leaves out what that one left out for its geometry (the
+        # quality control's rounds keep one set of observations)
+        narrow = np.asarray(left, bool) & (as_tie == "tie") & ~undetermined
+    else:
+        narrow = np.zeros(n_pts, bool)
     undetermined |= narrow | behind
     # a control point whose survey is left out (weight 0), or only partly surveyed (XY or height points),
     # needs two weighted rays like a tie point
@@ -821,7 +833,8 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
         gcp_w=f_gcp[gk] / sig_g[gk] ** 2 if gk.size else np.zeros((0, 3)), gcp_rows=gk,
         prior_factor=prior_factor, frame=block.frame, **geo)
     state = _State(C0.copy(), A0.copy(), X0[unknown].copy(), layout.value.copy())
-    return _Setup(P=P, state=state, roles=_Roles(status, ground_xyz, sig_g, ctrl_mask, sigma_mm), gi=gi,
+    return _Setup(P=P, state=state, roles=_Roles(status, ground_xyz, sig_g, ctrl_mask, sigma_mm, narrow | behind),
+                  gi=gi,
                   f_gcp=f_gcp, heading=heading, C0=C0, geo_status=geo_status, diagnosis=diagnosis)
 
 
@@ -1394,6 +1407,7 @@ def _results(block: Block, P: _Problem, roles: _Roles, sol: _Solved, options: Ad
         sigma_centers_m=np.sqrt(np.einsum("nii->ni", eo_cov)[:, :3]),
         sigma_angles_rad=np.sqrt(np.einsum("nii->ni", eo_cov)[:, 3:]), eo_covariance=eo_cov,
         points_m=points, sigma_points_m=sig_pts, point_status=np.asarray(status, dtype=str),
+        degenerate_points=roles.degenerate if roles.degenerate is not None else np.zeros(len(status), bool),
         global_names=list(L.names), global_values=state.g.copy(), global_sigmas=g_sig,
         global_status=_global_status(P), global_correlation=corr,
         global_free_names=[n for n, f in zip(L.names, L.free) if f],

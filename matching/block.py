@@ -206,6 +206,9 @@ def _pairs(views: list[View], camera: Camera, options: BlockMatchOptions, pos: P
         pairs = select_pairs(len(views), options=options.pairs, image_ids=ids)
         return pairs, [None] * len(pairs.pairs)
     C, R = pos.centers_m, pos.R
+    known = np.all(np.isfinite(C), axis=1)
+    if R is not None and not known.all():
+        return _pairs_some_without_pos(views, camera, options, pos, known)
     pairs = select_pairs(len(views), centers_m=C, R=R, camera=camera, z_m=pos.z_mean_m, options=options.pairs,
                          image_ids=ids)
     if R is None:  # positions only: spatial pairs, no prediction of the matches
@@ -218,6 +221,35 @@ def _pairs(views: list[View], camera: Camera, options: BlockMatchOptions, pos: P
                             z_min_m=pos.z_mean_m - half, z_max_m=pos.z_mean_m + half, tolerance_mm=tol)
              for a, b in pairs.pairs]
     return pairs, preds
+
+
+def _pairs_some_without_pos(views, camera, options, pos: PosGuide, known: np.ndarray):
+    """POS footprints and predictions among the images with POS; every pair of an image without one, matched
+    without a prediction."""
+    from dataclasses import replace as _replace
+
+    from .pairs import PairSelection
+
+    k = np.flatnonzero(known)
+    sub = _replace(pos, centers_m=pos.centers_m[k], R=pos.R[k])
+    sel, preds = _pairs([views[i] for i in k], camera, options, sub)
+    pairs = [tuple(sorted((int(k[a]), int(k[b])))) for a, b in sel.pairs]
+    by_pair = dict(zip(pairs, preds))
+    unknown = np.flatnonzero(~known)
+    extra = sorted({tuple(sorted((int(u), int(j)))) for u in unknown for j in range(len(views)) if j != u})
+    n_extra = len(extra)
+    if n_extra > options.pairs.exhaustive_max_images * (options.pairs.exhaustive_max_images - 1) // 2:
+        from .pairs import PairSelectionError
+
+        raise PairSelectionError(f"{unknown.size} image(s) without a POS position would each be matched with every "
+                                 f"other of the {len(views)} images ({n_extra} pairs); give their positions or "
+                                 f"raise exhaustive_max_images (now {options.pairs.exhaustive_max_images})")
+    allp = sorted(set(pairs) | set(extra))
+    note = (f"{sel.note}; {unknown.size} image(s) without POS paired with every other image (no prediction): "
+            f"{len(allp)} pairs")
+    out = PairSelection(pairs=np.array(allp, int).reshape(-1, 2), overlap=np.full(len(allp), np.nan),
+                        method=sel.method, note=note, n_candidates=len(allp))
+    return out, [by_pair.get(p) for p in allp]
 
 
 def match_block(views: list[View], camera: Camera, mask: FilmMask, options: BlockMatchOptions, map_fn: MapFn,

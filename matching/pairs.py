@@ -247,6 +247,27 @@ def spatial_pairs(centers_m: np.ndarray, neighbours: int = 10) -> np.ndarray:
     return np.unique(p[p[:, 0] != p[:, 1]], axis=0)
 
 
+def _pairs_with_unknown_centres(n_images: int, centers_m: np.ndarray, options: PairOptions) -> PairSelection:
+    """Spatial pairs among the images with a position, and every pair of an image without one."""
+    known = np.flatnonzero(np.all(np.isfinite(centers_m), axis=1))
+    unknown = np.setdiff1d(np.arange(n_images), known)
+    n_cand = unknown.size * (n_images - 1) - unknown.size * (unknown.size - 1) // 2
+    if n_cand > options.exhaustive_max_images * (options.exhaustive_max_images - 1) // 2:
+        raise PairSelectionError(f"{unknown.size} image(s) without a POS position would each be matched with every "
+                                 f"other of the {n_images} images ({n_cand} pairs); give their positions or raise "
+                                 f"exhaustive_max_images (now {options.exhaustive_max_images})")
+    sp = known[spatial_pairs(centers_m[known], options.spatial_neighbours)] if known.size >= 2 \
+        else np.zeros((0, 2), int)
+    a, b = np.meshgrid(unknown, np.arange(n_images), indexing="ij")
+    ex = np.column_stack([np.minimum(a, b).ravel(), np.maximum(a, b).ravel()])
+    pairs = np.unique(np.vstack([sp.reshape(-1, 2), ex[ex[:, 0] != ex[:, 1]]]), axis=0)
+    note = (f"{unknown.size} image(s) without a position paired with every other image; spatial pairing with the "
+            f"{options.spatial_neighbours} nearest centres for the {known.size} others; {len(pairs)} pairs")
+    log.warning(note)
+    return PairSelection(pairs=pairs, overlap=np.full(len(pairs), np.nan), method="spatial", note=note,
+                         n_candidates=len(pairs))
+
+
 def exhaustive_pairs(n_images: int) -> np.ndarray:
     """All n (n - 1) / 2 pairs (i < j)."""
     i, j = np.triu_indices(n_images, 1)
@@ -260,7 +281,9 @@ def select_pairs(n_images: int, *, centers_m: np.ndarray | None = None, R: np.nd
     """Pairs to match: POS footprints on Z = z_m (or the DEM) when centres, rotations and camera are given."""
     if centers_m is not None and np.asarray(centers_m).reshape(-1, 3).shape[0] != n_images:
         raise PairSelectionError(f"{np.asarray(centers_m).reshape(-1, 3).shape[0]} centres for {n_images} "
-                                 "images; give one POS position per image (NaN rows are not allowed)")
+                                 "images; give one POS position per image (NaN for an image without one)")
+    if centers_m is not None and not np.all(np.isfinite(np.asarray(centers_m, float))):
+        return _pairs_with_unknown_centres(n_images, np.asarray(centers_m, float), options)
     if centers_m is not None and R is not None and camera is not None:
         per_edge = options.points_per_edge if dem is not None else 1  # straight edges stay straight on a plane
         fp = ground_footprints(centers_m, R, camera, z_m, dem, options.footprint_margin_mm, per_edge,

@@ -130,3 +130,41 @@ def test_the_default_footprint_margin_scales_with_small_formats():
     assert footprint_margin(drone, 1.0) == 1.0
     with pytest.raises(PairSelectionError, match=r"\[matching\] footprint_margin_mm"):
         film_outline_mm(drone, 3.0)
+
+
+def test_images_without_a_position_are_paired_with_every_other_image():
+    """A block where some images have no POS row: spatial pairs among the others, every pair of the unknown."""
+    rng = np.random.default_rng(4)
+    C = np.column_stack([np.arange(30) * 100.0, rng.normal(0, 5, 30), np.full(30, 1000.0)])
+    C[[3, 17]] = np.nan
+    sel = select_pairs(30, centers_m=C, options=PairOptions(spatial_neighbours=4))
+    pairs = {tuple(p) for p in sel.pairs.tolist()}
+    for u in (3, 17):
+        assert all((min(u, j), max(u, j)) in pairs for j in range(30) if j != u)
+    known = [p for p in pairs if 3 not in p and 17 not in p]
+    assert known and all(abs(a - b) <= 6 for a, b in known)  # neighbours along the strip only
+    with pytest.raises(PairSelectionError, match="without a POS position"):
+        select_pairs(30, centers_m=C, options=PairOptions(exhaustive_max_images=5))
+
+
+def test_an_image_without_pos_keeps_the_others_footprints_and_predictions(sim_test1):
+    """A POS with attitudes where one image has no row: the pairs among the others are their footprint pairs
+    with the POS prediction; the image without POS is paired with every other image, without a prediction."""
+    from matching.block import BlockMatchOptions, PosGuide, View, _pairs
+
+    b = sim_test1.block
+    n = 30
+    C = np.array(b.pos.antenna_xyz_m[:n], float)
+    R = rotation_from_angles(*np.asarray(b.pos.angles_rad[:n], float).T)
+    views = [View(b.image_ids[i], None, None, 1000) for i in range(n)]
+    opts = BlockMatchOptions()
+    full = PosGuide(centers_m=C, R=R, z_mean_m=50.0, sigma_xyz_m=0.05, sigma_angle_rad=1e-4)
+    sel_full, pred_full = _pairs(views, b.camera, opts, full)
+    C2, R2 = C.copy(), R.copy()
+    C2[7], R2[7] = np.nan, np.nan
+    sel, preds = _pairs(views, b.camera, opts, replace(full, centers_m=C2, R=R2))
+    got = {tuple(p): q for p, q in zip(sel.pairs.tolist(), preds)}
+    assert all((min(7, j), max(7, j)) in got and got[(min(7, j), max(7, j))] is None for j in range(n) if j != 7)
+    kept = {tuple(p) for p in sel_full.pairs.tolist() if 7 not in p}
+    assert kept and all(p in got and got[p] is not None for p in kept)
+    assert sel.method == "pos_footprints" and "without POS" in sel.note

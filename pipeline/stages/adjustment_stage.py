@@ -190,8 +190,10 @@ def _screen(ctx: StageContext, conf: AdjustmentConf, block, cal):
     """The gross-error screening of the POS and the surveyed points (adjustment.screening), reported."""
     if conf.screening == Screening.OFF or block.pos is None:
         return None
-    if not np.all(np.isfinite(np.asarray(block.pos.angles_rad, float))):
-        ctx.log.info("screening skipped: it intersects the POS's direct georeferencing, which needs attitudes")
+    if not np.all(np.isfinite(np.asarray(block.pos.angles_rad, float))) or \
+            len(block.pos.image_index) != len(block.image_ids):
+        ctx.log.info("screening skipped: it intersects the POS's direct georeferencing, which needs attitudes "
+                     "and a POS row for every image")
         return None
     from adjustment.screening import screen_block
 

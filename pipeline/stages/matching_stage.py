@@ -184,23 +184,28 @@ class _ScanOpener:
 def _pos_guide(norm, conf: MatchingConf, ids: list[str], where=None) -> PosGuide | None:
     """The POS prediction of the pairs and matches (None without POS)."""
     pos = {r["image"]: r for r in (norm.pos or [])}
-    if not pos or any(i not in pos for i in ids):
-        return None  # no POS, or images without it: every pair is matched (up to exhaustive_max_images)
+    if not pos:
+        return None  # no POS: every pair is matched (up to exhaustive_max_images)
     zs = [float(g["z_m"]) for g in (norm.gcps or []) if np.isfinite(float(g["z_m"]))]  # xy points: no height
+    nan = {"x_m": "nan", "y_m": "nan", "z_m": "nan", "phi_rad": "nan", "omega_rad": "nan", "kappa_rad": "nan",
+           "sigma_x_m": "nan", "sigma_phi_rad": "nan"}
+    pos = {i: pos.get(i, nan) for i in ids}  # an image without POS: NaN, paired with every other image
     C = np.array([[float(pos[i][k]) for k in ("x_m", "y_m", "z_m")] for i in ids])
     ground = float(np.mean(zs)) if zs else 0.0
-    if not np.median(C[:, 2]) - ground > 0:
-        raise InputError(f"the cameras (median height {np.median(C[:, 2]):.1f} m) are not above the ground "
+    if not np.nanmedian(C[:, 2]) - ground > 0:
+        raise InputError(f"the cameras (median height {np.nanmedian(C[:, 2]):.1f} m) are not above the ground "
                          f"({ground:.1f} m, {'the mean GCP height' if zs else 'height 0: no GCP heights'}) in the "
                          f"computation frame; check the height columns and [import] pos_heights / gcp_heights",
                          where)
     A = np.array([[float(pos[i][k]) for k in ("phi_rad", "omega_rad", "kappa_rad")] for i in ids])
     # positions only (GNSS without IMU): spatial pairs, matching without a prediction
+    # (an image without POS has a NaN row: the images with POS keep their footprints and predictions)
+    with_pos = np.all(np.isfinite(C), axis=1)
     R = rotation_from_angles(A[:, 0], A[:, 1], A[:, 2], norm.frame.get("angles", "phi_omega_kappa")) \
-        if np.all(np.isfinite(A)) else None
+        if np.all(np.isfinite(A[with_pos])) else None
     return PosGuide(centers_m=C, R=R, z_mean_m=ground,
-                    sigma_xyz_m=float(np.median([float(pos[i]["sigma_x_m"]) for i in ids])),
-                    sigma_angle_rad=float(np.median([float(pos[i]["sigma_phi_rad"]) for i in ids])) if R is not None
+                    sigma_xyz_m=float(np.nanmedian([float(pos[i]["sigma_x_m"]) for i in ids])),
+                    sigma_angle_rad=float(np.nanmedian([float(pos[i]["sigma_phi_rad"]) for i in ids])) if R is not None
                     else float("nan"),
                     terrain_relief_m=conf.terrain_relief_m, position_tolerance_m=conf.position_tolerance_m,
                     attitude_tolerance_rad=float(np.radians(conf.attitude_tolerance_deg)))
