@@ -203,3 +203,22 @@ def test_toledo_from_exif_gps_alone_through_the_cli(tmp_path):
         band = ds.read(1, out_shape=(ds.height // 4, ds.width // 4))
         assert ds.crs.to_epsg() == 32617
     assert np.mean(band > 0) > 0.7
+
+
+@pytest.mark.shared_data
+def test_a_frame_without_exif_gps_is_an_image_without_pos(tmp_path):
+    import rasterio
+
+    from pipeline.stages.import_stage import ImportConf, _pos_from_exif
+
+    folder = shared_data("odm-toledo-dji")
+    plain = tmp_path / "plain.jpg"
+    with rasterio.open(plain, "w", driver="JPEG", width=16, height=16, count=1, dtype="uint8") as ds:
+        ds.write(np.zeros((1, 16, 16), np.uint8))
+    scans = {"DJI_0077": folder / "images" / "DJI_0077.JPG", "DJI_0076": folder / "images" / "DJI_0076.JPG",
+             "plain": plain}
+    table, report = _pos_from_exif(scans, ImportConf())
+    assert table.image_ids == ["DJI_0076", "DJI_0077"]  # in capture-time order
+    assert table.angle_kind == "none" and np.all(np.isnan(table.time_s))
+    assert np.allclose(table.sigma_xyz_m, [5.0, 5.0, 10.0])
+    assert report["exif_images"] == 2 and report["exif_missing"] == {"plain": "no EXIF GPS position"}

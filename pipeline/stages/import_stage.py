@@ -248,7 +248,7 @@ def _pos_from_exif(scan_paths: dict[str, Path], conf: ImportConf):
                      position_kind="geodetic", angles_rad=np.full((n, 3), np.nan), angle_kind="none", strip=None,
                      sigma_xyz_m=np.tile([conf.exif_sigma_xy_m, conf.exif_sigma_xy_m, conf.exif_sigma_z_m], (n, 1)),
                      sigma_angle_rad=None, header_line=None)
-    report = {"exif_images": n, "exif_missing": {im: why for im, why in missing.items()},
+    report = {"exif_images": n, "exif_missing": {im: g["missing"] for im, g in missing.items()},
               "exif_heights": f"GPSAltitude taken as {conf.pos_heights} heights ([import] pos_heights); many drones "
                               f"write it relative to the take-off point"}
     return table, report
