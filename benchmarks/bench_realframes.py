@@ -136,10 +136,12 @@ def _pycolmap(tmp: Path, scans: list[Path], threads: int) -> dict:
     return run_pycolmap(images, tmp / "colmap.db", threads)
 
 
-def _sxb(tmp: Path, threads: int) -> None:
+def _side_by_side(tmp: Path, project: Path, threads: int, scans: list[Path], pixel_mm: float, M: np.ndarray,
+                  options=None) -> dict:
+    """Our matching stage (timed by its manifest) and adjustment against pycolmap's extraction + exhaustive
+    matching on the same scans, its tracks adjusted the same way (after _prefiltered)."""
     from pipeline.artifacts.adjusted import read_block
 
-    project = write_sxb_project(tmp / "sxb")
     t0 = time.perf_counter()
     out = _cli("run", str(project), "--until", "matching")
     wall = time.perf_counter() - t0
@@ -149,19 +151,15 @@ def _sxb(tmp: Path, threads: int) -> None:
     _cli("run", str(project), "--until", "adjustment")
     block = read_block(work / "adjustment").block
     is_tie = np.array([block.point_ids[p].startswith("M") for p in block.observations.point_index])
-    ours = _adjust(block, is_tie)
-    col = _pycolmap(tmp, sorted((project.parent / "scans").glob("*.jpg")), threads)
+    ours = _adjust(block, is_tie, options, pixel_mm)
+    col = _pycolmap(tmp, scans, threads)
     col_s = col["seconds"]["features"] + col["seconds"]["matching"]
-    w, h = SENSOR_PX
-    M = np.array([[PIXEL_MM, 0.0, -0.5 * (w - 1) * PIXEL_MM], [0.0, -PIXEL_MM, 0.5 * (h - 1) * PIXEL_MM]])
     image, track, xy = pycolmap_tie_points(tmp / "colmap.db", list(block.image_ids), [M] * len(block.image_ids))
-    b2, tie2 = _with_tie_points(block, image, track, xy, PIXEL_MM)
-    b2, tie2, n_pre = _prefiltered(_adjust.last if "error" not in ours else None, b2, tie2, PIXEL_MM)
-    theirs = _adjust(b2, tie2)
+    b2, tie2 = _with_tie_points(block, image, track, xy, pixel_mm)
+    b2, tie2, n_pre = _prefiltered(_adjust.last if "error" not in ours else None, b2, tie2, pixel_mm)
+    theirs = _adjust(b2, tie2, options, pixel_mm)
     theirs["n_tie_rays"] += n_pre
     theirs["n_rejected"] = theirs.get("n_rejected", 0) + n_pre
-
-    print(f"SXB, 5 JPEG frames of {w} x {h} px, {threads} cores:")
     print(f"  ours (matching stage, {m['n_pairs']} pairs):      {ours_s:7.1f} s  ({wall:.1f} s for the command), "
           f"{m['n_tie_points']} tie points, {ours['n_tie_rays']} rays")
     print(f"  pycolmap (SIFT + exhaustive matching): {col_s:7.1f} s  (features {col['seconds']['features']:.1f}, "
@@ -171,58 +169,39 @@ def _sxb(tmp: Path, threads: int) -> None:
         print(_report(name, r))
     print(f"  (pycolmap's rays: {n_pre} more than {PREFILTER_PX:g} px from their track's intersection in our "
           f"adjusted block removed before its adjustment, and counted as rejected)")
-    record("sxb_matching_ours_s", round(ours_s, 1), "s", "SXB matching stage (5 JPEGs, 2 cores)")
-    record("sxb_matching_pycolmap_s", round(col_s, 1), "s", "pycolmap SIFT + exhaustive matching, same frames")
-    record("sxb_matching_speedup", round(col_s / ours_s, 2), "x", "pycolmap time / ours on SXB")
-    record("sxb_check_rms_ours_m", round(ours["check_rms_m"], 3), "m", "SXB check RMS, our tie points")
-    if "error" not in theirs:
-        record("sxb_check_rms_pycolmap_m", round(theirs["check_rms_m"], 3), "m", "SXB check RMS, pycolmap's")
+    return {"ours_s": ours_s, "col_s": col_s, "ours": ours, "theirs": theirs}
+
+
+def _sxb(tmp: Path, threads: int) -> None:
+    project = write_sxb_project(tmp / "sxb")
+    w, h = SENSOR_PX
+    M = np.array([[PIXEL_MM, 0.0, -0.5 * (w - 1) * PIXEL_MM], [0.0, -PIXEL_MM, 0.5 * (h - 1) * PIXEL_MM]])
+    print(f"SXB, 5 JPEG frames of {w} x {h} px, {threads} cores:")
+    r = _side_by_side(tmp, project, threads, sorted((project.parent / "scans").glob("*.jpg")), PIXEL_MM, M)
+    record("sxb_matching_ours_s", round(r["ours_s"], 1), "s", "SXB matching stage (5 JPEGs, 2 cores)")
+    record("sxb_matching_pycolmap_s", round(r["col_s"], 1), "s", "pycolmap SIFT + exhaustive matching, same frames")
+    record("sxb_matching_speedup", round(r["col_s"] / r["ours_s"], 2), "x", "pycolmap time / ours on SXB")
+    record("sxb_check_rms_ours_m", round(r["ours"]["check_rms_m"], 3), "m", "SXB check RMS, our tie points")
+    if "error" not in r["theirs"]:
+        record("sxb_check_rms_pycolmap_m", round(r["theirs"]["check_rms_m"], 3), "m", "SXB check RMS, pycolmap's")
 
 
 def _toledo(tmp: Path, threads: int) -> None:
     from adjustment.options import AdjustmentOptions
     from benchmarks.toledo import PIXEL_UM, SENSOR_PX as TSENSOR, write_toledo_project
-    from pipeline.artifacts.adjusted import read_block
 
     project = write_toledo_project(tmp / "toledo")
-    t0 = time.perf_counter()
-    out = _cli("run", str(project), "--until", "matching")
-    wall = time.perf_counter() - t0
-    work = Path(out["work_dir"])
-    ours_s = json.loads((work / "matching" / "manifest.json").read_text())["seconds"]
-    m = next(s["summary"] for s in out["stages"] if s["stage"] == "matching")
-    _cli("run", str(project), "--until", "adjustment")
-    block = read_block(work / "adjustment").block
-    opts = AdjustmentOptions(additional_parameters=("radial",))  # the project's options
     px_mm = PIXEL_UM * TSENSOR[0] / 2400 * 1e-3
-    is_tie = np.array([block.point_ids[p].startswith("M") for p in block.observations.point_index])
-    ours = _adjust(block, is_tie, opts, px_mm)
-    col = _pycolmap(tmp, sorted((project.parent / "scans").glob("*.JPG")), threads)
-    col_s = col["seconds"]["features"] + col["seconds"]["matching"]
     M = np.array([[px_mm, 0.0, -1199.5 * px_mm], [0.0, -px_mm, 899.5 * px_mm]])
-    image, track, xy = pycolmap_tie_points(tmp / "colmap.db", list(block.image_ids), [M] * len(block.image_ids))
-    b2, tie2 = _with_tie_points(block, image, track, xy, px_mm)
-    b2, tie2, n_pre = _prefiltered(_adjust.last if "error" not in ours else None, b2, tie2, px_mm)
-    theirs = _adjust(b2, tie2, opts, px_mm)
-    theirs["n_tie_rays"] += n_pre
-    theirs["n_rejected"] = theirs.get("n_rejected", 0) + n_pre
-
     print(f"Toledo, 16 JPEG drone frames of 2400 x 1800 px, EXIF GPS, {threads} cores:")
-    print(f"  ours (matching stage, {m['n_pairs']} pairs):      {ours_s:7.1f} s  ({wall:.1f} s for the command), "
-          f"{m['n_tie_points']} tie points, {ours['n_tie_rays']} rays")
-    print(f"  pycolmap (SIFT + exhaustive matching): {col_s:7.1f} s  (features {col['seconds']['features']:.1f}, "
-          f"matching {col['seconds']['matching']:.1f}), {int(track.max()) + 1} tracks, {len(image)} rays")
-    print(f"  speed: ours {col_s / ours_s:.2f} x pycolmap")
-    for name, r in (("ours", ours), ("pycolmap", theirs)):
-        print(_report(name, r))
-    print(f"  (pycolmap's rays: {n_pre} more than {PREFILTER_PX:g} px from their track's intersection in our "
-          f"adjusted block removed before its adjustment, and counted as rejected)")
-    record("toledo_matching_ours_s", round(ours_s, 1), "s", "Toledo matching stage (16 JPEGs, 2 cores)")
-    record("toledo_matching_pycolmap_s", round(col_s, 1), "s", "pycolmap SIFT + exhaustive matching, same frames")
-    record("toledo_matching_speedup", round(col_s / ours_s, 2), "x", "pycolmap time / ours on Toledo")
-    record("toledo_tie_sigma0_ours_px", round(ours["tie_sigma0_px"], 3), "px", "Toledo tie sigma0, our tie points")
-    if "error" not in theirs:
-        record("toledo_tie_sigma0_pycolmap_px", round(theirs["tie_sigma0_px"], 3), "px",
+    r = _side_by_side(tmp, project, threads, sorted((project.parent / "scans").glob("*.JPG")), px_mm, M,
+                      AdjustmentOptions(additional_parameters=("radial",)))  # the project's options
+    record("toledo_matching_ours_s", round(r["ours_s"], 1), "s", "Toledo matching stage (16 JPEGs, 2 cores)")
+    record("toledo_matching_pycolmap_s", round(r["col_s"], 1), "s", "pycolmap SIFT + exhaustive matching, same frames")
+    record("toledo_matching_speedup", round(r["col_s"] / r["ours_s"], 2), "x", "pycolmap time / ours on Toledo")
+    record("toledo_tie_sigma0_ours_px", round(r["ours"]["tie_sigma0_px"], 3), "px", "Toledo tie sigma0, our tie points")
+    if "error" not in r["theirs"]:
+        record("toledo_tie_sigma0_pycolmap_px", round(r["theirs"]["tie_sigma0_px"], 3), "px",
                "Toledo tie sigma0, pycolmap's tracks")
 
 

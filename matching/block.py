@@ -228,7 +228,7 @@ def _pairs_some_without_pos(views, camera, options, pos: PosGuide, known: np.nda
     without a prediction."""
     from dataclasses import replace as _replace
 
-    from .pairs import PairSelection
+    from .pairs import PairSelection, pairs_without_position
 
     k = np.flatnonzero(known)
     sub = _replace(pos, centers_m=pos.centers_m[k], R=pos.R[k])
@@ -236,14 +236,7 @@ def _pairs_some_without_pos(views, camera, options, pos: PosGuide, known: np.nda
     pairs = [tuple(sorted((int(k[a]), int(k[b])))) for a, b in sel.pairs]
     by_pair = dict(zip(pairs, preds))
     unknown = np.flatnonzero(~known)
-    extra = sorted({tuple(sorted((int(u), int(j)))) for u in unknown for j in range(len(views)) if j != u})
-    n_extra = len(extra)
-    if n_extra > options.pairs.exhaustive_max_images * (options.pairs.exhaustive_max_images - 1) // 2:
-        from .pairs import PairSelectionError
-
-        raise PairSelectionError(f"{unknown.size} image(s) without a POS position would each be matched with every "
-                                 f"other of the {len(views)} images ({n_extra} pairs); give their positions or "
-                                 f"raise exhaustive_max_images (now {options.pairs.exhaustive_max_images})")
+    extra = [tuple(p) for p in pairs_without_position(len(views), unknown, options.pairs).tolist()]
     allp = sorted(set(pairs) | set(extra))
     note = (f"{sel.note}; {unknown.size} image(s) without POS paired with every other image (no prediction): "
             f"{len(allp)} pairs")

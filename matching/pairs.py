@@ -247,20 +247,28 @@ def spatial_pairs(centers_m: np.ndarray, neighbours: int = 10) -> np.ndarray:
     return np.unique(p[p[:, 0] != p[:, 1]], axis=0)
 
 
-def _pairs_with_unknown_centres(n_images: int, centers_m: np.ndarray, options: PairOptions) -> PairSelection:
-    """Spatial pairs among the images with a position, and every pair of an image without one."""
-    known = np.flatnonzero(np.all(np.isfinite(centers_m), axis=1))
-    unknown = np.setdiff1d(np.arange(n_images), known)
+def pairs_without_position(n_images: int, unknown: np.ndarray, options: PairOptions) -> np.ndarray:
+    """Every pair (i < j) of the images `unknown` (no POS position) with every other image; more than
+    exhaustive_max_images allows is an error."""
+    unknown = np.asarray(unknown, int)
     n_cand = unknown.size * (n_images - 1) - unknown.size * (unknown.size - 1) // 2
     if n_cand > options.exhaustive_max_images * (options.exhaustive_max_images - 1) // 2:
         raise PairSelectionError(f"{unknown.size} image(s) without a POS position would each be matched with every "
                                  f"other of the {n_images} images ({n_cand} pairs); give their positions or raise "
                                  f"exhaustive_max_images (now {options.exhaustive_max_images})")
-    sp = known[spatial_pairs(centers_m[known], options.spatial_neighbours)] if known.size >= 2 \
-        else np.zeros((0, 2), int)
     a, b = np.meshgrid(unknown, np.arange(n_images), indexing="ij")
     ex = np.column_stack([np.minimum(a, b).ravel(), np.maximum(a, b).ravel()])
-    pairs = np.unique(np.vstack([sp.reshape(-1, 2), ex[ex[:, 0] != ex[:, 1]]]), axis=0)
+    return np.unique(ex[ex[:, 0] != ex[:, 1]], axis=0).reshape(-1, 2)
+
+
+def _pairs_with_unknown_centres(n_images: int, centers_m: np.ndarray, options: PairOptions) -> PairSelection:
+    """Spatial pairs among the images with a position, and every pair of an image without one."""
+    known = np.flatnonzero(np.all(np.isfinite(centers_m), axis=1))
+    unknown = np.setdiff1d(np.arange(n_images), known)
+    ex = pairs_without_position(n_images, unknown, options)
+    sp = known[spatial_pairs(centers_m[known], options.spatial_neighbours)] if known.size >= 2 \
+        else np.zeros((0, 2), int)
+    pairs = np.unique(np.vstack([sp.reshape(-1, 2), ex]), axis=0)
     note = (f"{unknown.size} image(s) without a position paired with every other image; spatial pairing with the "
             f"{options.spatial_neighbours} nearest centres for the {known.size} others; {len(pairs)} pairs")
     log.warning(note)

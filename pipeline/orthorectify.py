@@ -89,27 +89,24 @@ def read_orientations(path: Path, crs: str | None = None) -> dict[str, tuple[np.
 
 
 def read_patb_orientations(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """A PAT-B orientation file (and the id_map.csv beside it, when there is one)."""
-    from .exchange import GON_RAD, TERMINATOR, _float, _int, _records, read_id_map
+    """A PAT-B orientation file (and the id_map.csv beside it, when there is one), read by the PAT-B reader's own
+    record parser (pipeline.exchange)."""
+    from .exchange import _Parsed, _read_patb_orientation, read_id_map
 
     path = Path(path)
     names = read_id_map(path.parent / "id_map.csv").images if (path.parent / "id_map.csv").is_file() else {}
+    parsed = _Parsed()
+    _read_patb_orientation(path, parsed)
+    if not parsed.eo:
+        raise InputError("no orientation records", path)
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for line, toks in _records(path):
-        if toks[0] == TERMINATOR:
-            break
-        if len(toks) != 7:
-            raise InputError(f"an orientation record is 'photo X0 Y0 Z0 omega phi kappa' (7 fields, angles in gon), "
-                             f"got {len(toks)}", path, line)
-        ph = _int(toks[0], "photo number", path, line)
+    for ph, (xyz, opk, line) in parsed.eo.items():
         image = names.get(ph, str(ph))
         if image in out:
-            raise InputError(f"photo {ph} ({image!r}) is given twice", path, line)
-        v = [_float(t, n, path, line) for t, n in zip(toks[1:], ("X0", "Y0", "Z0", "omega", "phi", "kappa"))]
-        omega, phi, kappa = np.array(v[3:]) * GON_RAD
-        out[image] = (np.array(v[:3]), rotation_from_angles(phi, omega, kappa, conv=AngleConvention.OMEGA_PHI_KAPPA))
-    if not out:
-        raise InputError("no orientation records", path)
+            raise InputError(f"photo {ph} is named {image!r} like another photo; check id_map.csv", path, line)
+        omega, phi, kappa = opk
+        out[image] = (np.asarray(xyz, float),
+                      rotation_from_angles(phi, omega, kappa, conv=AngleConvention.OMEGA_PHI_KAPPA))
     return out
 
 
