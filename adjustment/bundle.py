@@ -38,6 +38,7 @@ from .threads import blas_threads
 # to the point's), far enough above 0 for the elimination of the point to keep 11 significant digits
 LINK_SIGMA_M = 1e-4
 LINK_STATUS = "point link"  # layout status of the copies (left out of the parameter tables)
+NEAR_DEPTH = 0.05  # a tie point nearer to a camera than this share of the median depth is a mismatch
 
 __all__ = ["AdjustmentOptions", "AdjustmentResult", "Reweighting", "adjust", "adjust_internal", "select_control"]
 
@@ -700,17 +701,20 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
     if rw.start is None:
         narrow = _narrow_points(op[wt], oi[wt], X0, C0, options.min_ray_angle_deg) & (as_tie == "tie") \
             & ~undetermined
-        # cheirality: a tie point intersected behind a camera that sees it (a mismatch whose rays meet above the
-        # cameras) is no point of the ground
-        qz = np.einsum("nij,ni->nj", R0[oi[wt]], X0[op[wt]] - C0[oi[wt]])[:, 2]
-        np.logical_or.at(behind, op[wt], ~(qz < 0))
-        behind &= (as_tie == "tie") & ~undetermined & ~narrow & np.all(np.isfinite(X0), axis=1)
     elif left is not None and len(left) == n_pts:
         # a re-adjustment from an earlier solution leaves out what that one left out for its geometry (the
         # quality control's rounds keep one set of observations)
         narrow = np.asarray(left, bool) & (as_tie == "tie") & ~undetermined
     else:
         narrow = np.zeros(n_pts, bool)
+    # cheirality: a tie point intersected behind a camera that sees it (a mismatch whose rays meet above the
+    # cameras) is no point of the ground, nor one so close in front of a camera (skew rays of a mismatch meeting
+    # near it, or a point that ran there in an earlier solution: its derivatives swamp the normal equations)
+    qz = np.einsum("nij,ni->nj", R0[oi[wt]], X0[op[wt]] - C0[oi[wt]])[:, 2]
+    depth = -qz[np.isfinite(qz)]
+    near = NEAR_DEPTH * float(np.median(depth[depth > 0])) if np.any(depth > 0) else 0.0
+    np.logical_or.at(behind, op[wt], ~(qz < -near))
+    behind &= (as_tie == "tie") & ~undetermined & ~narrow & np.all(np.isfinite(X0), axis=1)
     undetermined |= narrow | behind
     # a control point whose survey is left out (weight 0), or only partly surveyed (XY or height points),
     # needs two weighted rays like a tie point
@@ -737,7 +741,8 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
                           "action": "left out", "reason": "fewer than two rays or a degenerate intersection"
                           + (f"; {int(narrow.sum())} whose rays meet at less than min_ray_angle_deg = "
                              f"{options.min_ray_angle_deg:g} deg" if narrow.any() else "")
-                          + (f"; {int(behind.sum())} intersected behind a camera (mismatches)" if behind.any()
+                          + (f"; {int(behind.sum())} intersected behind or right in front of a camera "
+                             f"(mismatches)" if behind.any()
                              else ""),
                           "remedy": "measure them in more images"})
 

@@ -77,6 +77,13 @@ def intersect_points(image_index: np.ndarray, point_index: np.ndarray, xy_film_m
         Jw = J.point * wu
         N = segment_sum(agg_u, tmm(Jw, J.point))
         g = segment_sum(agg_u, tmv(Jw, r))
+        # a point the refinement carried onto a camera or its rays' line (a mismatch) becomes degenerate
+        evn = np.linalg.eigvalsh(N[good])
+        bad = ~(evn[:, 0] > 1e-12 * evn[:, 2])
+        if bad.any():
+            lost = np.flatnonzero(good)[bad]
+            good[lost] = False
+            X[lost] = np.nan
         X[good] += np.linalg.solve(N[good], g[good][..., None])[..., 0]
     return X, rays
 
