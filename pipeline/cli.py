@@ -191,6 +191,44 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_import_block(args) -> int:
+    from .foreign import ImportSettings, import_into_project, write_project
+
+    src, out = Path(args.source), Path(args.out)
+    if (out / "project.toml").exists() and not args.force:
+        raise InputError("the folder already holds a project.toml: choose another --out, or --force to overwrite "
+                         "the imported files", out / "project.toml")
+    if args.tool == "colmap":
+        from .foreign_colmap import read_colmap
+
+        fb = read_colmap(src, crs=args.crs)
+    elif args.tool == "opensfm":
+        from .foreign_opensfm import read_opensfm_block
+
+        fb = read_opensfm_block(src, crs=args.crs)
+    else:
+        from .foreign_micmac import read_micmac
+
+        fb = read_micmac(src, ori=args.ori, homol=args.homol)
+    settings = ImportSettings(pixel_um=args.pixel_um, sigma_px=args.sigma_px, crs=args.crs,
+                              position_sigma_m=args.position_sigma_m, attitude_sigma_deg=args.attitude_sigma_deg,
+                              additional_parameters=tuple(args.self_calibration), name=args.name)
+    log = (lambda m: None) if args.quiet or args.json else (lambda m: print(f"note: {m}", file=sys.stderr))
+    if args.project:
+        summary = import_into_project(fb, Path(args.project), out, settings, log=log)
+    else:
+        summary = write_project(fb, out, settings)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif not args.quiet:
+        for n in fb.notes:
+            print(f"note: {n}")
+        print(f"{summary['n_images']} images, {summary['n_points']} tie points, {summary['n_observations']} image "
+              f"observations from {args.tool} ({src})\nthe project: {summary['project']}\n"
+              f"adjust it: filmtri run {summary['project']}")
+    return 0
+
+
 def option_tables() -> dict:
     """Every table of the project file with its config class (or key help)."""
     from .project import INPUT_HELP, PROJECT_HELP, ExecutorConf
@@ -280,6 +318,31 @@ def build_parser() -> argparse.ArgumentParser:
     cm.add_argument("--out", help="camera.toml to write (default: print)")
     cm.add_argument("--format-mm", type=float, nargs=2, help="film format, e.g. 230 230")
     cm.set_defaults(func=cmd_camera)
+    ib = sub.add_parser("import-block", help="a block of COLMAP, OpenSfM / ODM or MicMac (tie points, cameras, "
+                                             "orientations) as a film-mm project to adjust (docs/import.md)")
+    ib.add_argument("tool", choices=("colmap", "opensfm", "micmac"))
+    ib.add_argument("source", help="colmap: the model folder (sparse/0); opensfm: reconstruction.json (tracks.csv "
+                                   "beside it for tie points); micmac: the folder holding Ori-* and Homol*")
+    ib.add_argument("--out", required=True, help="folder of the project to write")
+    ib.add_argument("--project", help="the model is of this project's scans: tie points through its inner "
+                                      "orientation, with its camera, POS, control and image measurements")
+    ib.add_argument("--crs", help="CRS of the model's object frame (a georeferenced model), e.g. EPSG:2154")
+    ib.add_argument("--pixel-um", type=float, default=10.0, help="film um per image pixel of the generated "
+                                                                 "digital camera (default 10)")
+    ib.add_argument("--sigma-px", type=float, default=0.5, help="sigma of an imported image coordinate, the "
+                                                                "model's pixels (default 0.5)")
+    ib.add_argument("--position-sigma-m", type=float, default=1.0,
+                    help="sigma of the imported projection centres as weighted positions, m (default 1)")
+    ib.add_argument("--attitude-sigma-deg", type=float,
+                    help="the imported attitudes as weighted observations with this sigma, deg (default: "
+                         "approximations only)")
+    ib.add_argument("--self-calibration", nargs="*", default=["interior", "brown"],
+                    help="[adjustment] additional_parameters of the project (default: interior brown)")
+    ib.add_argument("--name", help="[project] name (default: the --out folder's name)")
+    ib.add_argument("--ori", help="micmac: the Ori-* folder (default: the only one)")
+    ib.add_argument("--homol", help="micmac: the Homol* folder (default: the only one)")
+    ib.add_argument("--force", action="store_true", help="overwrite the files of an earlier import in --out")
+    ib.set_defaults(func=cmd_import_block)
     op = sub.add_parser("options", help="every table and option of the project file, with default and unit")
     op.add_argument("--markdown", action="store_true", help="as the Markdown of docs/options.md")
     op.set_defaults(func=cmd_options)

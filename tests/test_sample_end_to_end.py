@@ -283,3 +283,52 @@ def test_the_colmap_export_lies_on_the_scans_pixel_grid(sample_project):
         # pixel grid would add pixels (measured: within 0.016 px = 1.3 um of ours plus the shear)
         rms_c, rms_o = np.sqrt(np.mean(np.square(e))), np.sqrt(np.mean(v))
         assert 0.5 * rms_o < rms_c < rms_o + scan_cams[im.name] + 0.02, (im.name, rms_c, rms_o)
+
+
+def _orientations(path: Path) -> dict[str, dict[str, float]]:
+    rows = _rows(path)
+    return {r[0]: dict(zip(rows[0][1:], map(float, r[1:]))) for r in rows[1:]}
+
+
+@pytest.mark.slow
+def test_a_colmap_model_of_the_scans_imports_and_adjusts_to_the_same_orientations(sample_project, tmp_path):
+    """Issue 19: a COLMAP model written by pycolmap (binary, from the export) imported into the sample project
+    (`import-block colmap --project`): its keypoints go through the scans' inner orientation (turned, rotated
+    and mirrored scans), and the film-mm project adjusts to the orientations of the project's own adjustment
+    within their sigmas. The model has no LSM sigmas: one sigma for every tie point changes the weights, so
+    the two solutions differ by a fraction of a sigma, not by nothing."""
+    import shutil
+
+    import pycolmap
+
+    out = json.loads(pipeline_cli("--json", "run", str(sample_project), "--until", "adjustment").stdout)
+    work = Path(out["work_dir"])
+    text = tmp_path / "text"
+    pipeline_cli("-q", "export", str(sample_project), "--format", "colmap", "--out", str(text))
+    model = tmp_path / "sparse" / "0"
+    model.mkdir(parents=True)
+    pycolmap.Reconstruction(str(text)).write_binary(str(model))  # images.bin, cameras.bin, points3D.bin
+    shutil.copy(text / "id_map.csv", model)  # our point ids: GCP rays of the model stay GCP rays
+    assert (model / "images.bin").is_file()
+    summary = json.loads(pipeline_cli("--json", "import-block", "colmap", str(model), "--project", str(sample_project),
+                                      "--out", str(tmp_path / "imported"), "--sigma-px", "0.3").stdout)
+    assert summary["n_images"] == 21 and summary["n_observations"] > 2000
+    project = tmp_path / "imported" / "project.toml"
+    assert "scans" not in project.read_text()
+    again = json.loads(pipeline_cli("--json", "run", str(project), "--until", "adjustment").stdout)
+    ran = {r["stage"]: r for r in again["stages"]}
+    assert "matching" not in ran or ran["matching"]["summary"].get("n_tie_points", 0) == 0
+    a = _orientations(work / "adjustment" / "orientations.csv")
+    b = _orientations(Path(again["work_dir"]) / "adjustment" / "orientations.csv")
+    assert set(a) == set(b)
+    ratios = []
+    for im in a:
+        for k in ("x_m", "y_m", "z_m", "phi_deg", "omega_deg", "kappa_deg"):
+            ratios.append(abs(a[im][k] - b[im][k]) / a[im][f"sigma_{k}"])
+    ratios = np.array(ratios)
+    print(f"\nCOLMAP import vs own adjustment: |d| / sigma median {np.median(ratios):.2f}, 90 % "
+          f"{np.quantile(ratios, 0.9):.2f}, max {ratios.max():.2f} over {len(ratios)} elements")
+    assert np.median(ratios) < 0.5 and np.quantile(ratios, 0.9) < 1.5 and ratios.max() < 3.0
+    s0a = json.loads((work / "adjustment" / "summary.json").read_text())["sigma0_um"]
+    s0b = json.loads((Path(again["work_dir"]) / "adjustment" / "summary.json").read_text())["sigma0_um"]
+    assert abs(s0b / s0a - 1) < 0.25, (s0a, s0b)
