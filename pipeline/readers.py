@@ -785,6 +785,9 @@ def read_pos_calibration(path: Path, n_groups: int | None = None):
             raise InputError(f"{key} must be three finite numbers, got {v!r}", path, line_of_key(text, None, key))
         return tuple(float(x) * scale for x in v)
 
+    def row_text(key):
+        return "[phi, omega, kappa]" if key.startswith("imu_") else "[x, y, z]"
+
     def rows(key, scale=1.0):
         if key not in d:
             return None
@@ -793,9 +796,10 @@ def read_pos_calibration(path: Path, n_groups: int | None = None):
             if not np.all(np.isfinite(a)):
                 raise ValueError("not finite")
         except (TypeError, ValueError):
-            raise InputError(f"{key} must be a list of [x, y, z] rows", path, line_of_key(text, None, key)) from None
+            raise InputError(f"{key} must be a list of {row_text(key)} rows", path,
+                             line_of_key(text, None, key)) from None
         if a.ndim != 2 or a.shape[1] != 3 or (n_groups is not None and a.shape[0] != n_groups):
-            raise InputError(f"{key} needs one [x, y, z] row per {grouping.value} group"
+            raise InputError(f"{key} needs one {row_text(key)} row per {grouping.value} group"
                              f"{f' ({n_groups})' if n_groups is not None else ''}, got shape {a.shape}", path,
                              line_of_key(text, None, key))
         return a

@@ -174,6 +174,7 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
     adj = summaries.get("adjustment")
 
     # block overview
+    eo = None
     if norm is not None:
         parts.append("<h2>Block overview</h2>")
         imp = summaries["import"]
@@ -258,12 +259,27 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
             parts.append("<h3>Systematic parameters (POS and additional parameters)</h3>")
             rows = []
             for n, p in prm.items():
-                shown, scale = _photogrammetric_units(n)
-                rows.append([shown, p["value"] * scale, p["sigma"] * scale,
+                shown, scale, unit, s_scale, s_unit = _photogrammetric_units(n)
+                rows.append([shown, p["value"] * scale, unit, p["sigma"] * s_scale, s_unit,
                              abs(p["value"]) / p["sigma"] if p["sigma"] > 0 else None, p["status"]])
-            parts.append("<p>Angles in degrees and their drifts in degrees per minute (summary.json and "
-                         "parameters.csv keep radians and radians per second).</p>")
-            parts.append(_table(["parameter", "value", "sigma", "|value| / sigma", "status"], rows))
+            parts.append("<p>Angles in degrees with their sigmas in arc seconds, angle drifts in degrees per minute "
+                         "with sigmas in arc seconds per minute (summary.json and parameters.csv keep radians and "
+                         "radians per second).</p>")
+            parts.append(_table(["parameter", "value", "unit", "sigma", "unit", "|value| / sigma", "status"], rows))
+        if eo is not None and eo.image_ids:
+            parts.append("<h3>Exterior orientations</h3>")
+            parts.append(f"<p>Projection centres in the project CRS (m) with their sigmas (m); angles "
+                         f"{html.escape(eo.convention.value)} (docs/frames.md) in degrees with their sigmas in arc "
+                         f"seconds (orientations.csv: the same in degrees).</p>")
+            sa = np.degrees(eo.sigma_angles_rad) * 3600.0
+            ang = np.degrees(eo.angles_rad)
+            parts.append(_table(
+                ["image", "X m", "Y m", "Z m", "sX m", "sY m", "sZ m", "phi deg", "omega deg", "kappa deg",
+                 "s phi \u2033", "s omega \u2033", "s kappa \u2033"],
+                [[im, f"{eo.crs_xyz[i, 0]:.3f}", f"{eo.crs_xyz[i, 1]:.3f}", f"{eo.crs_xyz[i, 2]:.3f}",
+                  f"{eo.sigma_centers_m[i, 0]:.3f}", f"{eo.sigma_centers_m[i, 1]:.3f}",
+                  f"{eo.sigma_centers_m[i, 2]:.3f}", f"{ang[i, 0]:.5f}", f"{ang[i, 1]:.5f}", f"{ang[i, 2]:.5f}",
+                  f"{sa[i, 0]:.1f}", f"{sa[i, 1]:.1f}", f"{sa[i, 2]:.1f}"] for i, im in enumerate(eo.image_ids)]))
         diag = adj.get("diagnosis", [])
         modes = [d for d in diag if d.get("kind") in ("not estimable", "weak")]
         for d in diag:
@@ -414,14 +430,21 @@ def _previews(folder: Path, cell_m: float) -> list[str]:
     return out
 
 
-def _photogrammetric_units(name: str) -> tuple[str, float]:
-    """A parameter's name and factor for the report: angles (rad) in deg, angle drifts (rad/s) in deg/min."""
+UNIT_SUFFIXES = (("_m_s", "m/s"), ("_um", "um"), ("_m", "m"))
+
+
+def _photogrammetric_units(name: str) -> tuple[str, float, str, float, str]:
+    """A parameter's report name, value factor and unit, sigma factor and unit: angles (rad) in deg with sigmas
+    in arc seconds, angle drifts (rad/s) in deg/min with sigmas in arc seconds per minute."""
     base, bracket, rest = name.partition("[")
+    deg = float(np.degrees(1.0))
     if base.endswith("_rad_s"):
-        return base.removesuffix("_rad_s") + "_deg_min" + bracket + rest, float(np.degrees(1.0)) * 60.0
+        return (base.removesuffix("_rad_s") + "_deg_min" + bracket + rest, deg * 60.0, "deg/min",
+                deg * 3600.0 * 60.0, "\u2033/min")
     if base.endswith("_rad"):
-        return base.removesuffix("_rad") + "_deg" + bracket + rest, float(np.degrees(1.0))
-    return name, 1.0
+        return base.removesuffix("_rad") + "_deg" + bracket + rest, deg, "deg", deg * 3600.0, "\u2033"
+    unit = next((u for suffix, u in UNIT_SUFFIXES if base.endswith(suffix)), "")
+    return name, 1.0, unit, 1.0, unit
 
 
 def _control_plans(experiment: dict) -> str:

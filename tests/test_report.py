@@ -3,6 +3,7 @@ resource is requested from the network (everything is embedded)."""
 
 from __future__ import annotations
 
+import csv
 import json
 import re
 import shutil
@@ -45,8 +46,19 @@ def test_report_renders_offline_with_every_plot(sim_project, tmp_path):
     assert "_rad[" not in text and "_rad_s[" not in text
     summary = json.loads((sim_project.parent / "work" / "adjustment" / "summary.json").read_text())
     rad = summary["parameters"]["imu_drift_kappa_rad_s[strip 1]"]["value"]
-    cell = re.search(r"<td>imu_drift_kappa_deg_min\[strip 1\]</td><td>([^<]+)</td>", text).group(1)
-    assert float(cell) == pytest.approx(np.degrees(rad) * 60.0, rel=5e-3, abs=1e-9)
+    cell = re.search(r"<td>imu_drift_kappa_deg_min\[strip 1\]</td><td>([^<]+)</td><td>deg/min</td>"
+                     r"<td>([^<]+)</td><td>\u2033/min</td>", text)
+    assert float(cell.group(1)) == pytest.approx(np.degrees(rad) * 60.0, rel=5e-3, abs=1e-9)
+    sigma = summary["parameters"]["imu_drift_kappa_rad_s[strip 1]"]["sigma"]
+    assert float(cell.group(2)) == pytest.approx(np.degrees(sigma) * 3600.0 * 60.0, rel=5e-3)  # arc seconds/min
+    # the exterior orientations: angles in degrees, their sigmas in arc seconds
+    assert "Exterior orientations" in text
+    with open(sim_project.parent / "work" / "adjustment" / "orientations.csv") as f:
+        row = next(r for r in csv.DictReader(x for x in f if not x.startswith("#")))
+    cells = re.search(rf"<td>{row['image']}</td>((?:<td>[^<]*</td>){{12}})", text).group(1)
+    values = [float(v) for v in re.findall(r"<td>([^<]*)</td>", cells)]
+    assert values[6] == pytest.approx(float(row["phi_deg"]), abs=1e-5)
+    assert values[9] == pytest.approx(float(row["sigma_phi_deg"]) * 3600.0, abs=0.06)
     exe = _chromium()
     profile = tmp_path / "profile"
     dom = subprocess.run([exe, *FLAGS, f"--user-data-dir={profile}", "--virtual-time-budget=5000", "--dump-dom",

@@ -67,7 +67,7 @@ def orthophoto_paths(ctx) -> dict[str, Path]:
 
 
 def read_previews(stage_dir: Path, max_px: int = 900) -> dict[str, np.ndarray]:
-    """Decimated copies of the mosaic (bands, with its alpha) and of the DSM (heights, NaN where none) of an
+    """Decimated copies of the mosaic (its bands; no-data 0) and of the DSM (heights, NaN where none) of an
     orthophoto stage folder, at most max_px on their longer side (read with rasterio's resampling: bounded
     memory); missing files are left out."""
     import rasterio
