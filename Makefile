@@ -25,11 +25,15 @@ sample: $(SAMPLE_PROJECT)
 run: $(SAMPLE_PROJECT)
 	$(PY) -m pipeline run $(SAMPLE_PROJECT)
 
-# the report test opens the HTML report in headless Chromium, as a user would (Debian's package)
+# the report test opens the HTML report in headless Chromium, as a user would (Debian's package); the workbench's
+# browser test drives it through Selenium with Debian's chromedriver (chromium-driver, the same version)
 browser:
 	@command -v chromium >/dev/null 2>&1 || { echo "installing Debian's chromium for the report test"; \
 	  export DEBIAN_FRONTEND=noninteractive; apt-get install -y -qq chromium >/dev/null 2>&1 || \
 	  { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }; }
+	@test -x /usr/bin/chromedriver || { echo "installing Debian's chromium-driver for the workbench test"; \
+	  export DEBIAN_FRONTEND=noninteractive; apt-get install -y -qq chromium-driver >/dev/null 2>&1 || \
+	  { apt-get update -qq && apt-get install -y -qq chromium-driver >/dev/null; }; }
 
 # one BLAS thread per process: the suite and the executor's workers share 2 cores (7x faster than oversubscribed);
 # two pytest workers, a test file per worker (the session fixtures, such as the rendered sample, stay shared

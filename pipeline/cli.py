@@ -266,6 +266,12 @@ def cmd_camera(args) -> int:
     return 0
 
 
+def cmd_measure(args) -> int:
+    from .workbench import serve
+
+    return serve(args.project, port=args.port, open_browser=args.open, quiet=args.quiet)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the CLI."""
     names = [s.name for s in registered()]
@@ -343,6 +349,12 @@ def build_parser() -> argparse.ArgumentParser:
     ib.add_argument("--homol", help="micmac: the Homol* folder (default: the only one)")
     ib.add_argument("--force", action="store_true", help="overwrite the files of an earlier import in --out")
     ib.set_defaults(func=cmd_import_block)
+    ms = sub.add_parser("measure", help="a local web page (127.0.0.1) to measure the ground points in the scans "
+                                        "and review the adjustment (docs/workbench.md)")
+    ms.add_argument("project")
+    ms.add_argument("--port", type=int, default=8765, help="port on 127.0.0.1 (default 8765; 0: any free port)")
+    ms.add_argument("--open", action="store_true", help="open the page in the default web browser")
+    ms.set_defaults(func=cmd_measure)
     op = sub.add_parser("options", help="every table and option of the project file, with default and unit")
     op.add_argument("--markdown", action="store_true", help="as the Markdown of docs/options.md")
     op.set_defaults(func=cmd_options)
