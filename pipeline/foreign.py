@@ -2,7 +2,7 @@
 
 Every reader (pipeline/foreign_*.py) returns a `ForeignBlock`: the other tool's cameras, image orientations and
 tie-point observations in *its* pixels, with the conventions spelled out below, so that one writer
-(`write_project`) turns any of them into a film-mm project (camera.toml, observations_film.csv, pos.csv with
+(`write_project`) turns any of them into a film-mm project (camera.toml, observations_film.csv, pos_<tool>.csv with
 the approximate orientations, project.toml) that `filmtri run` adjusts. docs/import.md is the user's side.
 
 Conventions of a ForeignBlock (each reader converts to them):
@@ -202,8 +202,14 @@ def observation_rows(fb: ForeignBlock, film_maps: dict[str, np.ndarray], sigma_u
     return lines, int(np.sum(counts >= 2)), rows
 
 
+def pos_name(fb: ForeignBlock) -> str:
+    """The file name of the imported orientations as a POS (docs/formats.md pos.csv format)."""
+    return f"pos_{fb.tool}.csv"
+
+
 def pos_rows(fb: ForeignBlock, settings: ImportSettings, R_fix: dict[str, np.ndarray] | None = None) -> list[str]:
-    """pos.csv lines: the imported centres and attitudes (omega, phi, kappa of R = Rx Ry Rz) with their sigmas."""
+    """POS lines (docs/formats.md): the imported centres and attitudes (omega, phi, kappa of R = Rx Ry Rz) with
+    their sigmas."""
     from adjustment.rotation import AngleConvention, angles_from_rotation
 
     head = "image,x_m,y_m,z_m,omega_deg,phi_deg,kappa_deg,sigma_xyz_m"
@@ -250,7 +256,7 @@ def project_tables(name: str, crs: str, inputs: dict, settings: ImportSettings, 
 
 def write_project(fb: ForeignBlock, out: Path, settings: ImportSettings) -> dict:
     """Write a foreign block as a film-mm project in folder ``out``: camera.toml (a digital camera of the tool's
-    pixels), observations_film.csv, pos.csv (the imported orientations) and project.toml. Returns a summary."""
+    pixels), observations_film.csv, pos_<tool>.csv (the imported orientations) and project.toml. Returns a summary."""
     from .atomic import write_text_atomic
     from .calibration_report import camera_toml_text
     from .errors import InputError
@@ -283,10 +289,10 @@ def write_project(fb: ForeignBlock, out: Path, settings: ImportSettings) -> dict
                 f"{conv.brown_fit_rms_px:.3g} px RMS ({conv.brown_fit_max_px:.3g} px at most) over the image"]
     write_text_atomic(out / "camera.toml", camera_toml_text(conv.camera, comments))
     write_text_atomic(out / "observations_film.csv", "\n".join(obs) + "\n")
-    write_text_atomic(out / "pos.csv", "\n".join(pos_rows(fb, settings)) + "\n")
+    write_text_atomic(out / pos_name(fb), "\n".join(pos_rows(fb, settings)) + "\n")
     name = settings.name or out.name
     tables = project_tables(name, crs, {"camera": "camera.toml", "film_points": "observations_film.csv",
-                                        "pos": "pos.csv"}, settings)
+                                        "pos": pos_name(fb)}, settings)
     write_text_atomic(out / "project.toml", camera_toml_text(tables, [
         f"a {fb.tool} block imported by filmtri import-block (docs/import.md); run: filmtri run project.toml"]))
     summary = {"tool": fb.tool, "source": fb.source, "project": str(out / "project.toml"),
@@ -446,8 +452,8 @@ def import_into_project(fb: ForeignBlock, project_path: Path, out: Path, setting
             raise InputError(f"the project has no POS and the {fb.tool} model no CRS: give the CRS of a georeferenced "
                              f"model (--crs), or add the POS to the project", p.path)
         kept = ForeignBlock(**{**fb.__dict__, "images": [im for im in fb.images if im.name in turns]})
-        write_text_atomic(out / "pos.csv", "\n".join(pos_rows(kept, settings, turns)) + "\n")
-        inputs["pos"] = "pos.csv"
+        write_text_atomic(out / pos_name(fb), "\n".join(pos_rows(kept, settings, turns)) + "\n")
+        inputs["pos"] = pos_name(fb)
     tables = tomllib.loads(p.text)
     tables["project"] = {"name": settings.name or f"{p.name}_{fb.tool}", "crs": p.crs, "work_dir": "work"}
     tables["inputs"] = inputs

@@ -280,6 +280,27 @@ def build_report(project, stage_dirs: dict[str, Path], manifests: dict[str, dict
                   f"{eo.sigma_centers_m[i, 0]:.3f}", f"{eo.sigma_centers_m[i, 1]:.3f}",
                   f"{eo.sigma_centers_m[i, 2]:.3f}", f"{ang[i, 0]:.5f}", f"{ang[i, 1]:.5f}", f"{ang[i, 2]:.5f}",
                   f"{sa[i, 0]:.1f}", f"{sa[i, 1]:.1f}", f"{sa[i, 2]:.1f}"] for i, im in enumerate(eo.image_ids)]))
+        if adj.get("strips"):
+            parts.append("<h3>Strip-wise adjustment</h3>")
+            parts.append("<p>Every strip adjusted alone before the block, with the block's options: a gross error "
+                         "shows in the strip that holds it (strips.csv, strip_rejections.csv). GNSS shifts in m, "
+                         "drifts in m per minute; an entry is empty where the strip alone could not estimate it.</p>")
+            srows = []
+            for st in adj["strips"]:
+                prm_s = st.get("parameters", {})
+
+                def pv(kind, comp, strip=st["strip"], scale=1.0):
+                    p = prm_s.get(f"{kind}_{comp}[strip {strip}]")
+                    return p["value"] * scale if p and p.get("status") == "estimated" else None
+
+                n_rej = st.get("n_rejected", {})
+                srows.append([st["strip"], st["n_images"], st["sigma0_um"], str(st["converged"]),
+                              n_rej.get("image", 0), n_rej.get("gnss", 0), n_rej.get("imu", 0),
+                              *(pv("gnss_shift", f"{c}_m") for c in "xyz"),
+                              *(pv("gnss_drift", f"{c}_m_s", scale=60.0) for c in "xyz"), st.get("error", "")])
+            parts.append(_table(["strip", "images", "sigma0 um", "converged", "rejected image", "rejected GNSS",
+                                 "rejected IMU", "GNSS shift X m", "Y m", "Z m", "GNSS drift X m/min", "Y m/min",
+                                 "Z m/min", "note"], srows))
         diag = adj.get("diagnosis", [])
         modes = [d for d in diag if d.get("kind") in ("not estimable", "weak")]
         for d in diag:

@@ -40,6 +40,14 @@ class Screening(StrEnum):
     OFF = "off"
 
 
+class StripAdjustment(StrEnum):
+    """Whether every strip is also adjusted alone before the block (adjustment.stripwise)."""
+
+    AUTO = "auto"
+    ON = "on"
+    OFF = "off"
+
+
 class ObservationSource(StrEnum):
     """Which image observations the adjustment takes."""
 
@@ -66,6 +74,11 @@ class AdjustmentConf:
                                                   "kept in summary.json and lead the message if the adjustment "
                                                   "fails), stop (a gross error stops the stage before the "
                                                   "adjustment, exit 2) or off")
+
+    strip_adjustment: StripAdjustment = option(
+        StripAdjustment.AUTO, "every flight strip also adjusted alone before the block, with the block's options "
+                              "(its sigma0, gross errors and POS shift and drift: strips.csv): auto (when the POS "
+                              "has 2 or more strips), on or off")
 
     options: AdjustmentOptions = group(AdjustmentOptions, "the bundle adjustment's options")
 
@@ -135,6 +148,7 @@ def run(ctx: StageContext) -> dict:
     cal = load_calibration(ctx.project, conf, block) if conf.options.pos_mode == PosMode.CALIBRATED else None
     _check_approximations(ctx.project, block)
     screening = _screen(ctx, conf, block, cal)
+    strips = _strip_adjustment(ctx, conf, block, cal)
     try:
         result = adjust_with_quality(block, options_from_conf(conf, cal))
     except MathAdjustmentError as e:
@@ -151,6 +165,8 @@ def run(ctx: StageContext) -> dict:
         raise StageError(f"adjustment failed: {e}") from None
     write_adjustment(ctx, result, norm, block)
     summary = result.summary()
+    if strips is not None:
+        summary["strips"] = _write_strips(ctx, strips)
     if screening is not None:
         summary["screening"] = screening.summary()
     summary.pop("timing_s", None)  # timings live in the manifest: outputs stay reproducible
@@ -239,3 +255,43 @@ def _validate(project: Project, conf: AdjustmentConf) -> None:
 STAGE = Stage(name="adjustment", config=AdjustmentConf, upstream=("import", "inner_orientation", "matching"), run=run,
               inputs=_inputs, version="4", validate=_validate,
               description="POS-supported self-calibrating bundle block adjustment with quality control")
+
+
+STRIP_COLUMNS = ["strip", "n_images", "n_points", "n_observations", "sigma0_um", "converged", "iterations",
+                 "n_rejected_image", "n_rejected_gnss", "n_rejected_imu", "n_rejected_gcp", "worst_rejected",
+                 "worst_w", "error"]
+
+
+def _strip_adjustment(ctx: StageContext, conf: AdjustmentConf, block, cal):
+    """Every strip adjusted alone (adjustment.stripwise) on the executor, or None when not asked for / possible."""
+    if conf.strip_adjustment == StripAdjustment.OFF:
+        return None
+    strips = set() if block.pos is None else {int(s) for s in np.asarray(block.pos.strip)}
+    if len(strips) < 2:
+        if conf.strip_adjustment == StripAdjustment.ON:
+            ctx.log.warning("strip-wise adjustment skipped: the POS has %d strip(s)", len(strips))
+        return None
+    from adjustment.stripwise import adjust_strips
+
+    return adjust_strips(block, options_from_conf(conf, cal), map_fn=lambda fn, jobs: ctx.map(fn, list(jobs), "strips"))
+
+
+def _write_strips(ctx: StageContext, strips) -> list[dict]:
+    """strips.csv (one row per strip), strip_rejections.csv (each rejection of a strip's own adjustment) and
+    the summary's list of strips (parameters in the units of parameters.csv)."""
+    rows, rej_rows, out = [], [], []
+    for s in strips:
+        d = s.summary()
+        worst = max(d["rejected"], key=lambda r: abs(r["w"] or 0.0), default=None)
+        rows.append([d["strip"], d["n_images"], d["n_points"], d["n_observations"], d["sigma0_um"], d["converged"],
+                     d["iterations"], *(d["n_rejected"].get(g, 0) for g in ("image", "gnss", "imu", "gcp")),
+                     f"{worst['group']} {worst['observation']} {worst['component']}".strip() if worst else "",
+                     abs(worst["w"]) if worst and worst["w"] is not None else "", d["error"]])
+        rej_rows += [[d["strip"], r["group"], r["observation"], r["component"], r["w"] if r["w"] is not None else "",
+                      r["v"] if r["v"] is not None else "", r["unit"]] for r in d["rejected"]]
+        out.append({k: v for k, v in d.items() if k != "rejected"})
+    ctx.write_csv("strips.csv", STRIP_COLUMNS, rows, comment="every strip adjusted alone with the block's options "
+                                                          "(docs/outputs.md); sigma0 in film um")
+    ctx.write_csv("strip_rejections.csv", ["strip", "group", "observation", "component", "w", "v", "unit"], rej_rows,
+                  comment="observations rejected in a strip's own adjustment (v in the unit given)")
+    return out
