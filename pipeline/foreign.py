@@ -269,6 +269,10 @@ def write_project(fb: ForeignBlock, out: Path, settings: ImportSettings) -> dict
                          f"positions", Path(fb.source))
     if not fb.images:
         raise InputError(f"the {fb.tool} block has no oriented images", Path(fb.source))
+    if not all(np.all(np.isfinite(im.center_m)) for im in fb.images):
+        raise InputError(f"the {fb.tool} source has no orientations (a COLMAP database): import it into a project "
+                         f"of its scans with --project PROJECT.toml, whose POS gives the approximations",
+                         Path(fb.source))
     conv = digital_camera(fb, settings.pixel_um)
     for c in fb.cameras.values():
         fx, fy = c.distortion.get("fx"), c.distortion.get("fy")
@@ -408,11 +412,17 @@ def import_into_project(fb: ForeignBlock, project_path: Path, out: Path, setting
     counts = np.bincount(np.asarray(fb.obs_point, int), minlength=int(np.max(fb.obs_point, initial=-1)) + 1)
     seen: set[tuple[str, str]] = set()
     rows = 0
-    for k in np.flatnonzero(counts[np.asarray(fb.obs_point, int)] >= 2):
+    keep = np.flatnonzero(counts[np.asarray(fb.obs_point, int)] >= 2)
+    film = np.full((len(fb.obs_image), 2), np.nan)
+    for i, name in enumerate(names):  # one vectorised pixel -> film mapping per image
+        k = keep[np.asarray(fb.obs_image, int)[keep] == i]
+        if k.size and name in maps:
+            film[k] = np.asarray(maps[name](fb.obs_xy_px[k]), float)
+    for k in keep:
         im = names[int(fb.obs_image[k])]
         if im not in maps:
             continue
-        x, y = np.asarray(maps[im](fb.obs_xy_px[k][None, :]), float)[0]
+        x, y = film[k]
         n = int(fb.obs_point[k])
         pid = fb.point_names[n] if fb.point_names is not None else f"{fb.tool}_{n}"
         seen.add((pid, im))

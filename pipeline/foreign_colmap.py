@@ -68,6 +68,8 @@ def read_colmap(folder: Path, crs: str | None = None) -> ForeignBlock:
     import pycolmap
 
     folder = Path(folder)
+    if folder.is_file() and folder.suffix.lower() == ".db":
+        return read_colmap_database(folder)
     if not folder.is_dir():
         raise InputError("not a folder: give the COLMAP model's folder (sparse/0, with cameras, images and "
                          "points3D .bin or .txt)", folder)
@@ -128,3 +130,59 @@ def read_colmap(folder: Path, crs: str | None = None) -> ForeignBlock:
                         obs_image=np.asarray(obs_i, int), obs_point=np.asarray(obs_p, int),
                         obs_xy_px=np.asarray(obs_xy, float).reshape(-1, 2), points_xyz_m=xyz, crs=crs,
                         notes=notes, point_names=point_names)
+
+
+def read_colmap_database(path: Path) -> ForeignBlock:
+    """A COLMAP database (keypoints and verified matches, no poses) as a ForeignBlock: tie points from the
+    two-view geometries' inlier matches joined into tracks (matching.tracks.build_tracks: a track that would hold
+    two keypoints of one image is cut). Its images have no orientation (centres and rotations NaN): import it
+    into a project of its scans (`--project`), whose POS gives the approximations."""
+    from types import SimpleNamespace
+
+    import pycolmap
+
+    from matching.tracks import TrackError, build_tracks
+
+    path = Path(path)
+    try:
+        db = pycolmap.Database.open(str(path))
+        images = sorted(db.read_all_images(), key=lambda im: im.image_id)
+        cams = {c.camera_id: c for c in db.read_all_cameras()}
+        keypoints = [np.asarray(db.read_keypoints(im.image_id), float)[:, :2] for im in images]
+        pair_ids, geometries = db.read_two_view_geometries()
+    except Exception as e:  # pycolmap raises RuntimeError on anything but a COLMAP database
+        raise InputError(f"pycolmap cannot read the file as a COLMAP database ({' '.join(str(e).split())[:200]})",
+                         path) from None
+    finally:
+        if "db" in locals():
+            db.close()
+    index = {im.image_id: k for k, im in enumerate(images)}
+    matches = []
+    for pid, g in zip(pair_ids, geometries):
+        a, b = pycolmap.pair_id_to_image_pair(int(pid))
+        m = np.asarray(g.inlier_matches, np.int64).reshape(-1, 2)
+        if len(m) and a in index and b in index:
+            matches.append(SimpleNamespace(image_a=index[a], image_b=index[b], idx_a=m[:, 0], idx_b=m[:, 1], score=1.0))
+    if not matches:
+        raise InputError("the database has no verified matches (two_view_geometries): run COLMAP's matcher first",
+                         path)
+    try:
+        tracks = build_tracks([len(k) for k in keypoints], matches)
+    except TrackError as e:
+        raise InputError(f"the database's matches do not form tracks: {e}", path) from None
+    cameras = {}
+    for cid, cam in cams.items():
+        fx, fy = float(cam.focal_length_x), float(cam.focal_length_y)
+        cameras[str(cid)] = ForeignCamera(
+            id=str(cid), width_px=int(cam.width), height_px=int(cam.height), focal_px=0.5 * (fx + fy),
+            pp_px=(float(cam.principal_point_x) - 0.5, float(cam.principal_point_y) - 0.5), model=cam.model.name,
+            distortion=dict(zip(cam.params_info.split(", "), map(float, cam.params))), distortion_px=_distortion(cam))
+    nan3 = np.full(3, np.nan)
+    fimages = [ForeignImage(name=image_id_of(im.name), camera_id=str(im.camera_id), center_m=nan3.copy(),
+                            R_world_from_cam=np.full((3, 3), np.nan)) for im in images]
+    obs_i = np.asarray(tracks.obs_image, int)
+    xy = np.array([keypoints[i][f] for i, f in zip(obs_i, np.asarray(tracks.obs_feature, int))], float) - 0.5
+    return ForeignBlock(tool="colmap", source=str(path), cameras=cameras, images=fimages, obs_image=obs_i,
+                        obs_point=np.asarray(tracks.obs_track, int), obs_xy_px=xy.reshape(-1, 2), crs=None,
+                        notes=[f"a database: {tracks.n_tracks} tracks from {len(matches)} verified pairs, no poses"],
+                        point_names=[f"colmap_db_{t}" for t in range(tracks.n_tracks)])

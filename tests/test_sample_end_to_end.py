@@ -332,3 +332,28 @@ def test_a_colmap_model_of_the_scans_imports_and_adjusts_to_the_same_orientation
     s0a = json.loads((work / "adjustment" / "summary.json").read_text())["sigma0_um"]
     s0b = json.loads((Path(again["work_dir"]) / "adjustment" / "summary.json").read_text())["sigma0_um"]
     assert abs(s0b / s0a - 1) < 0.25, (s0a, s0b)
+
+
+@pytest.mark.slow
+def test_the_matching_stages_colmap_database_imports_and_adjusts_to_the_same_orientations(sample_project, tmp_path):
+    """Issue 19: a COLMAP database (keypoints and verified matches, no poses: the matching stage's own
+    matches.db, as COLMAP's feature matcher leaves one) imported into the sample project: tracks from the
+    inlier matches, keypoints through the inner orientation, approximations from the project's POS. Raw SIFT
+    keypoints, unthinned and not refined by least-squares matching, adjust to the project's own orientations
+    within the sigmas of the difference of the two solutions."""
+    out = json.loads(pipeline_cli("--json", "run", str(sample_project), "--until", "adjustment").stdout)
+    work = Path(out["work_dir"])
+    summary = json.loads(pipeline_cli("--json", "import-block", "colmap", str(work / "matching" / "matches.db"),
+                                      "--project", str(sample_project), "--out", str(tmp_path / "db"),
+                                      "--sigma-px", "0.3").stdout)
+    assert summary["n_images"] == 21 and summary["n_points"] > 1000
+    again = json.loads(pipeline_cli("--json", "run", str(tmp_path / "db" / "project.toml"), "--until",
+                                    "adjustment").stdout)
+    a = _orientations(work / "adjustment" / "orientations.csv")
+    b = _orientations(Path(again["work_dir"]) / "adjustment" / "orientations.csv")
+    # two adjustments of different measurements of the same scans: their difference has both sigmas
+    ratios = np.array([abs(a[im][k] - b[im][k]) / np.hypot(a[im][f"sigma_{k}"], b[im][f"sigma_{k}"]) for im in a
+                       for k in ("x_m", "y_m", "z_m", "phi_deg", "omega_deg", "kappa_deg")])
+    print(f"\nCOLMAP database import vs own adjustment: |d| / sigma median {np.median(ratios):.2f}, max "
+          f"{ratios.max():.2f} ({summary['n_points']} tie points)")
+    assert np.median(ratios) < 0.7 and ratios.max() < 3.0
