@@ -10,6 +10,7 @@ reject it.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -167,3 +168,36 @@ def test_process_pool_map_fn(case):
         for g in a.rejected:
             assert np.array_equal(a.rejected[g], p.rejected[g]), g
         np.testing.assert_allclose(p.result.centers_m, a.result.centers_m, rtol=0, atol=1e-8)
+
+
+def test_the_adjustment_stage_merges_subblocks(tmp_path, small_sim):
+    """[adjustment] subblocks = 3: the stage adjusts 3 sub-blocks of contiguous strips on the executor, merges
+    them rigorously and writes subblocks.csv; its orientations agree with the one-block stage run (which
+    re-estimates the variance components of the whole block: a fraction of a sigma apart, not nothing)."""
+    import csv as csv_mod
+    import json
+    import subprocess
+    import sys
+
+    from conftest import write_project
+
+    runs = {}
+    for name, extra in (("one", ""), ("sub", "[adjustment]\nsubblocks = 3\n")):
+        project = write_project(tmp_path / name, small_sim, extra=extra)
+        p = subprocess.run([sys.executable, "-m", "pipeline", "--json", "run", str(project), "--until", "adjustment"],
+                           cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        runs[name] = Path(json.loads(p.stdout)["work_dir"]) / "adjustment"
+    summary = json.loads((runs["sub"] / "summary.json").read_text())
+    assert summary["subblocks"]["n_parts"] == 3 and summary["subblocks"]["converged"]
+    with open(runs["sub"] / "subblocks.csv") as f:
+        assert len([r for r in csv_mod.DictReader(x for x in f if not x.startswith("#"))]) == 3
+
+    def read(folder):
+        with open(folder / "orientations.csv") as f:
+            return {r["image"]: r for r in csv_mod.DictReader(x for x in f if not x.startswith("#"))}
+
+    a, b = read(runs["one"]), read(runs["sub"])
+    ratios = [abs(float(a[i][k]) - float(b[i][k])) / float(a[i][f"sigma_{k}"]) for i in a
+              for k in ("x_m", "y_m", "z_m", "phi_deg", "omega_deg", "kappa_deg")]
+    assert np.median(ratios) < 0.3 and max(ratios) < 1.0, (np.median(ratios), max(ratios))

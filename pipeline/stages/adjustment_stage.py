@@ -80,6 +80,11 @@ class AdjustmentConf:
                               "(its sigma0, gross errors and POS shift and drift: strips.csv): auto (when the POS "
                               "has 2 or more strips), on or off")
 
+    subblocks: int | tuple[tuple[str, ...], ...] = option(
+        0, "sub-blocks adjusted alone (each with the quality control, on the executor) and then merged rigorously "
+           "into the block's solution (Helmert blocking, adjustment/subblocks.py): 0 = one block; N >= 2 = N "
+           "sub-blocks of contiguous strips; or lists of image ids, one list per sub-block (every image in one)")
+
     options: AdjustmentOptions = group(AdjustmentOptions, "the bundle adjustment's options")
 
     @staticmethod
@@ -149,8 +154,12 @@ def run(ctx: StageContext) -> dict:
     _check_approximations(ctx.project, block)
     screening = _screen(ctx, conf, block, cal)
     strips = _strip_adjustment(ctx, conf, block, cal)
+    merged = None
     try:
-        result = adjust_with_quality(block, options_from_conf(conf, cal))
+        if conf.subblocks:
+            result, merged = _adjust_by_subblocks(ctx, conf, block, cal)
+        else:
+            result = adjust_with_quality(block, options_from_conf(conf, cal))
     except MathAdjustmentError as e:
         if screening is not None and screening.findings:
             # the gross errors the screening found are the likely cause: named first, as bad input (exit 2)
@@ -167,6 +176,8 @@ def run(ctx: StageContext) -> dict:
     summary = result.summary()
     if strips is not None:
         summary["strips"] = _write_strips(ctx, strips)
+    if merged is not None:
+        summary["subblocks"] = _write_subblocks(ctx, merged)
     if screening is not None:
         summary["screening"] = screening.summary()
     summary.pop("timing_s", None)  # timings live in the manifest: outputs stay reproducible
@@ -295,3 +306,39 @@ def _write_strips(ctx: StageContext, strips) -> list[dict]:
     ctx.write_csv("strip_rejections.csv", ["strip", "group", "observation", "component", "w", "v", "unit"], rej_rows,
                   comment="observations rejected in a strip's own adjustment (v in the unit given)")
     return out
+
+
+def _adjust_by_subblocks(ctx: StageContext, conf: AdjustmentConf, block, cal):
+    """The sub-blocks adjusted alone on the executor and merged rigorously: (the merged AdjustmentResult, the
+    MergedBlock)."""
+    from adjustment.subblocks import adjust_subblocks, merge_subblocks, partition_images
+
+    options = options_from_conf(conf, cal)
+    if isinstance(conf.subblocks, int):
+        if conf.subblocks < 2:
+            raise InputError(f"[adjustment] subblocks = {conf.subblocks}: give 0 (one block), 2 or more (sub-blocks "
+                             f"of contiguous strips) or lists of image ids", ctx.project.path)
+        parts = partition_images(block, by="strips", n=conf.subblocks)
+    else:
+        known = set(block.image_ids)
+        for ids in conf.subblocks:
+            for im in ids:
+                if im not in known:
+                    raise InputError(f"[adjustment] subblocks: image {im!r} is not an image of the block",
+                                     ctx.project.path)
+        parts = partition_images(block, by="images", images=[list(ids) for ids in conf.subblocks])
+    subs = adjust_subblocks(block, parts, options, map_fn=lambda fn, jobs: ctx.map(fn, list(jobs), "sub-blocks"))
+    merged = merge_subblocks(block, parts, subs, options)
+    return merged.result, merged
+
+
+def _write_subblocks(ctx: StageContext, merged) -> dict:
+    """subblocks.csv (one row per sub-block) and the summary of the merge."""
+    s = merged.summary()
+    s.pop("timing_s", None)  # timings live in the manifest: outputs stay reproducible
+    rows = [[k, s["part_images"][k], s["part_sigma0"][k], s["part_converged"][k], s["part_n_rejected"][k]]
+            for k in range(s["n_parts"])]
+    ctx.write_csv("subblocks.csv", ["subblock", "n_images", "sigma0", "converged", "n_rejected"], rows,
+                  comment="every sub-block adjusted alone before the rigorous merge (docs/outputs.md); sigma0 as "
+                          "a ratio to the a-priori sigmas")
+    return s
