@@ -368,3 +368,35 @@ def test_bad_inputs_raise_adjustment_input_errors():
     chk[2, 0] = np.nan
     with pytest.raises(AdjustmentInputError, match="all NaN"):
         register_by_collocation(b, b, s, b, check_xyz_m=chk)
+
+
+def test_the_adjustment_stage_registers_a_pos_only_block(tmp_path, small_sim):
+    """[adjustment] registration = 'collocation' after a POS-only adjustment (control_plan = 'none'):
+    registration.csv has every control and check point, the check discrepancies of the similarity alone and with
+    the collocation, and summary.json the report; control_plan left at 'all' is refused naming the option."""
+    import csv
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from conftest import write_project
+
+    root = Path(__file__).resolve().parents[1]
+    project = write_project(tmp_path / "p", small_sim, extra='[adjustment]\ncontrol_plan = "none"\n'
+                                                              'registration = "collocation"\n')
+    p = subprocess.run([sys.executable, "-m", "pipeline", "--json", "run", str(project), "--until", "adjustment"],
+                       cwd=root, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    folder = Path(json.loads(p.stdout)["work_dir"]) / "adjustment"
+    with open(folder / "registration.csv") as f:
+        rows = list(csv.DictReader(x for x in f if not x.startswith("#")))
+    roles = [r["role"] for r in rows]
+    assert roles.count("control") == 5 and roles.count("check") == 12
+    rep = json.loads((folder / "summary.json").read_text())["registration"]
+    assert rep["n_control"] == 5 and rep["n_check"] == 12 and rep["check_rmse_similarity_3d_m"] > 0
+    assert (folder / "registered_points.csv").is_file()
+    bad = write_project(tmp_path / "q", small_sim, extra='[adjustment]\nregistration = "collocation"\n')
+    p = subprocess.run([sys.executable, "-m", "pipeline", "run", str(bad), "--until", "adjustment"], cwd=root,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 2 and "control_plan = 'none'" in p.stderr

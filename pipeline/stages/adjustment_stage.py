@@ -48,6 +48,13 @@ class StripAdjustment(StrEnum):
     OFF = "off"
 
 
+class Registration(StrEnum):
+    """How an adjustment without ground control is registered to the GCP frame afterwards."""
+
+    NONE = "none"
+    COLLOCATION = "collocation"
+
+
 class ObservationSource(StrEnum):
     """Which image observations the adjustment takes."""
 
@@ -84,6 +91,12 @@ class AdjustmentConf:
         0, "sub-blocks adjusted alone (each with the quality control, on the executor) and then merged rigorously "
            "into the block's solution (Helmert blocking, adjustment/subblocks.py): 0 = one block; N >= 2 = N "
            "sub-blocks of contiguous strips; or lists of image ids, one list per sub-block (every image in one)")
+
+    registration: Registration = option(
+        Registration.NONE, "after an adjustment without control points (control_plan = 'none': POS only or "
+                           "free), register the block to the surveyed points of role 'control' of gcps.csv by a "
+                           "3-D similarity plus a collocated smooth correction (least-squares collocation, "
+                           "docs/adjustment.md), evaluated at the role-'check' points: none or collocation")
 
     options: AdjustmentOptions = group(AdjustmentOptions, "the bundle adjustment's options")
 
@@ -178,6 +191,8 @@ def run(ctx: StageContext) -> dict:
         summary["strips"] = _write_strips(ctx, strips)
     if merged is not None:
         summary["subblocks"] = _write_subblocks(ctx, merged)
+    if conf.registration == Registration.COLLOCATION:
+        summary["registration"] = _register(ctx, conf, norm, block, result)
     if screening is not None:
         summary["screening"] = screening.summary()
     summary.pop("timing_s", None)  # timings live in the manifest: outputs stay reproducible
@@ -342,3 +357,67 @@ def _write_subblocks(ctx: StageContext, merged) -> dict:
                   comment="every sub-block adjusted alone before the rigorous merge (docs/outputs.md); sigma0 as "
                           "a ratio to the a-priori sigmas")
     return s
+
+
+REGISTRATION_COLUMNS = ["point", "role", "x_m", "y_m", "z_m", "dx_similarity_m", "dy_similarity_m",
+                        "dz_similarity_m", "dx_m", "dy_m", "dz_m", "correction_x_m", "correction_y_m",
+                        "correction_z_m"]
+
+
+def _register(ctx: StageContext, conf: AdjustmentConf, norm, block, result) -> dict:
+    """Least-squares collocation registration of the adjusted points onto the gcps.csv control points, checked at
+    the check points (adjustment.collocation): registration.csv, registered_points.csv and the report."""
+    from adjustment.collocation import register_by_collocation
+
+    if conf.options.control_plan.value != "none":
+        raise InputError("[adjustment] registration = 'collocation' registers a block adjusted without control: set "
+                         "control_plan = 'none' (the control points then register the block instead of entering "
+                         "it)", ctx.project.path)
+    roles = {r["id"]: r["role"] for r in (norm.gcps or [])}
+    at = {p: k for k, p in enumerate(result.point_ids)}
+    g = block.ground
+    ctrl, chk = [], []
+    for k, pi in enumerate(np.asarray(g.point_index, int)):
+        pid = block.point_ids[pi]
+        if pid in at and np.all(np.isfinite(result.points_m[at[pid]])):
+            (ctrl if roles.get(pid) == "control" else chk).append((k, at[pid], pid))
+    if len(ctrl) < 4:
+        raise InputError(f"[adjustment] registration = 'collocation' needs 4 or more control points of gcps.csv "
+                         f"determined in the block; {len(ctrl)} are", ctx.project.inputs.gcps or ctx.project.path)
+    gxyz = np.asarray(g.xyz_m, float)
+    gsig = np.asarray(g.sigma_xyz_m, float)
+    # the block's relative precision at the points: the image sigma at the photo scale (height twice as poor)
+    depth = float(np.median(result.centers_m[:, 2]) - np.nanmedian(result.points_m[:, 2]))
+    sxy = result.sigma0 * result.sigma_ref_um * 1e-6 * depth / block.camera.focal_mm * 1e3
+    block_sigma = np.tile([sxy, sxy, 2 * sxy], (len(ctrl), 1))
+    pts = np.array([result.points_m[i] for _, i, _ in ctrl + chk])
+    check = np.full((len(pts), 3), np.nan)
+    for j, (k, _, _) in enumerate(chk):
+        check[len(ctrl) + j] = gxyz[k]
+    r = register_by_collocation(pts[:len(ctrl)], gxyz[[k for k, _, _ in ctrl]],
+                                np.maximum(gsig[[k for k, _, _ in ctrl]], 1e-4), pts, block_sigma_m=block_sigma,
+                                check_xyz_m=check)
+    rows = []
+    for j, (k, _, pid) in enumerate(ctrl + chk):
+        d_sim = r.similarity_only_xyz_m[j] - gxyz[k]
+        d_col = r.corrected_xyz_m[j] - gxyz[k]
+        rows.append([pid, "control" if j < len(ctrl) else "check", *r.corrected_xyz_m[j], *d_sim, *d_col,
+                     *r.signal_xyz_m[j]])
+    ctx.write_csv("registration.csv", REGISTRATION_COLUMNS, rows,
+                  comment="least-squares collocation registration (docs/outputs.md): registered coordinates (local "
+                          "frame, m), registered minus surveyed by the similarity alone and with the collocation, "
+                          "and the collocated correction (m)")
+    all_pts = np.asarray(result.points_m, float)
+    ok = np.all(np.isfinite(all_pts), axis=1)
+    reg = register_by_collocation(pts[:len(ctrl)], gxyz[[k for k, _, _ in ctrl]],
+                                  np.maximum(gsig[[k for k, _, _ in ctrl]], 1e-4), all_pts[ok],
+                                  block_sigma_m=block_sigma, covariance=r.covariance if r.collocated else None)
+    out = np.full_like(all_pts, np.nan)
+    out[ok] = reg.corrected_xyz_m
+    ctx.write_csv("registered_points.csv", ["point", "x_m", "y_m", "z_m"],
+                  [[p, *out[i]] for i, p in enumerate(result.point_ids)],
+                  comment="every adjusted point registered by the collocation (local frame of import/frame.json, m)")
+    report = {k: v for k, v in r.report.items()}
+    report.update({"n_control": len(ctrl), "n_check": len(chk), "collocated": bool(r.collocated),
+                   "status": r.status, "block_sigma_xy_m": sxy})
+    return report
