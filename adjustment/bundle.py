@@ -707,14 +707,16 @@ def _setup(block: Block, options: AdjustmentOptions, rw: Reweighting) -> _Setup:
         narrow = np.asarray(left, bool) & (as_tie == "tie") & ~undetermined
     else:
         narrow = np.zeros(n_pts, bool)
-    # cheirality: a tie point intersected behind a camera that sees it (a mismatch whose rays meet above the
-    # cameras) is no point of the ground, nor one so close in front of a camera (skew rays of a mismatch meeting
-    # near it, or a point that ran there in an earlier solution: its derivatives swamp the normal equations)
-    qz = np.einsum("nij,ni->nj", R0[oi[wt]], X0[op[wt]] - C0[oi[wt]])[:, 2]
-    depth = -qz[np.isfinite(qz)]
-    near = NEAR_DEPTH * float(np.median(depth[depth > 0])) if np.any(depth > 0) else 0.0
-    np.logical_or.at(behind, op[wt], ~(qz < -near))
-    behind &= (as_tie == "tie") & ~undetermined & ~narrow & np.all(np.isfinite(X0), axis=1)
+    if rw.start is None:
+        # cheirality: a tie point intersected behind a camera that sees it (a mismatch whose rays meet above the
+        # cameras) is no point of the ground, nor one so close in front of a camera (skew rays of a mismatch
+        # meeting near it: its derivatives swamp the normal equations). Re-adjustments from an earlier solution
+        # keep that solution's set (``left`` above): the quality control's rounds keep one set of observations
+        qz = np.einsum("nij,ni->nj", R0[oi[wt]], X0[op[wt]] - C0[oi[wt]])[:, 2]
+        depth = -qz[np.isfinite(qz)]
+        near = NEAR_DEPTH * float(np.median(depth[depth > 0])) if np.any(depth > 0) else 0.0
+        np.logical_or.at(behind, op[wt], ~(qz < -near))
+        behind &= (as_tie == "tie") & ~undetermined & ~narrow & np.all(np.isfinite(X0), axis=1)
     undetermined |= narrow | behind
     # a control point whose survey is left out (weight 0), or only partly surveyed (XY or height points),
     # needs two weighted rays like a tie point

@@ -10,6 +10,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import RankDefectError
+from scipy.sparse.linalg import splu
+
 from .solver import Factor
 
 
@@ -67,7 +69,38 @@ def global_schur(S: sp.csc_matrix, n_img: int) -> tuple[np.ndarray, Factor]:
             f"spread over the block) or GNSS/IMU observations, and check that every image has tie points")
     if S.shape[0] == n_e:
         return np.zeros((0, 0)), fe
-    Seg = S[:n_e, n_e:].toarray()
-    Sgg = S[n_e:, n_e:].toarray()
-    G = Sgg - Seg.T @ fe.solve(Seg)
+    G = _schur_by_factor(S, n_e, fe)
+    if G is None:  # (superLU refused the bordered matrix: the dense way)
+        Seg = S[:n_e, n_e:].toarray()
+        Sgg = S[n_e:, n_e:].toarray()
+        G = Sgg - Seg.T @ fe.solve(Seg)
     return 0.5 * (G + G.T), fe
+
+
+def _schur_by_factor(S: sp.csc_matrix, n_e: int, fe: Factor) -> np.ndarray | None:
+    """G = S_gg - S_ge S_ee^-1 S_eg from one sparse LU of S, ordered as S_ee's factor with the globals last and
+    their diagonal raised by one (Jacobi-scaled): the trailing block of L U is then G + I, without S_ee^-1 S_eg's
+    n_g dense right-hand sides (1,200 per-strip POS parameters of a 10,000-image block: most of its time). The
+    shift keeps the trailing block regular where G is not (the datum defects the analysis looks for); it is
+    taken off again, an absolute error of rounding size in the scaled G, below the analysis' thresholds."""
+    n = S.shape[0]
+    n_g = n - n_e
+    d = S.diagonal()
+    scale = np.ones(n)
+    scale[:n_e] = fe.scale
+    dg = d[n_e:]
+    scale[n_e:] = np.where(dg > 0, 1.0 / np.sqrt(np.where(dg > 0, dg, 1.0)), 1.0)
+    q = np.r_[np.argsort(fe.lu.perm_c), n_e + np.arange(n_g)]
+    As = sp.csc_matrix(S.multiply(scale[:, None]).multiply(scale[None, :]))[q][:, q]
+    As = sp.csc_matrix(As + sp.diags(np.r_[np.zeros(n_e), np.ones(n_g)]))
+    try:
+        lu = splu(As, permc_spec="NATURAL", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    except RuntimeError:
+        return None
+    if not (np.array_equal(lu.perm_r, np.arange(n)) and np.array_equal(lu.perm_c, np.arange(n))):
+        return None
+    Lg = lu.L[n_e:, n_e:].toarray()
+    Ug = lu.U[n_e:, n_e:].toarray()
+    Gs = Lg @ Ug - np.eye(n_g)
+    inv = 1.0 / scale[n_e:]
+    return Gs * inv[:, None] * inv[None, :]

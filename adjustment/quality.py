@@ -410,7 +410,8 @@ class _QC(_Snooping, _Vce, _Reporting):
             inp = np.zeros(st.in_problem.size, bool)
             inp[rows] = True
             if not np.array_equal(inp, st.in_problem):
-                raise RuntimeError("the observations in the adjustment changed during the reweighting")
+                raise RuntimeError(f"the observations in the adjustment changed during the reweighting ({name}: "
+                                   f"{int(inp.sum())} now, {int(st.in_problem.sum())} before)")
             if np.size(rows):
                 st.v[rows] = np.asarray(v, float).reshape(len(rows), -1)
 

@@ -62,6 +62,11 @@ def _adjust_one(job: tuple[int, Block, AdjustmentOptions]) -> tuple[int, dict | 
         return strip, adjust_with_quality(part, options).summary()
     except AdjustmentError as e:
         return strip, " ".join(str(e).split())
+    except (RuntimeError, ArithmeticError, np.linalg.LinAlgError) as e:
+        # a strip alone is a weak block: what its quality control cannot handle (e.g. the Danish reweighting
+        # leaving points with one weighted ray when two of six POS rows are swapped) is that strip's finding,
+        # not the block's failure
+        return strip, f"the strip's adjustment failed ({type(e).__name__}: {' '.join(str(e).split())})"
 
 
 def adjust_strips(block: Block, options: AdjustmentOptions | None = None, map_fn=map) -> list[StripResult]:
