@@ -30,7 +30,8 @@ class ExecutorConf:
     kind: ExecutorKind = option(ExecutorKind.PROCESS, "process | thread | serial | dask (needs dask.distributed "
                                                       "installed)")
     workers: int = option(0, "number of workers; 0 = one per CPU core")
-    address: str = option("", "dask scheduler address for kind = 'dask' (empty: a local cluster)")
+    address: str = option("", "dask scheduler address for kind = 'dask', e.g. tcp://host:8786 (empty: a local "
+                              "cluster; docs/scaling.md)")
 
     def validate(self) -> None:
         if self.workers < 0:
