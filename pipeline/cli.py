@@ -212,7 +212,8 @@ def cmd_import_block(args) -> int:
         fb = read_micmac(src, ori=args.ori, homol=args.homol)
     settings = ImportSettings(pixel_um=args.pixel_um, sigma_px=args.sigma_px, crs=args.crs,
                               position_sigma_m=args.position_sigma_m, attitude_sigma_deg=args.attitude_sigma_deg,
-                              additional_parameters=tuple(args.self_calibration), name=args.name)
+                              additional_parameters=tuple(args.self_calibration), name=args.name,
+                              min_rays=args.min_rays)
     log = (lambda m: None) if args.quiet or args.json else (lambda m: print(f"note: {m}", file=sys.stderr))
     if args.project:
         summary = import_into_project(fb, Path(args.project), out, settings, log=log)
@@ -344,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "approximations only)")
     ib.add_argument("--self-calibration", nargs="*", default=["interior", "brown"],
                     help="[adjustment] additional_parameters of the project (default: interior brown)")
+    ib.add_argument("--min-rays", type=int, default=2, help="leave out tie points seen in fewer images (default 2; "
+                                                            "3 drops a raw matcher database's two-image tracks)")
     ib.add_argument("--name", help="[project] name (default: the --out folder's name)")
     ib.add_argument("--ori", help="micmac: the Ori-* folder (default: the only one)")
     ib.add_argument("--homol", help="micmac: the Homol* folder (default: the only one)")

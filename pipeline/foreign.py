@@ -172,20 +172,21 @@ class ImportSettings:
     attitude_sigma_deg: float | None = None  # the imported attitudes as weighted observations; None: approximations
     additional_parameters: tuple[str, ...] = ("interior", "brown")  # self-calibration of the converted camera
     name: str | None = None
+    min_rays: int = 2  # tie points seen in fewer images are left out
 
 
 def _csv(s: str) -> str:
     return f'"{s}"' if any(c in s for c in ',"\n') else s
 
 
-def observation_rows(fb: ForeignBlock, film_maps: dict[str, np.ndarray], sigma_um: dict[str, float]
-                     ) -> tuple[list[str], int, int]:
-    """observations_film.csv lines of the tie points seen in 2 or more images, and (points, rows) counts.
+def observation_rows(fb: ForeignBlock, film_maps: dict[str, np.ndarray], sigma_um: dict[str, float],
+                     min_rays: int = 2) -> tuple[list[str], int, int]:
+    """observations_film.csv lines of the tie points seen in min_rays or more images, and (points, rows) counts.
 
     ``film_maps``: {image name: (2, 3) pixel -> film mm affine}; ``sigma_um``: {image name: sigma um}."""
     names = [im.name for im in fb.images]
     counts = np.bincount(np.asarray(fb.obs_point, int), minlength=int(np.max(fb.obs_point, initial=-1)) + 1)
-    keep = counts[np.asarray(fb.obs_point, int)] >= 2
+    keep = counts[np.asarray(fb.obs_point, int)] >= min_rays
     lines = ["point,image,x_mm,y_mm,sigma_um"]
     rows = 0
     for k in np.flatnonzero(keep):
@@ -199,7 +200,7 @@ def observation_rows(fb: ForeignBlock, film_maps: dict[str, np.ndarray], sigma_u
         pid = fb.point_names[n] if fb.point_names is not None else f"{fb.tool}_{n}"
         lines.append(f"{_csv(pid)},{_csv(im)},{x:.6f},{y:.6f},{sigma_um[im]:.3f}")
         rows += 1
-    return lines, int(np.sum(counts >= 2)), rows
+    return lines, int(np.sum(counts >= min_rays)), rows
 
 
 def pos_name(fb: ForeignBlock) -> str:
@@ -282,7 +283,7 @@ def write_project(fb: ForeignBlock, out: Path, settings: ImportSettings) -> dict
     maps = film_from_pixel(fb, conv)
     film_maps = {im.name: maps[im.camera_id] for im in fb.images}
     sigma_um = {im.name: settings.sigma_px * abs(film_maps[im.name][0, 0]) * 1e3 for im in fb.images}
-    obs, n_points, n_rows = observation_rows(fb, film_maps, sigma_um)
+    obs, n_points, n_rows = observation_rows(fb, film_maps, sigma_um, max(2, settings.min_rays))
     if n_rows == 0:
         raise InputError(f"the {fb.tool} block has no tie point seen in two oriented images ({'; '.join(fb.notes)})"
                          f"; to rectify images with its orientations alone use filmtri orthorectify --orientations",
@@ -412,7 +413,8 @@ def import_into_project(fb: ForeignBlock, project_path: Path, out: Path, setting
     counts = np.bincount(np.asarray(fb.obs_point, int), minlength=int(np.max(fb.obs_point, initial=-1)) + 1)
     seen: set[tuple[str, str]] = set()
     rows = 0
-    keep = np.flatnonzero(counts[np.asarray(fb.obs_point, int)] >= 2)
+    min_rays = max(2, settings.min_rays)
+    keep = np.flatnonzero(counts[np.asarray(fb.obs_point, int)] >= min_rays)
     film = np.full((len(fb.obs_image), 2), np.nan)
     for i, name in enumerate(names):  # one vectorised pixel -> film mapping per image
         k = keep[np.asarray(fb.obs_image, int)[keep] == i]
@@ -477,7 +479,7 @@ def import_into_project(fb: ForeignBlock, project_path: Path, out: Path, setting
         tables, [f"{p.path} with the tie points of a {fb.tool} model ({fb.source}); filmtri import-block "
                  f"(docs/import.md)"]))
     summary = {"tool": fb.tool, "source": fb.source, "project": str(out / "project.toml"), "from_project": str(p.path),
-               "n_images": len(maps), "n_points": int(np.sum(counts >= 2)), "n_observations": rows,
+               "n_images": len(maps), "n_points": int(np.sum(counts >= min_rays)), "n_observations": rows,
                "n_project_measurements": extra, "notes": list(fb.notes) + notes}
     write_text_atomic(out / "import_summary.json", __import__("json").dumps(summary, indent=2) + "\n")
     return summary

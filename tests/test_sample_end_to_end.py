@@ -345,8 +345,8 @@ def test_the_matching_stages_colmap_database_imports_and_adjusts_to_the_same_ori
     work = Path(out["work_dir"])
     summary = json.loads(pipeline_cli("--json", "import-block", "colmap", str(work / "matching" / "matches.db"),
                                       "--project", str(sample_project), "--out", str(tmp_path / "db"),
-                                      "--sigma-px", "0.3").stdout)
-    assert summary["n_images"] == 21 and summary["n_points"] > 1000
+                                      "--sigma-px", "0.3", "--min-rays", "4").stdout)
+    assert summary["n_images"] == 21 and summary["n_points"] > 1000  # (of 23,202 tracks, 2,652 of 4+ images)
     again = json.loads(pipeline_cli("--json", "run", str(tmp_path / "db" / "project.toml"), "--until",
                                     "adjustment").stdout)
     a = _orientations(work / "adjustment" / "orientations.csv")
