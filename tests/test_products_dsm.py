@@ -1,12 +1,8 @@
-"""The orthophoto stage's DSM (issue 8): dense matching of the adjusted stereo models on the rendered sample
-block, fused and written as dsm.tif / dsm_count.tif, held to the simulated terrain; the tie-point surface
-written the same way; and the pure helpers it is built from (orthophoto/dense.py, epipolar.py, grid.py)."""
+"""The pure helpers of the orthophoto stage's DSM (orthophoto/dense.py, epipolar.py, grid.py). The DSM of the
+rendered sample itself is tested in test_sample_end_to_end.py, which shares one run of the sample."""
 
 from __future__ import annotations
 
-import csv
-import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,148 +10,11 @@ import pytest
 
 from adjustment.rotation import rotation_from_angles
 from adjustment.stereo import make_model
-from conftest import pipeline_cli
 from orthophoto.dense import ModelHeights, fuse_dsms, fuse_windows, refine_disparity
 from orthophoto.epipolar import EpipolarGeometry, disparity_of_height, triangulate_disparity
 from orthophoto.grid import Grid, fill_from_reference
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _read(path):
-    import rasterio
-
-    with rasterio.open(path) as ds:
-        return ds.read(1), ds.transform, ds.crs
-
-
-def _terrain_at_cells(sample_project: Path, transform, shape) -> np.ndarray:
-    """The simulated terrain at the DSM's cell centres (the sample's local X, Y = projected - offset)."""
-    from sample_data.block import simulate_block
-    from sample_data.generate import load_config
-
-    truth = json.loads((sample_project.parent / "truth" / "truth.json").read_text())
-    sim = simulate_block(load_config(ROOT / "sample_data" / "sample.toml").block)
-    assert list(map(float, sim.extent_m)) == truth["local_extent_m"]  # the same simulated block
-    off = truth["origin_offset_m"]
-    rows, cols = np.indices(shape)
-    x = transform.c + (cols + 0.5) * transform.a - off[0]
-    y = transform.f + (rows + 0.5) * transform.e - off[1]
-    return sim.terrain.height(x, y)
-
-
-def _tie_sigma_z(work: Path) -> float:
-    """RMS of the adjusted tie points' a-posteriori height sigma (points.csv sigma_z_m)."""
-    with open(work / "adjustment" / "points.csv", newline="") as f:
-        s = np.array([float(r["sigma_z_m"]) for r in csv.DictReader(f) if r["status"] == "tie"])
-    s = s[np.isfinite(s)]
-    assert s.size > 100
-    return float(np.sqrt(np.mean(s ** 2)))
-
-
-@pytest.mark.slow
-def test_dense_dsm_within_twice_the_tie_point_height_sigma(sample_project):
-    """The dense DSM of the sample (its project: surface = "dense") against the simulated terrain.
-
-    The theoretical height accuracy of the tie points is taken from the adjustment's outputs: the RMS of the
-    tie points' a-posteriori sigma_z in points.csv (their covariance from the bundle adjustment, so it
-    holds the image-measurement sigmas, the ray geometry and sigma0). The DSM's RMSE is computed here, on
-    the cells that at least one model measured (count > 0; the filled cells are interpolation, not
-    measurement), and must be at most twice that sigma. It fails for an SGBM DSM without the sub-pixel
-    refinement (whole-pixel locking: RMSE 0.86 m on the sample's 160 um normalised pixels) or with the
-    default speckle filter (mismatched patches on periodic field texture: errors of 10 m and more)."""
-    import rasterio
-
-    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
-    work = Path(out["work_dir"])
-    summary = json.loads((work / "orthophoto" / "summary.json").read_text())
-    assert summary["surface"] == "dense"
-    dsm = summary["dsm"]
-    assert f"Surface (dsm.tif): {dsm['width']} x {dsm['height']} cells" in (work / "report" / "report.html").read_text()
-    assert dsm["dense"]["n_models"] == 18 and dsm["count_max"] >= 2
-    assert summary["files"]["dsm"] == "dsm.tif" and summary["files"]["dsm_count"] == "dsm_count.tif"
-
-    h, t, crs = _read(work / "orthophoto" / "dsm.tif")
-    n, t2, crs2 = _read(work / "orthophoto" / "dsm_count.tif")
-    assert crs.to_epsg() == 32632 and crs2 == crs and t == t2 and h.shape == n.shape
-    assert np.all(np.isfinite(h))  # holes filled
-    seen = n > 0
-    assert dsm["cells"] == n.size and dsm["cells_measured"] == int(seen.sum())
-    assert abs(dsm["filled_share"] - (1 - seen.mean())) < 1e-3
-    assert dsm["filled_share"] < 0.5
-    assert abs(dsm["count_mean"] - n[seen].mean()) < 1e-2
-
-    z = _terrain_at_cells(sample_project, t, h.shape)
-    err = h[seen] - z[seen]
-    rmse = float(np.sqrt(np.mean(err ** 2)))
-    sigma = _tie_sigma_z(work)
-    print(f"dense DSM: RMSE {rmse:.3f} m over {seen.sum()} cells of {dsm['cell_m']:.2f} m "
-          f"(filled share {dsm['filled_share']:.3f}, {dsm['count_mean']:.2f} models per cell); "
-          f"tie-point sigma_z {sigma:.3f} m")
-    assert rmse <= 2 * sigma, (rmse, sigma)
-
-    # the mosaic is rectified onto this DSM and covers the block
-    with rasterio.open(work / "orthophoto" / "mosaic.tif") as ds:
-        a = ds.read(1, out_shape=(ds.height // 8, ds.width // 8))
-        assert (a > 0).mean() > 0.8
-
-
-def _orthophoto_in_a_copy(sample_project: Path, folder: Path, name: str, surface_lines: str) -> tuple[dict, Path]:
-    """Run the orthophoto stage alone with other [orthophoto] surface options, in a copy of the sample's
-    work folder (the upstream stages reused); returns its summary and the copy's orthophoto folder."""
-    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
-    work = Path(out["work_dir"])
-    copy = folder / "work"
-    copy.mkdir(parents=True)
-    for item in work.iterdir():
-        if item.name in ("orthophoto", "report"):
-            continue
-        (shutil.copytree if item.is_dir() else shutil.copy2)(item, copy / item.name)
-    lines = []
-    for line in sample_project.read_text().splitlines():
-        if line.startswith("work_dir"):
-            line = f'work_dir = "{copy.as_posix()}"'
-        elif line.startswith("surface ="):
-            line = surface_lines
-        lines.append(line)
-    assert surface_lines in lines
-    proj = sample_project.with_name(f"project_{name}.toml")
-    proj.write_text("\n".join(lines) + "\n")
-    run = json.loads(pipeline_cli("--json", "run", str(proj), "--only", "orthophoto").stdout)
-    assert [s["stage"] for s in run["stages"] if s["ran"]] == ["orthophoto"]
-    return run["stages"][-1]["summary"], copy / "orthophoto"
-
-
-@pytest.mark.slow
-def test_tie_point_surface_is_written_as_the_dsm(sample_project, tmp_path):
-    """surface = "tie_points" writes dsm.tif too: the surface the orthophotos use, with tie points per cell
-    as its count."""
-    s, folder = _orthophoto_in_a_copy(sample_project, tmp_path, "tie_points", 'surface = "tie_points"')
-    assert s["surface"] == "tie_points" and s["dsm"]["count_meaning"] == "tie points per cell"
-    h, t, crs = _read(folder / "dsm.tif")
-    n, _, _ = _read(folder / "dsm_count.tif")
-    assert crs.to_epsg() == 32632 and np.all(np.isfinite(h))
-    with open(folder.parent / "adjustment" / "points.csv", newline="") as f:
-        n_pts = sum(1 for r in csv.DictReader(f) if r["crs_x"])
-    assert 0.9 * n_pts <= n.sum() <= n_pts  # points on the grid's edge may fall outside
-    z = _terrain_at_cells(sample_project, t, h.shape)
-    print(f"tie-point surface: RMSE {np.sqrt(np.mean((h - z) ** 2)):.3f} m on {s['dsm']['cell_m']:.1f} m cells")
-
-
-@pytest.mark.slow
-def test_external_dem_is_written_as_the_dsm(sample_project, tmp_path):
-    """surface = "dem" with the dense run's dsm.tif as the external DEM: the same heights come back out."""
-    out = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)
-    dem = tmp_path / "dem.tif"
-    shutil.copy2(Path(out["work_dir"]) / "orthophoto" / "dsm.tif", dem)
-    s, folder = _orthophoto_in_a_copy(sample_project, tmp_path, "dem", f'surface = "dem"\ndem = "{dem.as_posix()}"')
-    assert s["surface"] == "dem" and s["dsm"]["filled_share"] == 0.0
-    h0, t0, _ = _read(dem)
-    h, t, crs = _read(folder / "dsm.tif")
-    assert crs.to_epsg() == 32632 and t.a == t0.a
-    # the DEM's window over the block, on the DEM's own cells
-    c0, r0 = round((t.c - t0.c) / t0.a), round((t.f - t0.f) / t0.e)
-    np.testing.assert_array_equal(h, h0[r0:r0 + h.shape[0], c0:c0 + h.shape[1]])
 
 
 # ------------------------------------------------------------------------------------------- pure helpers

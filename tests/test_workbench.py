@@ -412,10 +412,12 @@ def _wait(driver, script: str, timeout: float = 20.0):
     raise AssertionError(f"timed out waiting for {script}")
 
 
-@pytest.mark.slow
-def test_browser_measures_a_point_that_the_adjustment_uses(base):
+def browser_measurement(project: Path, match_meanwhile: bool = True) -> None:
     """Remove one control point's measurement, measure it again in headless Chromium with a click at its true
-    position (and refine it), then adjust: the new measurement is among the adjustment's observations."""
+    position (and refine it), then adjust: the new measurement is among the adjustment's observations. The
+    project's import and inner orientation have run; its matching too unless ``match_meanwhile`` (then it runs
+    while the browser works). Called by test_sample_end_to_end.py on a clone of its sample run (the matching
+    reused: one run of the sample for both)."""
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.actions.action_builder import ActionBuilder
     from selenium.webdriver.common.by import By
@@ -423,18 +425,17 @@ def test_browser_measures_a_point_that_the_adjustment_uses(base):
     from pipeline.workbench import Workbench
 
     point, image = "GCP_C", "s02_0011"  # a control point; measured in two other images (the references)
-    project = clone(base, "browser")
     path = project.parent / "gcp_image_px.csv"
     lines = path.read_text().splitlines(keepends=True)
     removed = [ln for ln in lines if ln.startswith(f"{point},{image},")]
     assert len(removed) == 1
     path.write_text("".join(ln for ln in lines if ln not in removed))
     truth = _truth_px(project, point, image)
-    # the matching does not read the measurements (docs/outputs.md): it runs meanwhile, the adjustment after
+    # the matching does not read the measurements (docs/outputs.md): it may run meanwhile, the adjustment after
     log = (project.parent / "matching.log").open("w")
     t_match = time.perf_counter()
     matching = subprocess.Popen([sys.executable, "-m", "pipeline", "-q", "run", str(project), "--until", "matching"],
-                                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+                                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT) if match_meanwhile else None
     wb = Workbench(project, prepare=False, quiet=True)
     driver = _chrome()
     t0 = time.perf_counter()
@@ -508,7 +509,8 @@ def test_browser_measures_a_point_that_the_adjustment_uses(base):
             assert [float(row["col_px"]), float(row["row_px"])] == pytest.approx(refined, abs=1e-3)
             browser_s = time.perf_counter() - t0
             # the adjustment uses the new measurement (the matching, run meanwhile, is reused)
-            assert matching.wait(600) == 0, (project.parent / "matching.log").read_text()[-3000:]
+            if matching is not None:
+                assert matching.wait(600) == 0, (project.parent / "matching.log").read_text()[-3000:]
             match_s = time.perf_counter() - t_match
             t1 = time.perf_counter()
             out = pipeline_cli("run", str(project), "--until", "adjustment").stdout
@@ -542,7 +544,7 @@ def test_browser_measures_a_point_that_the_adjustment_uses(base):
             assert not severe, severe
     finally:
         driver.quit()
-        if matching.poll() is None:
+        if matching is not None and matching.poll() is None:
             matching.terminate()
             matching.wait(30)
         log.close()
