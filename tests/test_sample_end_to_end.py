@@ -511,7 +511,7 @@ def test_browser_measures_a_point_that_the_adjustment_uses(sample_project, tmp_p
     root = sample_project.parent.parent  # holds sample/ and work/ (work_dir is relative: the copy is fresh)
     assert Path(out["work_dir"]) == root / "work"
     dest = tmp_path / "browser"
-    shutil.copytree(root, dest, symlinks=True,  # the stages up to the matching, not the products
-                    ignore=shutil.ignore_patterns("dg", "orthophoto", "report", "exports", "*.lock"))
+    shutil.copytree(root, dest, symlinks=True,  # the stages up to the matching, not the adjustment or products
+                    ignore=shutil.ignore_patterns("adjustment", "dg", "orthophoto", "report", "exports", "*.lock"))
     project = dest / sample_project.relative_to(root)
     browser_measurement(project, match_meanwhile=False)
