@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -144,8 +146,15 @@ def read_colmap_database(path: Path) -> ForeignBlock:
     from matching.tracks import TrackError, build_tracks
 
     path = Path(path)
+    # pycolmap opens a database read-write and rewrites it (its schema upgrade), even one that is only read:
+    # it reads a private copy, so that a matching stage's matches.db stays the file its manifest names
+    if not path.is_file():
+        raise InputError("no such file; give the path of a COLMAP database (database.db)", path)
+    scratch = tempfile.TemporaryDirectory(prefix="filmtri-colmap-db-")
     try:
-        db = pycolmap.Database.open(str(path))
+        copy = Path(scratch.name) / "database.db"
+        shutil.copyfile(path, copy)
+        db = pycolmap.Database.open(str(copy))
         images = sorted(db.read_all_images(), key=lambda im: im.image_id)
         cams = {c.camera_id: c for c in db.read_all_cameras()}
         keypoints = [np.asarray(db.read_keypoints(im.image_id), float)[:, :2] for im in images]
@@ -156,6 +165,7 @@ def read_colmap_database(path: Path) -> ForeignBlock:
     finally:
         if "db" in locals():
             db.close()
+        scratch.cleanup()
     index = {im.image_id: k for k, im in enumerate(images)}
     matches = []
     for pid, g in zip(pair_ids, geometries):
