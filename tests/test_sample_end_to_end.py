@@ -114,9 +114,12 @@ def test_sample_matching_at_the_measured_resolution(sample_project, tmp_path):
     text = "\n".join(f'work_dir = "{tmp_path / "work"}"' if line.startswith("work_dir") else line
                      for line in text.splitlines())
     (copy / "project.toml").write_text(text + '\n\n[matching]\nlsm_resolution = "measured"\n')
-    for stage in ("import", "inner_orientation", "matching", "adjustment"):
-        pipeline_cli("-q", "run", "--only", stage, str(copy / "project.toml"))
     work = tmp_path / "work"
+    for stage in ("import", "inner_orientation"):  # the same inputs and settings: these stay fresh in the copy
+        shutil.copytree(nominal_work / stage, work / stage)
+    shutil.copy2(nominal_work / ".filmtri-work", work)  # (the marker of a work folder the pipeline made)
+    ran = json.loads(pipeline_cli("--json", "run", "--until", "adjustment", str(copy / "project.toml")).stdout)
+    assert [s["stage"] for s in ran["stages"] if s["ran"]] == ["matching", "adjustment"]
     lsm = json.loads((work / "matching" / "summary.json").read_text())["lsm"]
     factors = np.array(list(lsm["effective_pixel_px"].values()))
     assert lsm["resolution"] == "measured" and len(factors) == 21
@@ -346,10 +349,14 @@ def test_the_matching_stages_colmap_database_imports_and_adjusts_to_the_same_ori
     within the sigmas of the difference of the two solutions."""
     out = json.loads(pipeline_cli("--json", "run", str(sample_project), "--until", "adjustment").stdout)
     work = Path(out["work_dir"])
+    before = (work / "matching" / "matches.db").read_bytes()
     summary = json.loads(pipeline_cli("--json", "import-block", "colmap", str(work / "matching" / "matches.db"),
                                       "--project", str(sample_project), "--out", str(tmp_path / "db"),
                                       "--sigma-px", "0.3", "--min-rays", "5").stdout)
     assert summary["n_images"] == 21 and summary["n_points"] > 500  # (of 23,202 tracks, 874 of 5+ images)
+    # the database is read, not rewritten (pycolmap upgrades any database it opens): the matching stays fresh
+    assert (work / "matching" / "matches.db").read_bytes() == before
+    assert "stale" not in pipeline_cli("status", str(sample_project)).stdout
     again = json.loads(pipeline_cli("--json", "run", str(tmp_path / "db" / "project.toml"), "--until",
                                     "adjustment").stdout)
     a = _orientations(work / "adjustment" / "orientations.csv")
