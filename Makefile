@@ -37,13 +37,13 @@ browser:
 
 # one BLAS thread per process: the suite and the executor's workers share 2 cores (7x faster than oversubscribed);
 # two pytest workers, a test file per worker (the session fixtures, such as the rendered sample, stay shared
-# by the tests of a file): 307 s instead of 530 s on 2 cores
+# by the tests of a file), the longest files first (tests/conftest.py LONGEST_FIRST)
 test: $(STAMP) browser
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 # the tests not marked slow (about a minute on 2 cores): for the edit-test loop; `make test` runs them all
 test-fast: $(STAMP) browser
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder -m "not slow"
 
 # orthority is a reference tool for the orthophoto benchmark only, in a venv of its own (it pulls opencv-python)
 bench: $(STAMP)

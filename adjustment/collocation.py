@@ -47,7 +47,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
 from .errors import AdjustmentInputError, ConvergenceError, RankDefectError
 
@@ -496,6 +495,7 @@ def register_by_collocation(block_xyz_m, gcp_xyz_m, gcp_sigma_m, points_xyz_m, *
     for (name, _), mg in zip(groups, masks):
         T = float(v0[mg] @ P[np.ix_(mg, mg)] @ v0[mg])
         r = float(np.sum(redund[mg]))
+        from scipy import stats  # here, not at the top: it adds 0.6 s to every command's start
         crit = float(stats.chi2.ppf(1.0 - signal_alpha, r)) if r > 1e-9 else float("inf")
         tests.append({"group": name, "test_statistic": T, "redundancy": r, "critical_value": crit,
                       "significant": bool(T > crit)})

@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
-from scipy import stats
 
 from .errors import AdjustmentError
 
@@ -457,6 +456,7 @@ def _test(f: _Fit, used: np.ndarray, sigma_apriori_um: float | None,
     rn = f.r_numbers
     if sigma_apriori_um is not None and f.redundancy >= 1:
         sigma = np.full(v.shape, sigma_apriori_um)
+        from scipy import stats  # here, not at the top: it adds 0.6 s to every command's start
         crit, test = float(stats.norm.ppf(1 - alpha / 2)), "w"
     elif sigma_apriori_um is None and f.redundancy >= 3 and f.sigma0_um > 1e-6:
         omega = f.sigma0_um ** 2 * f.redundancy
@@ -468,6 +468,7 @@ def _test(f: _Fit, used: np.ndarray, sigma_apriori_um: float | None,
             # sum of squared residuals of the fit without fiducial i (exact for the linear models)
             omega_i = omega - float(v[i] @ np.linalg.solve(block, v[i]))
             sigma[i] = np.sqrt(max(omega_i, 0.0) / (f.redundancy - 2))
+        from scipy import stats  # here, not at the top: it adds 0.6 s to every command's start
         crit, test = float(stats.t.ppf(1 - alpha / 2, f.redundancy - 2)), "t"
     else:
         return np.full(rn.shape, np.nan), float("nan"), "none"

@@ -55,7 +55,6 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from scipy import stats
 
 from .block import Block
 from .bundle import AdjustmentResult, Internals, Reweighting, adjust_internal
@@ -91,6 +90,7 @@ class _QC(_Snooping, _Vce, _Reporting):
     def __init__(self, block: Block, options: AdjustmentOptions):
         self.block, self.options = block, options
         self.fast = replace(options, covariance=False)
+        from scipy import stats  # here, not at the top: it adds 0.6 s to every command's start
         self.k = float(stats.norm.ppf(1.0 - options.snooping_alpha / 2.0))
         self.delta0 = self.k + float(stats.norm.ppf(options.reliability_power))
         self.rejected: list[dict] = []

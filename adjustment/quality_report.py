@@ -6,7 +6,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
 from .intersection import intersect_points
 from .jacobians import image_model
@@ -105,6 +104,7 @@ class _Reporting:
         s2 = res.sigma0**2 if self.options.posterior_scaling else 1.0
         sig = np.sqrt(s2 * np.maximum(np.diag(Qgg), 0.0)) if free.size else np.zeros(0)
         df = max(res.redundancy, 1)
+        from scipy import stats  # here, not at the top: it adds 0.6 s to every command's start
         tcrit = float(stats.t.ppf(1.0 - self.options.ap_alpha / 2.0, df))
         aps = []
         for c, i in enumerate(free):

@@ -6,7 +6,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
 MIN_TESTABLE = 1e-3  # an observation whose redundancy (or s_i) is below this cannot be tested
 UNCONTROLLED = 0.1  # redundancy numbers below this are reported as (nearly) uncontrolled
@@ -132,6 +131,7 @@ def joint_test(v: np.ndarray, p: np.ndarray, H: np.ndarray) -> np.ndarray:
     dof = keep.sum(axis=1)
     res = np.full(T.size, np.nan)
     has = dof > 0
+    from scipy import stats  # here, not at the top: it adds 0.6 s to every command's start
     res[has] = -stats.chi2.logsf(T[has], dof[has])
     out[ok] = res
     return out

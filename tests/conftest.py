@@ -19,6 +19,22 @@ SMALL = BlockParams(seed=7, n_strips=3, images_per_strip=6, photo_scale=8000.0, 
                     side_overlap=0.3, n_check=12, points_per_footprint=6)
 
 
+# `make test` runs a test file per pytest-xdist worker (--dist loadfile --no-loadscope-reorder): the files are
+# handed out in collection order, so the longest go first and the short ones fill in behind them (longest
+# processing time first; measured on 2 cores). Otherwise the sample's file (a third of the suite) could start
+# last and run alone at the end.
+LONGEST_FIRST = ("test_sample_end_to_end.py", "test_pipeline.py", "test_quality.py", "test_work_folder.py",
+                 "test_toledo_cli.py", "test_bad_inputs.py", "test_pipeline_layer.py", "test_gross_errors.py",
+                 "test_dask_executor.py", "test_inner_orientation_stage.py", "test_first_block.py",
+                 "test_experiment.py", "test_foreign_import.py", "test_sxb_cli.py", "test_matching_realdata.py",
+                 "test_bundle_montecarlo.py", "test_bundle_seed.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's own order is kept
+
+
 def shared_data(*parts: str) -> Path:
     """A path in ../shared/data; skips the test when it is absent."""
     p = SHARED_DATA.joinpath(*parts)

@@ -46,7 +46,7 @@ def test_bad_scans_are_excluded_by_name_and_the_block_continues(sample_project, 
     (scans / "s01_0001.tif").write_bytes(data[: len(data) // 3])
     with rasterio.open(scans / "s01_0002.tif", "r+") as ds:
         ds.write(np.full((ds.height, ds.width), 40, np.uint8), 1)
-    p = _run(project)
+    p = _run(project, "--until", "adjustment")  # the products add nothing here
     assert p.returncode == 0, p.stderr[-2000:]
     stages = {s["stage"]: s["summary"] for s in json.loads(p.stdout)["stages"]}
     io = stages["inner_orientation"]
@@ -64,7 +64,7 @@ def test_bad_scans_are_excluded_by_name_and_the_block_continues(sample_project, 
     project.write_text(project.read_text() + "\n[inner_orientation]\non_failure = \"stop\"\n"
                        if "[inner_orientation]" not in project.read_text() else
                        project.read_text().replace("[inner_orientation]", "[inner_orientation]\non_failure = \"stop\""))
-    p = _run(project)
+    p = _run(project, "--until", "inner_orientation")
     assert p.returncode == 1 and "s01_0001" in p.stderr and "on_failure" in p.stderr
 
 
@@ -81,7 +81,7 @@ def test_manual_fiducials_override_detection(sample_project, tmp_path):
     (project.parent / "fiducials_manual.csv").write_text("\n".join(manual) + "\n")
     text = project.read_text().replace("[inputs]\n", "[inputs]\nfiducials = \"fiducials_manual.csv\"\n")
     project.write_text(text)
-    p = _run(project)
+    p = _run(project, "--until", "inner_orientation")
     assert p.returncode == 0, p.stderr[-2000:]
     io = {s["stage"]: s["summary"] for s in json.loads(p.stdout)["stages"]}["inner_orientation"]
     assert io["images"]["s01_0003"]["source"] == "manual"
