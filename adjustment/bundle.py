@@ -959,7 +959,7 @@ def _iterate(block: Block, P: _Problem, state: _State, ne, res, red0, fac0, plan
                                            f"equations became singular (sigma0 {np.sqrt(ne.cost / redundancy):.3g}); "
                                            f"check the approximate values and gross errors in the observations") \
                         from None
-                fac = Factor(red.S)
+                fac = Factor(red.S, n_img=n_img)
             red0 = fac0 = None
             plan = red.plan
             dr = fac.solve(red.rhs)
@@ -1270,7 +1270,7 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading
     def reusable():
         """The factor of the whole reduced system for the first iteration (only when nothing is fixed)."""
         try:
-            full = Factor(S)
+            full = Factor(S, n_img=P.n_img)
         except RankDefectError:
             return None
         return full if full.min_pivot > 1e-10 else None
@@ -1386,7 +1386,7 @@ def _results(block: Block, P: _Problem, roles: _Roles, sol: _Solved, options: Ad
     red = fac = None
     if options.covariance:
         red = reduce(ne, 0.0, plan)
-        fac = Factor(red.S)
+        fac = Factor(red.S, n_img=n_img)
         chk_ne = _check_normals(P, state, chk_rows, block, sigma_mm, points, n_pts) if chk_rows.size else None
         cov_pts, cov_chk, eo_blocks, Qgg = point_covariances(ne, red, fac, chk_ne, options.covariance_method)
         eo_cov = s2 * eo_blocks

@@ -12,6 +12,8 @@ import scipy.sparse as sp
 from .errors import RankDefectError
 from scipy.sparse.linalg import splu
 
+from .frontal import Frontal
+from . import solver
 from .solver import Factor
 
 
@@ -58,8 +60,12 @@ def global_schur(S: sp.csc_matrix, n_img: int) -> tuple[np.ndarray, Factor]:
     """
     n_e = 6 * n_img
     S = sp.csc_matrix(S)
-    See = S[:n_e, :n_e]
-    fe = Factor(See, "exterior-orientation normal matrix")
+    fr = None
+    if n_img >= solver.FRONTAL_MIN_IMAGES:  # G: the globals' front of a multifrontal factor of S_ee (frontal.py)
+        fr = Frontal(S, n_img, "exterior-orientation normal matrix", globals_last=False)
+        fe = Factor.of_frontal(fr)
+    else:
+        fe = Factor(S[:n_e, :n_e], "exterior-orientation normal matrix")
     if fe.min_pivot < 1e-12:
         img = fe.min_pivot_column // 6
         raise RankDefectError(
@@ -69,6 +75,8 @@ def global_schur(S: sp.csc_matrix, n_img: int) -> tuple[np.ndarray, Factor]:
             f"spread over the block) or GNSS/IMU observations, and check that every image has tie points")
     if S.shape[0] == n_e:
         return np.zeros((0, 0)), fe
+    if fr is not None:
+        return fr.schur, fe
     G = _schur_by_factor(S, n_e, fe)
     if G is None:  # (superLU refused the bordered matrix: the dense way)
         Seg = S[:n_e, n_e:].toarray()

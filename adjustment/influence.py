@@ -56,7 +56,7 @@ def compute_influence(internals: Internals, method: str = "banded", chunk: int =
     ne, lin = I.normals, I.lin
     n_img, n_pt, n_g = ne.n_img, ne.n_pt, ne.n_g
     red = I.reduced if I.reduced is not None else reduce(ne, 0.0, I.plan)
-    fac = I.factor if I.factor is not None else Factor(red.S)
+    fac = I.factor if I.factor is not None else Factor(red.S, n_img=n_img)
     pa, pb = pairs_within(ne.obs_pt)
     uniq, inv = np.unique(ne.obs_img[pa] * n_img + ne.obs_img[pb], return_inverse=True)
     Qee_u, Qdiag, Qeg, Qgg = selected_inverse(fac, red.S, n_img, uniq // n_img, uniq % n_img, method=method)

@@ -72,7 +72,7 @@ class SnoopingMode(StrEnum):
 class CovarianceMethod(StrEnum):
     """How the covariance blocks are computed."""
 
-    BANDED = "banded"  # Takahashi recursion on the sparse factor
+    BANDED = "banded"  # Takahashi recursion on a banded factor (the frontal one from FRONTAL_MIN_IMAGES images on)
     DENSE = "dense"  # the whole inverse (small blocks, checks)
     SOLVES = "solves"  # one solve per column (checks)
 
@@ -181,9 +181,10 @@ class AdjustmentOptions:
                                                    "a measured lever_arm_m, 3 m when none is given")
     covariance: bool = _opt(True, "compute the covariance blocks: sigmas of orientations, points and check points")
     posterior_scaling: bool = _opt(True, "sigmas scaled by the a-posteriori sigma0 (seed eq. 9); false: a-priori")
-    covariance_method: CovarianceMethod = _opt(CovarianceMethod.BANDED, "covariance blocks by banded (Takahashi "
-                                                                         "recursion), dense inverse or solves (for "
-                                                                         "checks)")
+    covariance_method: CovarianceMethod = _opt(CovarianceMethod.BANDED, "covariance blocks by the Takahashi "
+                                                                         "recursion (on a band; from 1,000 images "
+                                                                         "on the nested-dissection fronts), dense "
+                                                                         "inverse or solves (for checks)")
     blas_threads: int | None = _opt(1, "OpenBLAS threads while adjusting; empty: unchanged (speed only: results are "
                                        "the same)", affects_results=False)
     # quality control (adjustment/quality.py: adjust_with_quality; the pipeline's adjustment stage runs it)

@@ -17,6 +17,10 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from .errors import RankDefectError
+from .frontal import Frontal
+
+
+CHUNK = 1 << 15  # observations accumulated at a time in `assemble`
 
 
 def aggregator(index: np.ndarray, n: int) -> sp.csr_matrix:
@@ -42,6 +46,23 @@ def segment_sum(agg: sp.csr_matrix, values: np.ndarray) -> np.ndarray:
     if shape[0] == 0:  # nothing to sum (e.g. no usable ray): every bin is zero
         return np.zeros((agg.shape[0],) + shape[1:], dtype=values.dtype)
     return np.asarray(agg @ values.reshape(shape[0], -1)).reshape((agg.shape[0],) + shape[1:])
+
+
+def compact_columns(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (m, r, n_g) of a Jacobian with few nonzero columns each (a POS row: the lever arm or boresight and
+    its strip's shift and drift) as columns C (m, K) and values V (m, r, K), K the most any row has (padding:
+    column 0 with zero values)."""
+    m, r, _ = J.shape
+    rows, cols = np.nonzero(np.any(J != 0, axis=1))
+    counts = np.bincount(rows, minlength=m)
+    K = int(counts.max()) if counts.size else 0
+    C = np.zeros((m, K), int)
+    V = np.zeros((m, r, K))
+    if K:
+        slot = np.arange(rows.size) - (np.cumsum(counts) - counts)[rows]
+        C[rows, slot] = cols
+        V[rows, :, slot] = J[rows, :, cols]
+    return C, V
 
 
 @dataclass
@@ -111,17 +132,22 @@ def assemble(n_img: int, n_pt: int, n_g: int, image: ImageBlocks, rows: list[Row
     w = image.weight
     Je, Jp, Jg = image.j_eo, image.j_point, image.j_glob
     wl = image.l * w[:, None]
-    agg_i = aggregator(image.image, n_img)
-    Jew = Je * w[:, None, None]
-    Nee = segment_sum(agg_i, tmm(Jew, Je))
-    be = segment_sum(agg_i, tmv(Je, wl))
     k = Jg.shape[2]
+    Nee, be, NegI = np.zeros((n_img, 6, 6)), np.zeros((n_img, 6)), np.zeros((n_img, 6, k))
+    for c0 in range(0, w.size, CHUNK):  # in chunks: the products stay in the cache (2x faster on 1.7M rays)
+        c = slice(c0, c0 + CHUNK)
+        agg_c = aggregator(image.image[c], n_img)
+        Jew = Je[c] * w[c, None, None]
+        Nee += segment_sum(agg_c, tmm(Jew, Je[c]))
+        be += segment_sum(agg_c, tmv(Je[c], wl[c]))
+        if k:
+            NegI += segment_sum(agg_c, tmm(Jew, Jg[c]))
     Neg = np.zeros((n_img, 6, n_g))
     Ngg = np.zeros((n_g, n_g))
     bg = np.zeros(n_g)
     cols = np.asarray(image.glob_cols, int)
     if k:
-        Neg[:, :, cols] += segment_sum(agg_i, tmm(Jew, Jg))
+        Neg[:, :, cols] += NegI
         Jg2 = Jg.reshape(-1, k)
         Ngg[np.ix_(cols, cols)] += (Jg2 * np.repeat(w, 2)[:, None]).T @ Jg2
         bg[cols] += Jg2.T @ wl.ravel()
@@ -146,10 +172,19 @@ def assemble(n_img: int, n_pt: int, n_g: int, image: ImageBlocks, rows: list[Row
         Nee += segment_sum(agg, tmm(JeW, rb.j_eo))
         be += segment_sum(agg, tmv(rb.j_eo, W * rb.l))
         if n_g:
-            Neg += segment_sum(agg, tmm(JeW, rb.j_glob))
-            Jg2 = rb.j_glob.reshape(-1, n_g)
-            Ngg += (Jg2 * W.reshape(-1)[:, None]).T @ Jg2
-            bg += Jg2.T @ (W * rb.l).ravel()
+            # each row touches a few globals: accumulated on those (a dense j_glob^T W j_glob would cost
+            # rows x n_g^2: 30,000 x 1,206^2 for the per-strip POS parameters of 100 strips)
+            C, V = compact_columns(rb.j_glob)
+            if C.shape[1]:
+                NeV = tmm(JeW, V)  # (m, 6, K)
+                if np.unique(rb.image).size == rb.image.size:  # a row per image: no index repeats in a slot
+                    for k_ in range(C.shape[1]):
+                        Neg[rb.image, :, C[:, k_]] += NeV[:, :, k_]
+                else:
+                    np.add.at(Neg, (rb.image[:, None, None], np.arange(6)[None, :, None], C[:, None, :]), NeV)
+                flat = (C[:, :, None] * n_g + C[:, None, :]).ravel()
+                Ngg += np.bincount(flat, tmm(V * W[:, :, None], V).ravel(), minlength=n_g * n_g).reshape(n_g, n_g)
+                bg += np.bincount(C.ravel(), tmv(V, W * rb.l).ravel(), minlength=n_g)
         cost += float(np.sum(W * rb.l**2))
     if len(gcp_point):
         gp = np.asarray(gcp_point, int)
@@ -183,10 +218,23 @@ def assemble(n_img: int, n_pt: int, n_g: int, image: ImageBlocks, rows: list[Row
     return Normals(n_img, n_pt, n_g, Nee, be, Npp, bp, obs_img, obs_pt, Nep, Neg, Ngg, bg, Npg, cols, cost)
 
 
-class Factor:
-    """Sparse symmetric factorisation of a Jacobi-scaled SPD matrix with superLU (MMD on A^T + A)."""
+# from this many images on, the reduced normal matrix is factored by nested dissection with dense fronts
+# (adjustment.frontal): superLU's minimum-degree order costs O(n^2) on a block that grows in both directions,
+# and the n_g solves for the globals' Schur complement and covariances come free from the fronts
+FRONTAL_MIN_IMAGES = 1000
 
-    def __init__(self, A: sp.spmatrix, what: str = "reduced normal matrix"):
+
+class Factor:
+    """Sparse symmetric factorisation of a Jacobi-scaled SPD matrix: superLU (MMD on A^T + A), or the
+    multifrontal Cholesky of adjustment.frontal for a reduced normal matrix of ``n_img`` >= FRONTAL_MIN_IMAGES
+    images (6 x 6 orientation blocks first, then the globals)."""
+
+    frontal = None
+
+    def __init__(self, A: sp.spmatrix, what: str = "reduced normal matrix", n_img: int | None = None):
+        if n_img is not None and n_img >= FRONTAL_MIN_IMAGES:
+            self._adopt(Frontal(A, n_img, what))
+            return
         A = sp.csc_matrix(A)
         d = A.diagonal()
         if np.any(d <= 0):
@@ -208,8 +256,20 @@ class Factor:
         self.min_pivot = float(piv.min()) if piv.size else 1.0
         self.min_pivot_column = int(self.lu.perm_c[np.argmin(piv)]) if piv.size else -1
 
+    def _adopt(self, fr: Frontal) -> None:
+        self.frontal, self.scale, self.n = fr, fr.scale, fr.n
+        self.min_pivot, self.min_pivot_column = fr.min_pivot, fr.min_pivot_column
+
+    @classmethod
+    def of_frontal(cls, fr: Frontal) -> "Factor":
+        f = cls.__new__(cls)
+        f._adopt(fr)
+        return f
+
     def solve(self, b: np.ndarray) -> np.ndarray:
         """x = A^-1 b for b (n,) or (n, k)."""
+        if self.frontal is not None:
+            return self.frontal.solve(b)
         s = self.scale if b.ndim == 1 else self.scale[:, None]
         return s * self.lu.solve(np.ascontiguousarray(s * b))
 
@@ -383,6 +443,13 @@ def selected_inverse(factor: Factor, S: sp.csc_matrix, n_img: int, pair_i: np.nd
     pair_i = np.asarray(pair_i, int)
     pair_j = np.asarray(pair_j, int)
     r6 = np.arange(6)
+    if method == "banded" and factor.frontal is not None:
+        fr = factor.frontal
+        try:
+            return fr.selected_inverse(pair_i, pair_j)
+        except ValueError:  # pairs that share no tie point (e.g. a check point's rays): in the fronts too
+            fr = Frontal(S, n_img, extra_pairs=np.column_stack([pair_i, pair_j]))
+            return fr.selected_inverse(pair_i, pair_j)
     if method == "banded":
         if image_pairs is None:
             image_pairs = (pair_i, pair_j)
