@@ -6,7 +6,7 @@ its own so that its peak memory is its own. Prints time, peak memory and the gro
 sizes (time ~ n_images^k). Targets on 2 cores: 10,000 images under 5 minutes and 12 GB, k <= 1.3.
 
 Also the matching side of 1,000 simulated images: pair selection from the POS footprints and track building from
-the pairs' matches (observations only), timed at 250 / 500 / 1,000 images for their growth.
+the pairs' matches (observations only), timed at 250 / 500 / 1,000 images for their growth (best of three).
 """
 
 from __future__ import annotations
@@ -77,9 +77,11 @@ def matching_growth(sizes=(250, 500, 1000)) -> list[dict]:
         half = 0.5 * side
         quads = np.stack([np.column_stack([cx - half, cy - half]), np.column_stack([cx + half, cy - half]),
                           np.column_stack([cx + half, cy + half]), np.column_stack([cx - half, cy + half])], axis=1)
-        t0 = time.perf_counter()
-        pairs, _, _ = overlapping_pairs(quads, min_overlap=0.1)
-        t_pairs = time.perf_counter() - t0
+        t_pairs = np.inf  # the best of three: sub-second figures, other work on the machine adds noise
+        for _ in range(3):
+            t0 = time.perf_counter()
+            pairs, _, _ = overlapping_pairs(quads, min_overlap=0.1)
+            t_pairs = min(t_pairs, time.perf_counter() - t0)
         gx = np.arange(cx.min() - half, cx.max() + half, cell)
         gy = np.arange(cy.min() - half, cy.max() + half, cell)
         seen = []  # per image: the grid point ids inside its footprint, sorted (= its feature order)
@@ -91,9 +93,11 @@ def matching_growth(sizes=(250, 500, 1000)) -> list[dict]:
         for i, j in pairs:
             common, ia, ib = np.intersect1d(seen[i], seen[j], return_indices=True)
             matches.append(SimpleNamespace(image_a=int(i), image_b=int(j), idx_a=ia, idx_b=ib, score=1.0))
-        t0 = time.perf_counter()
-        tracks = build_tracks([len(f) for f in seen], matches)
-        t_tracks = time.perf_counter() - t0
+        t_tracks = np.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            tracks = build_tracks([len(f) for f in seen], matches)
+            t_tracks = min(t_tracks, time.perf_counter() - t0)
         n_tracks = tracks.n_tracks
         out.append({"n_images": n, "n_pairs": len(pairs), "n_tracks": n_tracks, "pairs_s": t_pairs,
                     "tracks_s": t_tracks})
