@@ -100,37 +100,32 @@ def test_sample_runs_then_reuses_everything(sample_project):
 
 @pytest.mark.slow
 def test_sample_matching_at_the_measured_resolution(sample_project, tmp_path):
-    """[matching] lsm_resolution = "measured" on the sample (a copy of the project): each scan's effective pixel
-    is measured (the renders are blurred to ~1.9 px), the LSM sizes are scaled by the block's median, and the
-    tie points come out more precise after the adjustment than with the nominal film sizes (measured here:
-    tie-point sigma0 0.028 -> 0.019 scan px, rejected 0.43 % -> 0.46 %, matching 26 -> 40 s: the default stays nominal)."""
-    import shutil
+    """[matching] lsm_resolution = "measured" on the sample's first strip (7 scans, copies): each scan's effective
+    pixel is measured (the renders are blurred to ~1.9 px), the LSM sizes are scaled by the block's median, and
+    the tie points come out more precise after the adjustment than with the nominal film sizes on the same scans
+    (measured here: tie-point sigma0 0.024 -> 0.015 scan px, 0 -> 0.35 % rejected; on the whole sample 0.028 ->
+    0.019 and matching 26 -> 40 s: the default stays nominal). One strip, not the 21 scans: two matchings of 7
+    scans cost half of one more matching of 21."""
+    from test_inner_orientation_stage import _copy_sample
 
-    nominal = json.loads(pipeline_cli("--json", "run", str(sample_project)).stdout)  # reused when already run
-    nominal_work = Path(nominal["work_dir"])
-    copy = tmp_path / "sample"
-    shutil.copytree(sample_project.parent, copy)
-    text = (copy / "project.toml").read_text()
-    text = "\n".join(f'work_dir = "{tmp_path / "work"}"' if line.startswith("work_dir") else line
-                     for line in text.splitlines())
-    (copy / "project.toml").write_text(text + '\n\n[matching]\nlsm_resolution = "measured"\n')
-    work = tmp_path / "work"
-    for stage in ("import", "inner_orientation"):  # the same inputs and settings: these stay fresh in the copy
-        shutil.copytree(nominal_work / stage, work / stage)
-    shutil.copy2(nominal_work / ".filmtri-work", work)  # (the marker of a work folder the pipeline made)
-    ran = json.loads(pipeline_cli("--json", "run", "--until", "adjustment", str(copy / "project.toml")).stdout)
-    assert [s["stage"] for s in ran["stages"] if s["ran"]] == ["matching", "adjustment"]
+    pixel_mm = float(json.loads((sample_project.parent / "truth" / "truth.json").read_text())
+                     ["scan_params"]["pixel_um"]) * 1e-3
+    figures = {}
+    for mode in ("nominal", "measured"):
+        project = _copy_sample(sample_project, tmp_path / mode)
+        project.write_text(project.read_text() + f'\n[matching]\nlsm_resolution = "{mode}"\n')
+        pipeline_cli("-q", "run", "--until", "adjustment", str(project))
+        work = project.parent / "work"
+        figures[mode] = _tie_point_figures(work, pixel_mm, f"sample strip 1, lsm_resolution {mode}")
     lsm = json.loads((work / "matching" / "summary.json").read_text())["lsm"]
     factors = np.array(list(lsm["effective_pixel_px"].values()))
-    assert lsm["resolution"] == "measured" and len(factors) == 21
+    assert lsm["resolution"] == "measured" and len(factors) == 7
     assert np.all((factors > 1.5) & (factors < 2.5)), factors
     median = lsm["median_effective_pixel_px"]
     assert median == pytest.approx(float(np.sort(factors)[len(factors) // 2]), abs=1e-3)
     assert lsm["half_window_px"] == round(10 * median) and lsm["prefilter_sigma_px"] == round(0.7 * median, 2)
-    pixel_mm = float(json.loads((sample_project.parent / "truth" / "truth.json").read_text())
-                     ["scan_params"]["pixel_um"]) * 1e-3
-    share_m, _, sigma_m = _tie_point_figures(work, pixel_mm, "sample, lsm_resolution measured")
-    _, _, sigma_n = _tie_point_figures(nominal_work, pixel_mm, "sample, lsm_resolution nominal")
+    share_m, _, sigma_m = figures["measured"]
+    sigma_n = figures["nominal"][2]
     assert sigma_m < 0.8 * sigma_n, (sigma_m, sigma_n)
     assert share_m <= 0.01
     adj = json.loads((work / "adjustment" / "summary.json").read_text())
