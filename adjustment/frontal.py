@@ -194,7 +194,7 @@ def symbolic(S: sp.csc_matrix, n_img: int, extra_pairs: np.ndarray | None = None
         node.upd = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
     out = _Symbolic(n=n, n_img=n_img, nodes=tree, postorder=order, perm=perm, data_map=data_map,
                     indptr=P.indptr, indices=P.indices, image_front=image_front)
-    if len(_SYMBOLIC_CACHE) > 8:
+    if len(_SYMBOLIC_CACHE) >= 3:  # (a structure per quality-control round: ~120 MB each at 10,000 images)
         _SYMBOLIC_CACHE.clear()
     _SYMBOLIC_CACHE[key] = out
     return out
