@@ -20,20 +20,20 @@ from sample_data.block import TEST1, simulate_block
 
 
 @pytest.fixture(scope="module")
-def test1_block():
+def seed_block():
     return simulate_block(TEST1)
 
 
 @pytest.mark.parametrize("component,strip", [(2, 4), (0, 7)])
-def test_a_1m_gnss_blunder_is_found_in_its_strip_alone(test1_block, component, strip):
-    b = test1_block.block
-    victim = test1_block.strips[strip][10]
+def test_a_1m_gnss_blunder_is_found_in_its_strip_alone(seed_block, component, strip):
+    b = seed_block.block
+    victim = seed_block.strips[strip][10]
     row = int(np.flatnonzero(b.pos.image_index == victim)[0])
     xyz = np.array(b.pos.antenna_xyz_m, float)
     xyz[row, component] += 1.0
     block = dataclasses.replace(b, pos=dataclasses.replace(b.pos, antenna_xyz_m=xyz))
     results = adjust_strips(block, AdjustmentOptions())
-    assert len(results) == len(test1_block.strips)
+    assert len(results) == len(seed_block.strips)
     strip_no = int(b.pos.strip[row])
     found, others = None, []
     for r in results:
@@ -56,9 +56,9 @@ def test_a_1m_gnss_blunder_is_found_in_its_strip_alone(test1_block, component, s
     assert len(others) <= 3
 
 
-def test_strips_need_a_pos(test1_block):
+def test_strips_need_a_pos(seed_block):
     with pytest.raises(AdjustmentError, match="POS"):
-        adjust_strips(dataclasses.replace(test1_block.block, pos=None))
+        adjust_strips(dataclasses.replace(seed_block.block, pos=None))
 
 
 def test_the_adjustment_stage_writes_strips_csv(sim_project):
