@@ -1269,8 +1269,8 @@ def _diagnose(P: _Problem, ne, options: AdjustmentOptions, ctx: Context, heading
 
     def reusable():
         """The factor of the whole reduced system for the first iteration (only when nothing is fixed)."""
-        try:
-            full = Factor(S, n_img=P.n_img)
+        try:  # the factor of S_ee completed (the same fronts), or a factorisation of S
+            full = Factor.of_frontal(fac.frontal.complete()) if fac.frontal is not None else Factor(S, n_img=P.n_img)
         except RankDefectError:
             return None
         return full if full.min_pivot > 1e-10 else None

@@ -25,6 +25,7 @@ of a matrix with the same structure (the iterations of an adjustment).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from dataclasses import dataclass, field
 
@@ -219,8 +220,11 @@ class Frontal:
                                   f"fix it or add observations that determine it")
         self.n, self.n_img, self.what = S.shape[0], n_img, what
         self.scale = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))  # (a global no observation touches: left at 1)
+        self._diag = d
         self.sym = sym = symbolic(S, n_img, extra_pairs, leaf)
         self.n_e = 6 * n_img
+        self._where = np.empty(self.n, np.int64)  # position of each unknown in the elimination order
+        self._where[sym.perm] = np.arange(self.n)
         rows_orig = sym.perm[sym.indices]  # the unknown of every stored entry of the permuted matrix
         cols_orig = np.repeat(sym.perm, np.diff(sym.indptr))
         self.data = S.data[sym.data_map] * self.scale[rows_orig] * self.scale[cols_orig]
@@ -260,29 +264,57 @@ class Frontal:
                     q = np.searchsorted(I, sym.nodes[c].upd)
                     F[np.ix_(q, q)] += U
             if k == top and not self.globals_last:
+                self._top_front = F  # (scaled: `complete` factors it)
                 sg = self.scale[self.n_e:]
                 self.schur = F / np.outer(sg, sg)
                 self.schur = 0.5 * (self.schur + self.schur.T)
                 continue
-            if p == 0:
-                continue
-            L, info = scipy.linalg.lapack.dpotrf(F[:p, :p], lower=1, clean=1, overwrite_a=0)
-            if info != 0:
-                col = int(sym.perm[node.a + max(info - 1, 0)])
-                raise RankDefectError(f"the {self.what} is singular or not positive definite (at unknown {col}): "
-                                      f"some unknowns are not determined by the observations (a datum defect, or "
-                                      f"images or points without enough rays); add control or POS, or remove "
-                                      f"the weakly connected images")
-            piv = np.diag(L) ** 2
-            j = int(np.argmin(piv))
-            if piv[j] < self.min_pivot:
-                self.min_pivot, self.min_pivot_column = float(piv[j]), int(sym.perm[node.a + j])
-            if m > p:
-                LUJ = scipy.linalg.solve_triangular(L, F[p:, :p].T, lower=True, check_finite=False).T
-                updates[k] = F[p:, p:] - LUJ @ LUJ.T
-            else:
-                LUJ = np.zeros((0, p))
-            self.L[k] = (L, np.ascontiguousarray(LUJ))
+            upd = self._eliminate(k, F)
+            if upd is not None:
+                updates[k] = upd
+
+    def _eliminate(self, k: int, F: np.ndarray) -> np.ndarray | None:
+        """Factor the pivots of front k from its assembled matrix F; returns the update matrix for its parent."""
+        sym = self.sym
+        node = sym.nodes[k]
+        p, m = node.b - node.a, F.shape[0]
+        if p == 0:
+            return None
+        L, info = scipy.linalg.lapack.dpotrf(F[:p, :p], lower=1, clean=1, overwrite_a=0)
+        if info != 0:
+            col = int(sym.perm[node.a + max(info - 1, 0)])
+            raise RankDefectError(f"the {self.what} is singular or not positive definite (at unknown {col}): "
+                                  f"some unknowns are not determined by the observations (a datum defect, or "
+                                  f"images or points without enough rays); add control or POS, or remove "
+                                  f"the weakly connected images")
+        piv = np.diag(L) ** 2
+        j = int(np.argmin(piv))
+        if piv[j] < self.min_pivot:
+            self.min_pivot, self.min_pivot_column = float(piv[j]), int(sym.perm[node.a + j])
+        upd = None
+        if m > p:
+            LUJ = scipy.linalg.solve_triangular(L, F[p:, :p].T, lower=True, check_finite=False).T
+            upd = F[p:, p:] - LUJ @ LUJ.T
+        else:
+            LUJ = np.zeros((0, p))
+        self.L[k] = (L, np.ascontiguousarray(LUJ))
+        return upd
+
+    def complete(self) -> "Frontal":
+        """The factor of the whole matrix from this factor of S_ee (globals_last=False): only the globals' front
+        is left to factor (the orientations' fronts are the same), so the estimability analysis and the first
+        iteration share one factorisation."""
+        if self.globals_last:
+            return self
+        bad = np.flatnonzero(self._diag[self.n_e:] <= 0)
+        if bad.size:
+            raise RankDefectError(f"unknown {self.n_e + int(bad[0])} of the {self.what} has no observation (zero "
+                                  f"diagonal); fix it or add observations that determine it")
+        full = copy.copy(self)
+        full.L = dict(self.L)
+        full.globals_last, full.schur = True, None
+        full._eliminate(len(self.sym.nodes) - 1, self._top_front)
+        return full
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """x = S^-1 b for b (n,) or (n, k) (S_ee^-1 b on the orientations when the globals were left out)."""
@@ -326,6 +358,29 @@ class Frontal:
             x = x[:self.n_e]
         return x[:, 0] if one else x
 
+    def _pair_reading(self, pair_i: np.ndarray, pair_j: np.ndarray):
+        """For image pairs: the earlier-eliminated image, the other, whether they were swapped, and whether the
+        other's unknowns are in the earlier one's front (the block of S^-1 is then among the fronts')."""
+        sym = self.sym
+        first = self._where[6 * np.arange(self.n_img)]  # position of each image's first unknown
+        swap = first[pair_i] > first[pair_j]
+        lo_img, hi_img = np.where(swap, pair_j, pair_i), np.where(swap, pair_i, pair_j)
+        inside = np.ones(pair_i.size, bool)
+        fr = sym.image_front[lo_img]
+        for k in np.unique(fr):
+            sel = np.flatnonzero(fr == k)
+            I = self._front_index(k)
+            pos = self._where[6 * hi_img[sel]]
+            at = np.minimum(np.searchsorted(I, pos), I.size - 1)
+            inside[sel] = I[at] == pos
+        return lo_img, hi_img, swap, inside
+
+    def missing_pairs(self, pair_i: np.ndarray, pair_j: np.ndarray) -> np.ndarray:
+        """The image pairs (k, 2) whose blocks of S^-1 lie outside the fronts (images that share no point)."""
+        pair_i, pair_j = np.asarray(pair_i, np.int64), np.asarray(pair_j, np.int64)
+        inside = self._pair_reading(pair_i, pair_j)[3]
+        return np.column_stack([pair_i[~inside], pair_j[~inside]])
+
     def selected_inverse(self, pair_i: np.ndarray, pair_j: np.ndarray):
         """Blocks of S^-1 inside the fronts: Q_ee(i, j) (n_pairs, 6, 6) for image pairs linked in S (or given as
         ``extra_pairs``), the diagonal blocks (n_img, 6, 6), Q_eg (n_img, 6, n_g) where image and global share a
@@ -342,13 +397,11 @@ class Frontal:
         n_g = n - n_e
         top = len(sym.nodes) - 1
         pair_i, pair_j = np.asarray(pair_i, np.int64), np.asarray(pair_j, np.int64)
-        where = np.empty(n, np.int64)
-        where[sym.perm] = np.arange(n)
-        first = where[6 * np.arange(n_img)]  # position of each image's first unknown (its 6 are contiguous)
+        where = self._where
         # each pair is read in the front of its earlier-eliminated image
-        swap = first[pair_i] > first[pair_j]
-        lo_img = np.where(swap, pair_j, pair_i)
-        hi_img = np.where(swap, pair_i, pair_j)
+        lo_img, hi_img, swap, inside = self._pair_reading(pair_i, pair_j)
+        if not inside.all():
+            raise ValueError("image pairs outside the fronts: factor with them as extra_pairs (missing_pairs)")
         pair_front = sym.image_front[lo_img]
         by_front = np.argsort(pair_front, kind="stable")
         bounds = np.searchsorted(pair_front[by_front], np.arange(len(sym.nodes) + 1))
@@ -398,9 +451,6 @@ class Frontal:
             if sel.size:
                 ra = np.searchsorted(I, where[6 * lo_img[sel][:, None] + r6[None, :]])
                 rb = np.searchsorted(I, where[6 * hi_img[sel][:, None] + r6[None, :]])
-                rb_c = np.minimum(rb, I.size - 1)
-                if np.any(I[rb_c] != where[6 * hi_img[sel][:, None] + r6[None, :]]):
-                    raise ValueError("an image pair outside the fronts: pass it as extra_pairs to the factor")
                 blk = ZF[ra[:, :, None], rb[:, None, :]]  # (lo, hi) blocks
                 s_ = swap[sel]
                 blk[s_] = blk[s_].transpose(0, 2, 1)

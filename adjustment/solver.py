@@ -445,11 +445,10 @@ def selected_inverse(factor: Factor, S: sp.csc_matrix, n_img: int, pair_i: np.nd
     r6 = np.arange(6)
     if method == "banded" and factor.frontal is not None:
         fr = factor.frontal
-        try:
-            return fr.selected_inverse(pair_i, pair_j)
-        except ValueError:  # pairs that share no tie point (e.g. a check point's rays): in the fronts too
-            fr = Frontal(S, n_img, extra_pairs=np.column_stack([pair_i, pair_j]))
-            return fr.selected_inverse(pair_i, pair_j)
+        missing = fr.missing_pairs(pair_i, pair_j)
+        if len(missing):  # images that share no tie point (e.g. a check point's rays): factored with them in
+            fr = Frontal(S, n_img, extra_pairs=missing)
+        return fr.selected_inverse(pair_i, pair_j)
     if method == "banded":
         if image_pairs is None:
             image_pairs = (pair_i, pair_j)

@@ -78,6 +78,12 @@ def test_solve_schur_and_selected_inverse_equal_dense(leaf):
     assert np.abs(fe.schur - Gs).max() < 1e-10 * np.abs(Gs).max()
     be = b[:n_e, 0]
     assert np.abs(A[:n_e, :n_e] @ fe.solve(be) - be).max() < 1e-10
+    # completed by the globals' front: the factor of the whole matrix, as one factorisation of it
+    full = fe.complete()
+    assert np.abs(A @ full.solve(b) - b).max() < 1e-10
+    assert full.min_pivot == pytest.approx(fr.min_pivot, rel=1e-12)
+    np.testing.assert_allclose(full.selected_inverse(pi, pj)[3], Qgg, rtol=1e-9, atol=1e-12 * scale)
+    assert np.abs(A[:n_e, :n_e] @ fe.solve(be) - be).max() < 1e-10  # (the S_ee factor is left as it was)
 
 
 def test_pairs_outside_the_structure_come_through_the_solver_api():
@@ -87,6 +93,7 @@ def test_pairs_outside_the_structure_come_through_the_solver_api():
     S = sp.csc_matrix(A)
     Q = np.linalg.inv(A)
     far = np.array([[0, n_img - 1], [3, n_img - 5], [7, 7]])
+    np.testing.assert_array_equal(Frontal(S, n_img).missing_pairs(far[:, 0], far[:, 1]), far[:2])
     old = solver.FRONTAL_MIN_IMAGES
     try:
         solver.FRONTAL_MIN_IMAGES = 1
